@@ -25,7 +25,7 @@ from typing import Any, Literal
 import numpy as np
 
 __all__ = ["TiltConfig", "TiltResult", "ControllerPolicy", "make_scenario", "make_task", "make_controller",
-           "run_tilt", "plot_tilt"]
+           "run_tilt", "plot_tilt", "plot_tilt_seeds", "plot_wrench_conditions"]
 
 
 @dataclass(frozen=True)
@@ -356,3 +356,91 @@ def plot_tilt(result: TiltResult, path: str | Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+WRENCH_LABELS = ("f_x (N)", "f_y (N)", "f_z (N)", "τ_x (N·m)", "τ_y (N·m)", "τ_z (N·m)")
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(plt, fig, path: Path, title: str | None) -> Path:
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _stack(arrays) -> np.ndarray:
+    """(n_runs, T) with runs of unequal length padded by NaN (a stopped run is shorter)."""
+    n = max(len(a) for a in arrays)
+    out = np.full((len(arrays), n), np.nan)
+    for i, a in enumerate(arrays):
+        out[i, :len(a)] = a
+    return out
+
+
+def plot_tilt_seeds(results, path: str | Path, title: str | None = None) -> Path:
+    """The paper's Fig. 3 over several runs (e.g. sensor seeds) of one scenario.
+
+    (a) mean over runs of the true (plant), estimated and desired (planned) tilt (deg) per
+    control step, ± one standard deviation shaded; (b) mean estimation error
+    (true − estimated) and execution error (true − desired) per step (deg), ± one std.
+    ``results``: a sequence of :class:`TiltResult` (runs of unequal length are NaN-padded)."""
+    plt = _pyplot()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    deg = np.degrees
+    true = _stack([deg(r.true_tilt) for r in results])
+    est = _stack([deg(r.est_tilt) for r in results])
+    plan = _stack([deg(r.plan_tilt) for r in results])
+    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.5))
+    t = np.arange(true.shape[1])
+
+    def band(ax, y, label, style="-"):
+        m, s = np.nanmean(y, 0), np.nanstd(y, 0)
+        line, = ax.plot(t, m, style, label=label)
+        ax.fill_between(t, m - s, m + s, color=line.get_color(), alpha=0.2)
+
+    band(a, true, "actual (plant truth)")
+    band(a, est, "state estimated", "--")
+    band(a, plan, "desired", ":")
+    a.set_xlabel("time step"), a.set_ylabel("tilt angle (deg)"), a.legend(), a.grid(alpha=0.3)
+    a.set_title(f"(a) mean of {len(results)} runs (± 1 std)")
+    band(b, true - est, "estimation error (actual − estimated)")
+    band(b, true - plan, "execution error (actual − desired)", "--")
+    b.axhline(0.0, color="k", lw=0.5)
+    b.set_xlabel("time step"), b.set_ylabel("error (deg)"), b.legend(), b.grid(alpha=0.3)
+    b.set_title("(b) errors")
+    return _save(plt, fig, path, title)
+
+
+def plot_wrench_conditions(results: dict, path: str | Path, title: str | None = None,
+                           predicted: bool = False) -> Path:
+    """The paper's Figs. 4 and 5: the cup wrench of several conditions, one subplot per axis.
+
+    ``results``: {legend label: :class:`TiltResult`} (an open-loop run's ``.tilt`` works too).
+    Plots the plant's true cup wrench on the object (at C', C' axes; N and N·m) per control
+    step; ``predicted`` adds each run's planned wrench (control QP / offline plan) dashed."""
+    plt = _pyplot()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, axes = plt.subplots(2, 3, figsize=(13, 7))
+    for label, r in results.items():
+        t = np.arange(len(r.cup_wrench))
+        for i, ax in enumerate(axes.flat):
+            line, = ax.plot(t, r.cup_wrench[:, i], label=label)
+            if predicted and len(r.pred_cup_wrench):
+                ax.plot(t, r.pred_cup_wrench[:, i], "--", color=line.get_color(), lw=0.8)
+    for i, ax in enumerate(axes.flat):
+        ax.set_xlabel("time step"), ax.set_ylabel(WRENCH_LABELS[i]), ax.grid(alpha=0.3)
+    axes[-1, -1].legend(loc="lower right", fontsize=8)
+    return _save(plt, fig, path, title)
