@@ -603,7 +603,8 @@ def report_6(ctx, runs):
         " (\"yes\" = both solve, with the planned finger force; \"no\" = both report the status shown). The"
         " paper: \"a point finger without suction cannot perform counter-clockwise block tilting with the"
         " finger contact location on the right half of the object\"; here the far half from the pivot edge"
-        " is x < 0.",
+        " is x < 0. (From 45° on, the cube's centre of mass is over or past the pivot edge, so gravity"
+        " alone carries the tilt and almost no finger force is needed.)",
         "",
         table(["cup / finger position"] + [f"{a:.0f}° → {a + 1:.0f}°" for a in angles]
               + [f"0° → 1°, flange {press * 1e3:.0f} mm closer (the plant's start pose)"], rows),
