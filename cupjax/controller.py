@@ -16,6 +16,21 @@ finite, both QPs are SOLVED and validated, and the command is finite.
 * not good → mode HOLD: the last safe command again, for at most ``max_hold``
   consecutive cycles; then STOP (latched; ``valid`` false, the pose is the last
   safe one).  The unconstrained or failed command is never output.
+* preload (plan step 0 only, cup finger): before the object can move the cup must
+  already carry the wrench that balances it on the pivot edge.  A light block needs
+  little and the first control QP reaches it; a heavy one (the metal block: ≈ 0.26 N·m
+  about the pivot) needs millimetres of shear and tens of degrees of bending, far beyond
+  one step's ``v_bound``, so the first control QP is infeasible.  While the control QP
+  is infeasible or unconverged at step 0 (not for an INVALID solve, nor a bad estimate) the step servoes the cup towards the deformation
+  ``preload_X = X_knn(W*)`` that the cup model says carries ``preload_lambda``
+  (λ*: a static equilibrium on the pivot with seal and friction margins, computed once
+  in :meth:`ControllerParams.make`; W* = −λ*_c, its wrench on the cup at rest):
+  ``ΔX = preload_gain · (X_knn(W*) − X_knn(W))`` — a secant step on the cup model's own
+  inverse map, so the servo converges where the *measured* wrench reaches W* even
+  though a single local stiffness extrapolates badly over such a large deformation —
+  then the hand twist that makes ΔX with the object still, scaled onto ``v_bound``.  The object rests on its whole bottom face meanwhile (the estimator's
+  table rows keep it from sinking).  The plan starts at the first feasible control QP;
+  more than ``max_preload`` preload steps count as bad steps.
 * vacuum lost (``obs.sealed`` false) → BACKOFF (latched): stop tilting and retreat
   ``backoff`` (m) along the cup axis, away from the object, from the hand pose at
   the moment of the loss.
@@ -64,7 +79,11 @@ class ControllerParams:
     task: :class:`cupjax.task.Task`.  cup: a cup model with ``local_fit(W) -> (K, X)``
     (``cupjax.cup.LocalLinearCup`` or ``system.LinearCup``).  plan: :class:`TiltPlan`.
     est_weights / ctl_weights: QP weights.  max_hold: cycles to hold before STOP.
-    backoff: retreat distance on vacuum loss (m).  wrench_limit: (6,) |W| above which
+    backoff: retreat distance on vacuum loss (m).  preload_lambda: (3 nc + 6,) the static
+    pivot equilibrium the preload servoes to (N, N·m; env forces in contact frames, λ_c at
+    C').  preload_X: (6,) the cup model's deformation at that wrench (m, rad).
+    preload_gain: fraction of the deformation error corrected per step (–).  max_preload:
+    preload steps allowed (0 = no preload).  wrench_limit: (6,) |W| above which
     a reading counts as saturated (N, N·m).  estimator: "energy" | "paper" | "fit".
     finger: "cup" | "point".  est_backend / ctl_backend: QP backends (static).
     """
@@ -77,6 +96,10 @@ class ControllerParams:
     max_hold: jnp.ndarray
     backoff: jnp.ndarray
     wrench_limit: jnp.ndarray
+    preload_lambda: jnp.ndarray
+    preload_X: jnp.ndarray
+    preload_gain: jnp.ndarray
+    max_preload: jnp.ndarray
     estimator: str = field(default="energy", metadata=dict(static=True))
     finger: str = field(default="cup", metadata=dict(static=True))
     est_backend: Any = field(default=None, metadata=dict(static=True))
@@ -89,7 +112,8 @@ class ControllerParams:
              finger: str = "cup", backend: Any = "boxosqp", est_backend: Any = None, ctl_backend: Any = None,
              est_weights: _estimate.EstimatorWeights | None = None,
              ctl_weights: _control.ControlWeights | None = None, max_hold: int = 5, backoff: float = 0.02,
-             wrench_limit=(40.0, 40.0, 120.0, 2.0, 2.0, 2.0)) -> "ControllerParams":
+             wrench_limit=(40.0, 40.0, 120.0, 2.0, 2.0, 2.0), preload_gain: float = 0.5,
+             max_preload: int = 60, preload_margin: float = 0.8) -> "ControllerParams":
         """Build params (outside jit).  ``backend``: "boxosqp" (default, jaxopt BoxOSQP),
         "interior" (dense interior point, fixed iteration count: reverse-differentiable),
         "interior-fast" (the same with early exit: fastest, no reverse mode) or a backend object; ``est_backend`` /
@@ -103,14 +127,27 @@ class ControllerParams:
             raise TypeError(f"cup model {type(cup).__name__} has no local_fit(W) -> (K, X)")
         if int(max_hold) < 0:
             raise ValueError(f"max_hold must be ≥ 0, got {max_hold}")
+        if not (0.0 < float(preload_gain) <= 1.0) or int(max_preload) < 0 or not (0 < preload_margin <= 1):
+            raise ValueError(f"need 0 < preload_gain ≤ 1, max_preload ≥ 0, 0 < preload_margin ≤ 1; got "
+                             f"{preload_gain}, {max_preload}, {preload_margin}")
         env_rank = _estimate.env_velocity_rank(task)
         plan = TiltPlan.make() if plan is None else plan
+        cw = _control.ControlWeights() if ctl_weights is None else ctl_weights
+        lam_pre = (preload_equilibrium(task, cw, preload_margin)
+                   if finger == "cup" else jnp.zeros(_control.n_variables(task) - 12))
+        nf = 3 * task.n_contacts
+        X_pre = cup.local_fit(-lam_pre[nf:])[1] if finger == "cup" else jnp.zeros(6)
+        if finger == "cup" and not bool(jnp.all(jnp.isfinite(X_pre))):
+            raise ValueError("ControllerParams.make: no static equilibrium on the pivot contacts within the seal "
+                             "and friction margins (preload target); check the task's mass, seal and mu")
         return ControllerParams(
             task=task, cup=cup, plan=plan,
             est_weights=_estimate.EstimatorWeights() if est_weights is None else est_weights,
-            ctl_weights=_control.ControlWeights() if ctl_weights is None else ctl_weights,
+            ctl_weights=cw,
             max_hold=jnp.asarray(int(max_hold)), backoff=jnp.asarray(float(backoff)),
             wrench_limit=jnp.asarray(wrench_limit, float),
+            preload_lambda=lam_pre, preload_X=jnp.asarray(X_pre, float), preload_gain=jnp.asarray(float(preload_gain)),
+            max_preload=jnp.asarray(int(max_preload) if finger == "cup" else 0),
             estimator=estimator, finger=finger,
             est_backend=_backend(est_backend if est_backend is not None else backend),
             ctl_backend=_backend(ctl_backend if ctl_backend is not None else backend),
@@ -120,7 +157,8 @@ class ControllerParams:
 
 jax.tree_util.register_dataclass(
     ControllerParams,
-    data_fields=["task", "cup", "plan", "est_weights", "ctl_weights", "max_hold", "backoff", "wrench_limit"],
+    data_fields=["task", "cup", "plan", "est_weights", "ctl_weights", "max_hold", "backoff", "wrench_limit",
+                 "preload_lambda", "preload_X", "preload_gain", "max_preload"],
     meta_fields=["estimator", "finger", "est_backend", "ctl_backend", "est_rank", "ctl_rank"],
 )
 
@@ -172,6 +210,7 @@ class State(NamedTuple):
     backoff_q: jnp.ndarray
     hold: jnp.ndarray  # consecutive bad cycles
     t: jnp.ndarray  # plan step index
+    preload: jnp.ndarray  # preload steps taken (step 0 only)
     mode: jnp.ndarray  # last mode (STOP / BACKOFF latch)
     R_h0: jnp.ndarray  # initial hand orientation
     anchors: jnp.ndarray  # (nc, 3) where the sticking contacts are (world)
@@ -205,6 +244,7 @@ class Info(NamedTuple):
     seal_margin: jnp.ndarray  # margin of the predicted λ_c (N)
     seal_margin_meas: jnp.ndarray  # margin of the measured λ_c = T_c W (N)
     hold: jnp.ndarray
+    preload: jnp.ndarray  # True when this step was a preload step (plan not started)
 
 
 def _initial_forces(task: Task, g_o: Pose, X, W):
@@ -230,7 +270,7 @@ def init(params: ControllerParams, obs0: Observation, g_o0: Pose | None = None) 
     return _strong(State(
         g_o=g_o, g_h_prev=g_h, W_prev=W, lam_prev=lam,
         safe_p=obs0.p, safe_q=obs0.q, backoff_p=obs0.p, backoff_q=obs0.q,
-        hold=jnp.asarray(0), t=jnp.asarray(0), mode=jnp.asarray(RUN), R_h0=g_h.R,
+        hold=jnp.asarray(0), t=jnp.asarray(0), preload=jnp.asarray(0), mode=jnp.asarray(RUN), R_h0=g_h.R,
         anchors=S.env_points_world(task, g_o),
         est_warm=_qp.WarmStart(jnp.zeros(6, f), jnp.zeros(m_est, f)),
         ctl_warm=_qp.WarmStart(jnp.zeros(n, f), jnp.zeros(_n_ctl_ineq(params), f)),
@@ -259,6 +299,47 @@ def _sel(c, a, b):
     return jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)
 
 
+def preload_equilibrium(task: Task, weights: _control.ControlWeights, margin: float = 0.8):
+    """λ* (3 nc + 6,): the smallest (in natural units) forces that hold the object at rest on
+    its pivot contacts alone, with the seal bounds shrunk to ``margin`` of their size, friction
+    ``margin·μ`` and normal forces ≥ ``f_min / margin`` (N, N·m; λ_c at C', C' axes)."""
+    from cupjax import contacts as _contacts
+
+    g_o = task.initial_object_pose()
+    nc = task.n_contacts
+    nf = 3 * nc
+    n = nf + 6
+    scale = jnp.concatenate([jnp.ones(nf), _control.LC_SCALE])
+    T_o = S.object_wrench_map(task, g_o)
+    rows, lo, hi = [], [], []
+    for i in range(nc):
+        blk = jnp.zeros((9, n)).at[:8, 3 * i:3 * i + 3].set(_contacts.friction_octagon(margin * task.mu))
+        blk = blk.at[8, 3 * i:3 * i + 3].set(_contacts.normal_force_row())
+        rows.append(blk)
+        lo.append(jnp.concatenate([jnp.full(8, -jnp.inf), jnp.atleast_1d(weights.f_min / margin)]))
+        hi.append(jnp.concatenate([jnp.zeros(8), jnp.full(1, jnp.inf)]))
+    A_s, b_s = _seal.constraints(task.seal)
+    rows.append(jnp.zeros((A_s.shape[0], n)).at[:, nf:].set(A_s))
+    lo.append(jnp.full(A_s.shape[0], -jnp.inf))
+    hi.append(margin * b_s)
+    qp = _qp.QP.make(jnp.diag(1.0 / scale**2), jnp.zeros(n), T_o, -S.gravity_wrench(task, g_o),
+                     jnp.concatenate(rows, 0), jnp.concatenate(lo), jnp.concatenate(hi), x_scale=scale)
+    sol = _qp.solve(qp, _qp.InteriorPointBackend())
+    return jnp.where(sol.ok, sol.x, jnp.nan)
+
+
+def _preload_command(params: ControllerParams, X_knn, g_o: Pose, g_h: Pose) -> Pose:
+    """One preload step: move the hand (object still) by ``preload_gain`` of the cup model's
+    deformation error ``X_knn(W*) − X_knn(W)``; twist scaled onto v_bound."""
+    task = params.task
+    dX = params.preload_gain * (params.preload_X - X_knn)
+    Jh = S.deformation_jacobian(task, g_o, g_h)[:, 6:]
+    v_h = jnp.linalg.solve(Jh, dX)
+    vb = params.ctl_weights.v_bound
+    v_h = v_h / jnp.maximum(jnp.max(jnp.abs(v_h) / vb), 1.0)
+    return sp.retract(g_h, jnp.where(jnp.all(jnp.isfinite(v_h)), v_h, 0.0))
+
+
 def step(params: ControllerParams, state: State, obs: Observation) -> tuple[State, Command, Info]:
     """One control cycle (pure).  Returns ``(new_state, command, info)``."""
     task = params.task
@@ -280,8 +361,14 @@ def step(params: ControllerParams, state: State, obs: Observation) -> tuple[Stat
     S_v, v_goal, th = tilt_goal(params.plan, task, state.t, g_o)
     ctl = _control.control(task, K, W, g_o, g_h, state.R_h0, S_v, v_goal, state.lam_prev, params.ctl_weights,
                            params.finger, params.ctl_backend, state.ctl_warm, params.ctl_rank, state.anchors)
-    cmd_p, cmd_q = sp.pose_to_quat(ctl.g_h_cmd)
-    good = est_good & ctl.ok & jnp.all(jnp.isfinite(cmd_p)) & jnp.all(jnp.isfinite(cmd_q))
+    infeasible = (ctl.solution.status == _qp.PRIMAL_INFEASIBLE) | (ctl.solution.status == _qp.UNSOLVED)
+    preloading = (state.t == 0) & (params.max_preload > 0) & infeasible & est_good
+    g_h_cmd = ctl.g_h_cmd
+    if params.finger == "cup":
+        g_h_cmd = _sel(preloading, _preload_command(params, X_knn, g_o, g_h), g_h_cmd)
+    cmd_p, cmd_q = sp.pose_to_quat(g_h_cmd)
+    ctl_ok = jnp.where(preloading, state.preload < params.max_preload, ctl.ok)
+    good = est_good & ctl_ok & jnp.all(jnp.isfinite(cmd_p)) & jnp.all(jnp.isfinite(cmd_q))
 
     # ---- fault logic -------------------------------------------------------------
     hold = jnp.where(good, 0, state.hold + 1)
@@ -303,10 +390,11 @@ def step(params: ControllerParams, state: State, obs: Observation) -> tuple[Stat
         g_o=g_o,
         g_h_prev=_sel(est_good, g_h, state.g_h_prev),
         W_prev=W,
-        lam_prev=jnp.where(run, ctl.lam, state.lam_prev),
+        lam_prev=jnp.where(run, jnp.where(preloading, params.preload_lambda, ctl.lam), state.lam_prev),
         safe_p=jnp.where(run, cmd_p, state.safe_p), safe_q=jnp.where(run, cmd_q, state.safe_q),
         backoff_p=backoff_p, backoff_q=backoff_q,
-        hold=hold, t=jnp.where(run, state.t + 1, state.t), mode=mode.astype(state.mode.dtype),
+        hold=hold, t=jnp.where(run & ~preloading, state.t + 1, state.t),
+        preload=state.preload + (run & preloading).astype(state.preload.dtype), mode=mode.astype(state.mode.dtype),
         R_h0=state.R_h0, anchors=state.anchors,
         est_warm=_sel(est.ok, est.solution.warm(), state.est_warm),
         ctl_warm=_sel(ctl.ok, ctl.solution.warm(), state.ctl_warm),
@@ -325,6 +413,6 @@ def step(params: ControllerParams, state: State, obs: Observation) -> tuple[Stat
         env_forces=ctl.lam[:nf].reshape(task.n_contacts, 3), cup_wrench=lam_c,
         seal_margin=_seal.margin(task.seal, lam_c) if params.finger == "cup" else jnp.asarray(jnp.inf),
         seal_margin_meas=_seal.margin(task.seal, S.cup_wrench_map(X_est) @ W),
-        hold=hold,
+        hold=hold, preload=preloading,
     )
     return new_state, command, info

@@ -155,7 +155,8 @@ def test_impossible_goal_is_infeasible_and_never_commanded(params_ip, params_box
     n = params_ip.plan.angles.shape[0]
     plan = TiltPlan(jnp.radians(jnp.full(n, 30.0).at[0].set(0.0)), jnp.radians(30.0))
     for base in (params_ip, params_box):
-        params = dataclasses.replace(base, plan=plan, max_hold=jnp.asarray(1))
+        # no preload: this checks the hold/stop path of an infeasible QP (preload: test_preload_*)
+        params = dataclasses.replace(base, plan=plan, max_hold=jnp.asarray(1), max_preload=jnp.asarray(0))
         log, _, _ = run_loop(params, 3)
         st = [int(l[2].ctl_status) for l in log]
         assert st[0] == Q.PRIMAL_INFEASIBLE, (base.ctl_backend, st)
@@ -272,3 +273,66 @@ def _main():  # pragma: no cover - measurement script: `python tests/test_contro
 
 if __name__ == "__main__":
     _main()
+
+
+METAL = box_task(0.978, (0.02725, 0.031, 0.025), (0.013625, 0.0, 0.025))
+
+
+def test_preload_equilibrium_balances_the_object_within_margins():
+    from cupjax import contacts as CN
+    from cupjax import control as CT
+    from cupjax import seal as SE
+
+    w = CT.ControlWeights()
+    lam = C.preload_equilibrium(METAL, w, margin=0.8)
+    g_o = METAL.initial_object_pose()
+    # independent check of every condition it promises
+    resid = S.object_wrench_map(METAL, g_o) @ lam + S.gravity_wrench(METAL, g_o)
+    np.testing.assert_allclose(resid, 0.0, atol=1e-6)
+    A, b = SE.constraints(METAL.seal)
+    assert np.all(np.asarray(A @ lam[6:]) <= 0.8 * np.asarray(b) + 1e-6)
+    for f in np.asarray(lam[:6]).reshape(2, 3):
+        assert f[2] >= float(w.f_min) / 0.8 - 1e-6
+        assert np.all(np.asarray(CN.friction_octagon(0.8 * METAL.mu)) @ f <= 1e-6)
+    # the metal block needs a pull and a shear towards the pivot: ≈ 0.26 N·m about the edge
+    pivot = np.array([0.02725, 0.0, -0.025])
+    r = np.array([0.013625, 0.0, 0.025]) - pivot
+    f_obj = np.asarray(METAL.oc_R) @ np.asarray(lam[6:9])
+    t_obj = np.asarray(METAL.oc_R) @ np.asarray(lam[9:])
+    moment_y = np.cross(r, f_obj)[1] + t_obj[1]
+    np.testing.assert_allclose(moment_y, 0.978 * 9.81 * 0.02725, rtol=1e-4)
+    # an impossible block (30 kg) has no such equilibrium: make() says so
+    heavy = box_task(30.0, (0.02725, 0.031, 0.025), (0.013625, 0.0, 0.025))
+    with pytest.raises(ValueError, match="static equilibrium"):
+        C.ControllerParams.make(heavy, CUP, TiltPlan.make(10.0), backend="interior")
+
+
+def test_preload_servoes_then_tilts_the_heavy_block():
+    """Metal block on the quasi-static test plant: the first control QP is infeasible (the
+    cup carries nothing yet); the step preloads — RUN, plan held at 0, hand twist within
+    v_bound — until the control QP becomes feasible, then tilts."""
+    params = C.ControllerParams.make(METAL, CUP, TiltPlan.make(10.0, rate_deg=1.0, ramp_steps=2),
+                                     backend="interior")
+    g_h = start_hand(METAL, compression=0.004)
+    phi, W = plant(g_h, 0.0, METAL)
+    state = C.init(params, observe(g_h, W, task=METAL))
+    pre, tilt, modes = [], [], []
+    for _ in range(70):
+        state, cmd, info = JSTEP(params, state, observe(g_h, W, task=METAL))
+        modes.append(int(cmd.mode))
+        pre.append(bool(info.preload))
+        g_new = sp.pose_from_quat(cmd.p, cmd.q)
+        if pre[-1]:
+            dp = np.abs(np.asarray(g_new.p - g_h.p))
+            assert np.all(dp <= np.asarray(params.ctl_weights.v_bound[:3]) + 1e-9)
+            assert int(state.t) == 0
+        g_h = g_new
+        phi, W = plant(g_h, phi, METAL)
+        tilt.append(float(phi))
+    assert pre[0], "the heavy block's first step should be a preload step"
+    n_pre = pre.index(False)
+    assert 1 < n_pre < int(params.max_preload)
+    assert not any(pre[n_pre:])  # preload happens only before the plan starts
+    assert all(m == C.RUN for m in modes)
+    assert max(tilt[:n_pre]) < 1e-6  # the block did not move while preloading
+    assert abs(np.degrees(tilt[-1]) - 10.0) < 0.5
