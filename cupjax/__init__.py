@@ -66,6 +66,8 @@ _EXPORTS: dict[str, str] = {
     "EGMRobot": "cupjax.hw.egm",
     "NetFT": "cupjax.hw.netft",
     "LoopbackRig": "cupjax.hw.fakes",
+    "TaskFrameRobot": "cupjax.hw.frames",
+    "make_tilt_policy": "cupjax.hw.tilt",
     # closed-loop episodes, sweeps, calibration
     "rollout_batch": "cupjax.rollout",
     "make_episode": "cupjax.rollout",

@@ -12,6 +12,17 @@
     python scripts/bench_loop.py                    # full run, markdown tables
     python scripts/bench_loop.py --cycles 2000 --json out.json
 
+With ``--policy tilt`` the timing runs use the **real jitted tilt controller**
+(``cupjax run --policy tilt``: the nominal wooden-cube task, the shipped cup dataset,
+BoxOSQP) instead of the circle, and the fakes are driven by the MuJoCo plant in their
+child process (``FakeProcess(scenario=...)``: the plant's hand is the fake arm, its wrist
+wrench what the fake Net F/T streams), with the task origin offset by ``--task-origin-mm``
+in the fake robot's base frame so the frame mapping is on the path.  The plan tilts to
+``--goal-deg`` at ``--tilt-rate-deg-s`` and then holds the goal (the controller keeps
+commanding the last plan angle in its RUN mode) until ``--cycles`` are done.
+
+    python scripts/bench_loop.py --policy tilt --skip-faults --rt-priority 10 --json /tmp/bench_tilt.json
+
 Numbers depend on the machine and its load; docs/hardware.md lists a measured run.
 """
 
@@ -20,6 +31,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import platform
 import sys
 import time
@@ -48,6 +60,40 @@ def timing_run(rate_hz: float, cycles: int, faults: LinkFaults | None = None, th
     return {"rate_hz": rate_hz, "rt_priority": rt_priority, "final_state": res.final_state.name, "stop_reason": res.stop_reason,
             "fault_counts": res.fault_counts, "timing": res.timing, "counters": res.counters,
             "injected": faults is not None, "fakes": "threads" if threads else "process"}
+
+
+def timing_run_tilt(rate_hz: float, cycles: int, *, goal_deg: float = 60.0, tilt_rate_deg_s: float = 4.0,
+                    origin_m=(0.3, 0.2, 0.1), rt_priority: int | None = None, cup=None) -> dict:
+    """One real-time run of the jitted tilt controller through the plant-driven fakes."""
+    from cupjax.experiment import make_scenario
+    from cupjax.hw.frames import TaskFrameRobot
+    from cupjax.hw.loop import JaxCompileCounter
+    from cupjax.hw.tilt import flush_links, make_tilt_policy, tilt_config
+
+    cfg = tilt_config(rate_hz=rate_hz, goal_deg=goal_deg, tilt_rate_deg_s=tilt_rate_deg_s)
+    rig = FakeProcess(robot_rate_hz=250.0, sensor_rate_hz=1000.0, scenario=make_scenario(cfg), base_origin=origin_m,
+                      rt_priority=rt_priority)
+    counter = JaxCompileCounter()
+    load0 = os.getloadavg()
+    try:
+        robot = TaskFrameRobot(rig.robot, origin_m)
+        pol = make_tilt_policy(cfg, robot, rig.sensor, rig.vacuum, cup=cup)
+        flush_links(robot, rig.sensor)  # drop what queued up while the step compiled
+        res = run_loop(robot, rig.sensor, pol, vacuum=rig.vacuum, compile_count=counter,
+                       config=LoopConfig(rate_hz=rate_hz, cycles=cycles, slew_limit=True),
+                       clock=RealClock(rt_priority=rt_priority))
+    finally:
+        counter.close()
+        rig.close()
+    load1 = os.getloadavg()
+    from cupjax.cli.run import _tilt_summary
+
+    tilt = _tilt_summary(cfg, pol, (rig.final_truth or {}).get("tilt_deg"))
+    tilt["plant"] = rig.final_truth
+    return {"rate_hz": rate_hz, "rt_priority": rt_priority, "final_state": res.final_state.name,
+            "stop_reason": res.stop_reason, "fault_counts": res.fault_counts, "timing": res.timing,
+            "counters": res.counters_run, "injected": False, "fakes": "process + MuJoCo plant", "policy": "tilt",
+            "tilt": tilt, "loadavg_1min": [load0[0], load1[0]]}
 
 
 class _NaNSensor:
@@ -179,18 +225,47 @@ def main(argv=None) -> int:
     ap.add_argument("--rt-priority", type=int, default=None,
                     help="also time the loop under SCHED_FIFO at this priority (1..99; Linux, needs CAP_SYS_NICE)")
     ap.add_argument("--json", default=None, help="also write the results to this JSON file (path)")
+    ap.add_argument("--policy", choices=("circle", "tilt"), default="circle",
+                    help="timing-run policy: a trivial circle, or the real jitted tilt controller on plant-driven fakes")
+    ap.add_argument("--rates", type=float, nargs="+", default=[250.0, 500.0], help="loop rates to time (Hz)")
+    ap.add_argument("--goal-deg", type=float, default=60.0, help="tilt policy: goal angle (deg)")
+    ap.add_argument("--tilt-rate-deg-s", type=float, default=4.0, help="tilt policy: planned tilt rate (deg/s)")
+    ap.add_argument("--task-origin-mm", default="300,200,100",
+                    help="tilt policy: task origin in the fake robot's base frame 'X,Y,Z' (mm)")
+    ap.add_argument("--skip-faults", action="store_true", help="skip the fault-injection runs (and the lossy-link run)")
     args = ap.parse_args(argv)
+    if args.policy == "tilt":
+        from cupjax._jaxconfig import low_latency_cpu
+
+        low_latency_cpu()
     out = {"machine": {"python": platform.python_version(), "cpu_count": __import__("os").cpu_count(),
                        "platform": platform.platform()},
            "timing": [], "faults": []}
+    cup = None
+    if args.policy == "tilt":
+        from cupjax.experiment import load_cup_model
+        from cupjax.hw.frames import parse_origin_mm
+
+        origin = parse_origin_mm(args.task_origin_mm)
+        cup = load_cup_model()
     for prio in (None, args.rt_priority) if args.rt_priority else (None,):
-        for rate in (250.0, 500.0):
-            print(f"timing run at {rate:g} Hz, {args.cycles} cycles, SCHED_FIFO {prio} ...", file=sys.stderr)
-            out["timing"].append(timing_run(rate, args.cycles, rt_priority=prio))
-    print("timing run at 250 Hz with 1 % drop/duplicate/reorder/corrupt on both links ...", file=sys.stderr)
-    out["timing"].append(timing_run(250.0, args.cycles // 2, LinkFaults(0.01, 0.01, 0.01, 0.01)))
-    print("fault runs ...", file=sys.stderr)
-    out["faults"] = fault_runs(args.fault_cycles)
+        for rate in args.rates:
+            print(f"timing run at {rate:g} Hz, {args.cycles} cycles, SCHED_FIFO {prio}, policy {args.policy} ...",
+                  file=sys.stderr)
+            if args.policy == "tilt":
+                r = timing_run_tilt(rate, args.cycles, goal_deg=args.goal_deg, tilt_rate_deg_s=args.tilt_rate_deg_s,
+                                    origin_m=origin, rt_priority=prio, cup=cup)
+                print(json.dumps({k: r[k] for k in ("final_state", "stop_reason", "fault_counts")} | {
+                    "tilt": {k: r["tilt"][k] for k in ("estimated_final_deg", "true_final_deg", "controller_modes")}},
+                    default=str), file=sys.stderr)
+            else:
+                r = timing_run(rate, args.cycles, rt_priority=prio)
+            out["timing"].append(r)
+    if not args.skip_faults:
+        print("timing run at 250 Hz with 1 % drop/duplicate/reorder/corrupt on both links ...", file=sys.stderr)
+        out["timing"].append(timing_run(250.0, args.cycles // 2, LinkFaults(0.01, 0.01, 0.01, 0.01)))
+        print("fault runs ...", file=sys.stderr)
+        out["faults"] = fault_runs(args.fault_cycles)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1, default=str)
@@ -206,6 +281,19 @@ def main(argv=None) -> int:
               f"{t['compute']['p50_ms']:.3f} / {t['compute']['p99_ms']:.3f} / {t['compute']['max_ms']:.3f} | "
               f"{t['lateness']['p99_ms']:.3f} | {t['deadline_misses']} | {t['skipped_cycles']} | "
               f"{cc(c['robot'])} | {cc(c['sensor'])} | {r['final_state']} |")
+    tilt_rows = [r for r in out["timing"] if r.get("policy") == "tilt"]
+    if tilt_rows:
+        print()
+        print("| rate (Hz) | scheduler | cycles run | controller step p50 / p99 / max (ms) | controller modes | tilt estimated / plant (deg) | plant time / dropped (s) | load avg (1 min, start → end) |")
+        print("|---|---|---|---|---|---|---|---|")
+        for r in tilt_rows:
+            t, pl = r["tilt"], r["tilt"].get("plant") or {}
+            sched = "normal" if r["rt_priority"] is None else f"SCHED_FIFO {r['rt_priority']}"
+            tr = "–" if t["true_final_deg"] is None else f"{t['true_final_deg']:.2f}"
+            print(f"| {r['rate_hz']:g} | {sched} | {r['timing']['cycles']} | {t['step_ms_p50']:.3f} / "
+                  f"{t['step_ms_p99']:.3f} / {t['step_ms_max']:.3f} | {t['controller_modes']} | "
+                  f"{t['estimated_final_deg']:.2f} / {tr} | {pl.get('plant_time_s', float('nan')):.1f} / "
+                  f"{pl.get('dropped_s', float('nan')):.1f} | {r['loadavg_1min'][0]:.1f} → {r['loadavg_1min'][1]:.1f} |")
     print()
     print("| injected fault | expected | detected as | latency (cycles) | latency (ms) | skipped after injection (cycles) | final state (stop reason) |")
     print("|---|---|---|---|---|---|---|")

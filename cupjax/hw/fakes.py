@@ -45,8 +45,9 @@ from cupjax.hw.netft import (
     unpack_request,
 )
 from cupjax.hw.protocols import VacuumSample
+from cupjax.hw.safety import slerp_limited
 
-__all__ = ["LinkFaults", "FakeEGMController", "FakeNetFT", "FakeVacuum", "LoopbackRig", "FakeProcess"]
+__all__ = ["LinkFaults", "FakeEGMController", "FakeNetFT", "FakeVacuum", "PlantArm", "LoopbackRig", "FakeProcess"]
 
 WrenchFn = Callable[[np.ndarray, np.ndarray, float], np.ndarray]
 
@@ -203,19 +204,6 @@ class _Fake:
         raise NotImplementedError
 
 
-def _slerp_limited(q0: np.ndarray, q1: np.ndarray, max_angle: float) -> np.ndarray:
-    d = float(np.dot(q0, q1))
-    if d < 0:
-        q1, d = -q1, -d
-    ang = 2 * np.arccos(min(1.0, d))
-    if ang <= max_angle or ang < 1e-12:
-        return q1 / np.linalg.norm(q1)
-    s = max_angle / ang
-    th = np.arccos(min(1.0, d))
-    q = (np.sin((1 - s) * th) * q0 + np.sin(s * th) * q1) / np.sin(th)
-    return q / np.linalg.norm(q)
-
-
 class FakeEGMController(_Fake):
     """A loopback ABB controller running EGM pose mode.
 
@@ -229,12 +217,18 @@ class FakeEGMController(_Fake):
     ``rapid_running``, ``ignore_references`` (robot refuses to move),
     ``freeze_seq`` (keeps resending the same seqno/tm: stale feedback),
     ``mute`` (sends nothing).  ``pose`` gives the current true pose.
+    arm: a :class:`PlantArm`: the arm (and the start pose) is the simulated plant's
+        instead of the built-in rate-limited follower.
     """
 
     def __init__(self, driver_port: int, start_p=(0.4, 0.0, 0.3), start_q=(0.0, 1.0, 0.0, 0.0), *,
                  rate_hz: float = 250.0, host: str = "127.0.0.1", max_speed_m_s: float = 0.5,
-                 max_rot_speed_rad_s: float = 3.0, faults: LinkFaults | None = None, seed: int = 0) -> None:
+                 max_rot_speed_rad_s: float = 3.0, faults: LinkFaults | None = None, seed: int = 0,
+                 arm: "PlantArm | None" = None) -> None:
         super().__init__()
+        self.arm = arm
+        if arm is not None:
+            start_p, start_q = arm.pose
         self.rate_hz = float(rate_hz)
         self.target = (host, int(driver_port))
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -283,12 +277,14 @@ class FakeEGMController(_Fake):
         with self._lock:
             self._tick(dt)
             self._take_references()
-            if self.motors_on:
+            if self.arm is not None:  # the simulated plant moves the arm
+                self.p, self.q = self.arm.follow(self.ref_p if self.motors_on else None, self.ref_q, dt)
+            elif self.motors_on:
                 d = self.ref_p - self.p
                 n = float(np.linalg.norm(d))
                 step = self.max_speed * dt
                 self.p = self.ref_p.copy() if n <= step else self.p + d * (step / n)
-                self.q = _slerp_limited(self.q, self.ref_q, self.max_rot * dt)
+                self.q = slerp_limited(self.q, self.ref_q, self.max_rot * dt)
             for _ in range(self._due_messages(dt)):
                 if not self.freeze_seq:
                     self.seq += 1
@@ -401,6 +397,110 @@ class FakeNetFT(_Fake):
         self.sock.close()
 
 
+class PlantArm:
+    """The simulated plant behind the loopback fakes: the MuJoCo plant's hand is the fake
+    EGM controller's arm and its wrist wrench is what the fake Net F/T streams.
+
+    plant: a :class:`cupjax.sim.plant.MujocoPlant` (or anything with ``robot``, ``ft``,
+        ``vacuum``, ``dt`` and ``advance(s)``); it advances with the fake's clock, in whole
+        physics steps (the remainder is carried to the next call).
+    base_origin: the task origin in the fake robot's base frame (m): the fakes report and
+        accept poses in a base frame with ``p_base = base_origin + p_plant`` (the plant's
+        world is the task frame), so the host's frame mapping
+        (:class:`cupjax.hw.frames.TaskFrameRobot`) is exercised through the wire.
+    max_catchup_s: in real time, simulate at most this much per call (s) and drop the rest
+        (counted in ``dropped_s``): a plant slower than real time on a loaded machine then
+        runs in slow motion instead of stalling the fake's feedback for ever longer
+        catch-up steps.  None (lock-step) = simulate every second.
+
+    ``pose`` (base frame), ``wrench(p, q, t)`` (the latest plant sample, flange frame,
+    N and N·m; a ``wrench_fn`` for :class:`FakeNetFT`), ``read()`` / ``advance(dt)``
+    (the plant's vacuum sensor, a ``VacuumSensor`` for the rig), ``truth()``.
+    """
+
+    def __init__(self, plant, base_origin=(0.0, 0.0, 0.0), max_catchup_s: float | None = None) -> None:
+        self.plant = plant
+        self.max_catchup_s = max_catchup_s
+        self.dropped_s = 0.0  # real time not simulated because of max_catchup_s (s)
+        self.origin = np.asarray(base_origin, dtype=np.float64).reshape(3)
+        s = plant.robot.read()
+        if s is None:
+            raise ValueError("the plant reports no robot pose yet")
+        self._p = np.asarray(s.pose_p, float) + self.origin
+        self._q = np.asarray(s.pose_q, float)
+        w = plant.ft.read()
+        self._w = np.zeros(6) if w is None else np.asarray(w.wrench, float)
+        self._debt = 0.0
+        self._sent: tuple | None = None
+        self.physics_s = 0.0  # plant time advanced (s)
+        self.vacuum_sink = None  # optional callable(VacuumSample), called after every advance
+
+    @property
+    def pose(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._p.copy(), self._q.copy()
+
+    def follow(self, ref_p, ref_q, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Forward a new reference (base frame; None = none) to the plant, advance it by ``dt`` s."""
+        pl = self.plant
+        if ref_p is not None:
+            key = (tuple(np.round(ref_p, 12)), tuple(np.round(ref_q, 12)))
+            if key != self._sent:
+                self._sent = key
+                self._command(np.asarray(ref_p, float) - self.origin, np.asarray(ref_q, float))
+        self._debt += dt
+        if self.max_catchup_s is not None and self._debt > self.max_catchup_s:
+            self.dropped_s += self._debt - self.max_catchup_s
+            self._debt = self.max_catchup_s
+        n = int(np.floor(self._debt / pl.dt + 1e-9))
+        if n > 0:
+            pl.advance(n * pl.dt)
+            self._debt -= n * pl.dt
+            self.physics_s += n * pl.dt
+        s = pl.robot.read()
+        if s is not None:
+            self._p = np.asarray(s.pose_p, float) + self.origin
+            self._q = np.asarray(s.pose_q, float)
+        w = pl.ft.read()
+        if w is not None:
+            self._w = np.asarray(w.wrench, float)
+        if self.vacuum_sink is not None:
+            self.vacuum_sink(pl.vacuum.read())
+        return self._p.copy(), self._q.copy()
+
+    def _command(self, p: np.ndarray, q: np.ndarray) -> None:
+        """``plant.robot.command(p, q)``, bypassed for a :class:`~cupjax.sim.plant.MujocoPlant`:
+        its ``command`` converts the quaternion with eager JAX ops (~0.9 ms a call, 250 calls/s,
+        enough to starve a real-time peer on a small machine), so the same target is set with
+        the numpy rotation matrix (same checks: finite, unit norm to 1e-3, not stopped)."""
+        pl = self.plant
+        if not (hasattr(pl, "_target_p") and hasattr(pl, "_target_R") and hasattr(pl.robot, "stopped")):
+            pl.robot.command(p, q)
+            return
+        n = float(np.linalg.norm(q))
+        if pl.robot.stopped or not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))) or abs(n - 1.0) > 1e-3:
+            return
+        w, x, y, z = q / n
+        pl._target_p = p.copy()
+        pl._target_R = np.array([
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ])
+
+    def wrench(self, pose_p=None, pose_q=None, t=None) -> np.ndarray:
+        return self._w.copy()
+
+    def read(self) -> VacuumSample | None:
+        return self.plant.vacuum.read()
+
+    def advance(self, dt: float) -> None:  # the vacuum side: the plant advances with the arm
+        pass
+
+    def truth(self):
+        """The plant's ground truth (evaluation only)."""
+        return self.plant.truth()
+
+
 class FakeVacuum:
     """In-process vacuum sensor: ``sealed`` / ``pressure_pa`` attributes, or ``vacuum_fn(t)``."""
 
@@ -427,22 +527,31 @@ class LoopbackRig:
     call lets the controller take the references the driver sent, move, emit its
     feedback, lets the sensor emit its records, and waits until every datagram sent
     is in the drivers' queues.  lockstep=False: the fakes run on their own threads.
+
+    plant: a simulated plant (:class:`cupjax.sim.plant.MujocoPlant`) behind the fakes
+    (:class:`PlantArm`): its hand is the fake arm, its wrist wrench the fake sensor's
+    reading, its vacuum ``rig.vacuum``; ``base_origin`` (m) is the task origin in the fake
+    robot's base frame.  ``start_p`` / ``start_q`` / ``wrench_fn`` are then the plant's.
     """
 
     def __init__(self, *, rate_hz: float = 250.0, robot_rate_hz: float | None = None,
                  sensor_rate_hz: float | None = None, start_p=(0.4, 0.0, 0.3), start_q=(0.0, 1.0, 0.0, 0.0),
                  wrench_fn: WrenchFn | None = None, robot_faults: LinkFaults | None = None,
                  sensor_faults: LinkFaults | None = None, lockstep: bool = True, seed: int = 0,
-                 netft_kwargs: dict | None = None) -> None:
+                 netft_kwargs: dict | None = None, plant=None, base_origin=(0.0, 0.0, 0.0)) -> None:
         self.lockstep = lockstep
+        self.arm = PlantArm(plant, base_origin) if plant is not None else None
+        if self.arm is not None:
+            wrench_fn = self.arm.wrench
         self.robot = EGMRobot(port=0, bind_host="127.0.0.1")
         self.fake_robot = FakeEGMController(self.robot.local_port, start_p, start_q,
-                                            rate_hz=robot_rate_hz or rate_hz, faults=robot_faults, seed=seed)
+                                            rate_hz=robot_rate_hz or rate_hz, faults=robot_faults, seed=seed,
+                                            arm=self.arm)
         self.fake_sensor = FakeNetFT(rate_hz=sensor_rate_hz or rate_hz, wrench_fn=wrench_fn,
                                      pose_source=lambda: self.fake_robot.pose, faults=sensor_faults, seed=seed + 1)
         host, port = self.fake_sensor.address
         self.sensor = NetFT(host, port, bind_host="127.0.0.1", **(netft_kwargs or {}))
-        self.vacuum = FakeVacuum()
+        self.vacuum = self.arm if self.arm is not None else FakeVacuum()
         self._sent_refs = 0
         self.sensor.start()
         if lockstep:
@@ -483,19 +592,51 @@ class LoopbackRig:
 
 
 def _serve_fakes(driver_port, start_p, start_q, robot_rate_hz, sensor_rate_hz, robot_faults, sensor_faults, seed,
-                 rt_priority, address_queue, stop_event) -> None:  # pragma: no cover - runs in a child process
+                 rt_priority, address_queue, stop_event, scenario=None, base_origin=(0.0, 0.0, 0.0),
+                 vac=None) -> None:  # pragma: no cover - runs in a child process
     if rt_priority:
         import os
 
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(rt_priority)))  # threads inherit it
-    robot = FakeEGMController(driver_port, start_p, start_q, rate_hz=robot_rate_hz, faults=robot_faults, seed=seed)
-    sensor = FakeNetFT(rate_hz=sensor_rate_hz, faults=sensor_faults, seed=seed + 1)
-    address_queue.put(sensor.address)
+    arm = None
+    if scenario is not None:
+        from cupjax._jaxconfig import low_latency_cpu
+
+        low_latency_cpu()
+        from cupjax.sim.plant import MujocoPlant
+
+        arm = PlantArm(MujocoPlant(scenario), base_origin, max_catchup_s=2.0 / robot_rate_hz)
+        if vac is not None:
+            def sink(v, pressure=vac[0], sealed=vac[1]):
+                pressure.value, sealed.value = float(v.pressure_pa), bool(v.sealed)
+            arm.vacuum_sink = sink
+        start_p, start_q = arm.pose
+    robot = FakeEGMController(driver_port, start_p, start_q, rate_hz=robot_rate_hz, faults=robot_faults, seed=seed,
+                              arm=arm)
+    sensor = FakeNetFT(rate_hz=sensor_rate_hz, faults=sensor_faults, seed=seed + 1,
+                       wrench_fn=arm.wrench if arm is not None else None)
+    address_queue.put((sensor.address, tuple(map(float, start_p)), tuple(map(float, start_q))))
     robot.start_thread()
     sensor.start_thread()
     stop_event.wait()
     robot.close()
     sensor.close()
+    if arm is not None:
+        tr = arm.truth()
+        address_queue.put({"tilt_deg": float(np.degrees(tr.tilt)), "sealed": bool(tr.sealed),
+                           "plant_time_s": float(arm.physics_s), "dropped_s": float(arm.dropped_s),
+                           "hand_pos_m": tr.hand_pos.tolist()})
+
+
+class _SharedVacuum:
+    """The child process's plant vacuum reading, relayed through shared memory."""
+
+    def __init__(self, pressure, sealed) -> None:
+        self._pressure, self._sealed = pressure, sealed
+        self.t0 = time.monotonic()
+
+    def read(self) -> VacuumSample:
+        return VacuumSample(float(self._pressure.value), bool(self._sealed.value), time.monotonic() - self.t0)
 
 
 class FakeProcess:
@@ -506,31 +647,55 @@ class FakeProcess:
     given here apply.  ``start_p`` / ``start_q`` (m, w-first) is the start pose.
     rt_priority: run the fakes under ``SCHED_FIFO`` (like a robot controller and a
     sensor, which are separate real-time devices); None = normal scheduler.
+    scenario: a :class:`cupjax.sim.Scenario`: the child process then runs the MuJoCo plant
+    behind the fakes (:class:`PlantArm`, in real time, advanced by the EGM fake's thread);
+    the start pose is the plant's (``start_p`` / ``start_q`` are set from it),
+    ``base_origin`` (m) is the task origin in the fake robot's base frame, ``vacuum``
+    relays the plant's vacuum sensor, and after :meth:`close` ``final_truth`` holds the
+    plant's final tilt (deg), seal, simulated time (s), real time it could not simulate
+    (``dropped_s``, s: the plant runs with ``max_catchup_s`` = two EGM periods) and hand
+    position (m, task frame).
     """
 
     def __init__(self, *, robot_rate_hz: float = 250.0, sensor_rate_hz: float = 1000.0,
                  start_p=(0.4, 0.0, 0.3), start_q=(0.0, 1.0, 0.0, 0.0), robot_faults: LinkFaults | None = None,
                  sensor_faults: LinkFaults | None = None, seed: int = 0, netft_kwargs: dict | None = None,
-                 rt_priority: int | None = None) -> None:
+                 rt_priority: int | None = None, scenario=None, base_origin=(0.0, 0.0, 0.0),
+                 start_timeout_s: float = 180.0) -> None:
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
-        self.start_p = np.asarray(start_p, float)
-        self.start_q = np.asarray(start_q, float)
         self.robot = EGMRobot(port=0, bind_host="127.0.0.1")
-        q = ctx.Queue()
+        self._q = ctx.Queue()
         self._stop = ctx.Event()
+        vac = (ctx.Value("d", 0.0), ctx.Value("b", True)) if scenario is not None else None
         self._proc = ctx.Process(target=_serve_fakes, daemon=True, args=(
             self.robot.local_port, tuple(start_p), tuple(start_q), robot_rate_hz, sensor_rate_hz,
-            robot_faults, sensor_faults, seed, rt_priority, q, self._stop))
+            robot_faults, sensor_faults, seed, rt_priority, self._q, self._stop, scenario,
+            tuple(map(float, base_origin)), vac))
         self._proc.start()
-        host, port = q.get(timeout=60)
+        try:
+            (host, port), sp, sq = self._q.get(timeout=start_timeout_s)
+        except Exception as e:
+            self._proc.terminate()
+            self.robot.close()
+            raise RuntimeError(f"the fake peers' process did not start within {start_timeout_s} s ({e!r})") from e
+        self.start_p, self.start_q = np.asarray(sp, float), np.asarray(sq, float)
         self.sensor = NetFT(host, port, bind_host="127.0.0.1", **(netft_kwargs or {}))
         self.sensor.start()
-        self.vacuum = FakeVacuum()
+        self.vacuum = _SharedVacuum(*vac) if vac is not None else FakeVacuum()
+        if vac is not None:
+            vac[0].value = 1.0  # until the first relayed reading: sealed, unknown pressure
+        self.final_truth: dict | None = None
+        self._scenario = scenario
 
     def close(self) -> None:
         self._stop.set()
+        if self._scenario is not None and self.final_truth is None:
+            try:
+                self.final_truth = self._q.get(timeout=10)
+            except Exception:
+                self.final_truth = None
         self._proc.join(timeout=5)
         if self._proc.is_alive():
             self._proc.terminate()

@@ -37,7 +37,16 @@ import numpy as np
 
 from cupjax.hw.log import RunLog, timing_summary
 from cupjax.hw.protocols import Robot, RobotState, VacuumSample, VacuumSensor, WrenchSample, WrenchSensor
-from cupjax.hw.safety import FAULT_CODES, FAULTS, SafetyLimits, SafetyMonitor, State, quat_angle, validate_command
+from cupjax.hw.safety import (
+    FAULT_CODES,
+    FAULTS,
+    SafetyLimits,
+    SafetyMonitor,
+    State,
+    limit_step,
+    quat_angle,
+    validate_command,
+)
 
 __all__ = [
     "PolicyOutput",
@@ -191,6 +200,17 @@ class LoopConfig:
     limits: the safety limits.
     warmup_cycles: cycles after which any compile-counter increase is a fault.
     start_timeout_s: how long to wait for the first robot feedback (s, real time).
+    slew_limit: False (default): a command further from the last safe one than the
+        per-cycle step limits is refused (``invalid_command`` → HOLD).  True: it is
+        followed at the limits instead (:func:`cupjax.hw.safety.limit_step` from the last
+        safe command), for a quasi-static controller whose one step asks for more motion
+        than one cycle allows (the jitted tilt step at 250–500 Hz).  Non-finite, non-unit
+        or out-of-box commands are refused either way; the raw command is logged as
+        ``policy_p`` / ``policy_q``, the limited one as ``cmd_p`` / ``cmd_q``.
+    pause_gc: collect, freeze (``gc.freeze``) and disable Python's cyclic garbage
+        collector for the run (reference counting still frees memory); restored after.
+        A full collection over the heap of a JAX + MuJoCo process takes ~0.35 s, which
+        is 90 missed cycles at 250 Hz (measured with the tilt policy: docs/hardware.md).
     """
 
     rate_hz: float = 250.0
@@ -198,6 +218,8 @@ class LoopConfig:
     limits: SafetyLimits = field(default_factory=SafetyLimits)
     warmup_cycles: int = 10
     start_timeout_s: float = 2.0
+    slew_limit: bool = False
+    pause_gc: bool = True
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
@@ -219,8 +241,10 @@ class LoopResult:
     first_fault: fault name → first cycle index it was raised at.
     fault_counts: fault name → how many cycles raised it.
     timing: :func:`cupjax.hw.log.timing_summary` (ms).
-    counters: driver link counters (robot / sensor).
+    counters: driver link counters (robot / sensor), totals since the drivers started.
     log: the per-cycle :class:`~cupjax.hw.log.RunLog`.
+    counters_run: the same counters accumulated during the loop only (from its first
+        robot feedback on; a controller compiled while the peers streamed does not count).
     """
 
     final_state: State
@@ -233,9 +257,11 @@ class LoopResult:
     counters: dict
     modes: dict
     log: RunLog
+    counters_run: dict = field(default_factory=dict)
 
     def summary(self) -> dict:
         return {
+            "counters_run": self.counters_run,
             "final_state": self.final_state.name,
             "stop_reason": self.stop_reason,
             "cycles_run": self.cycles_run,
@@ -247,8 +273,9 @@ class LoopResult:
             "modes": self.modes,
         }
 
-    def save(self, path, rate_hz: float, limits: SafetyLimits):
-        meta = self.summary() | {"limits": asdict(limits)}
+    def save(self, path, rate_hz: float, limits: SafetyLimits, extra_meta: dict | None = None):
+        """Write the run log (``cupjax.runlog/1``); ``extra_meta`` is merged into ``meta_json``."""
+        meta = self.summary() | {"limits": asdict(limits)} | dict(extra_meta or {})
         return self.log.save(path, rate_hz=rate_hz, fault_names=list(FAULTS), state_names=[s.name for s in State],
                              meta=meta)
 
@@ -259,6 +286,20 @@ def _counters(obj) -> dict:
         return {}
     d = asdict(c) if hasattr(c, "__dataclass_fields__") else dict(c)
     return d
+
+
+def _counter_delta(after: dict, before: dict) -> dict:
+    """``after − before`` for the numeric counters (nested ``extra`` too)."""
+    out = {}
+    for k, v in after.items():
+        b = before.get(k)
+        if isinstance(v, dict):
+            out[k] = _counter_delta(v, b or {})
+        elif isinstance(v, (int, float)) and isinstance(b, (int, float)):
+            out[k] = v - b
+        else:
+            out[k] = v
+    return out
 
 
 def _wait_first_feedback(robot: Robot, clock, plant: Plant | None, timeout_s: float, period: float):
@@ -305,11 +346,22 @@ def run_loop(
     clock = clock or RealClock()
     if clock.simulated and plant is None:
         raise ValueError("a SimClock needs a plant to advance (plant=...)")
+    import gc
+
+    gc_was_enabled = gc.isenabled()
+    if cfg.pause_gc:
+        gc.collect()
+        gc.freeze()
+        gc.disable()
     clock.begin()
     try:
         return _run(robot, sensor, policy, vacuum, cfg, clock, plant, compile_count, on_cycle, progress)
     finally:
         clock.end()
+        if cfg.pause_gc:
+            gc.unfreeze()
+            if gc_was_enabled:
+                gc.enable()
 
 
 def _run(robot, sensor, policy, vacuum, cfg, clock, plant, compile_count, on_cycle, progress) -> LoopResult:
@@ -325,6 +377,7 @@ def _run(robot, sensor, policy, vacuum, cfg, clock, plant, compile_count, on_cyc
                           {}, log)
     mon = SafetyMonitor(lim, T, np.asarray(first.pose_p, float).copy(),
                         np.asarray(first.pose_q, float) / np.linalg.norm(first.pose_q))
+    counters0 = {"robot": _counters(robot), "sensor": _counters(sensor)}
     robot_last: RobotState = first
     robot_gap = 0
     wrench_last: WrenchSample | None = None
@@ -426,16 +479,21 @@ def _run(robot, sensor, policy, vacuum, cfg, clock, plant, compile_count, on_cyc
                     elif int(c) > compiles0:
                         mon.fault("recompiled", k)
                         compiles0 = int(c)
+                # the step limit covers the time since the last send: skipped periods count (capped)
+                dt_send = T * (1 + min(skipped, lim.max_skip_cycles))
                 if not out.ok:
                     mon.fault("policy_not_ok", k)
-                # the step limit covers the time since the last send: skipped periods count (capped)
-                elif validate_command(out.pose_p, out.pose_q, mon.last_p, mon.last_q, lim,
-                                      T * (1 + min(skipped, lim.max_skip_cycles))) is not None:
+                elif validate_command(out.pose_p, out.pose_q, mon.last_p, mon.last_q, lim, dt_send,
+                                      check_step=not cfg.slew_limit) is not None:
                     mon.fault("invalid_command", k)
                 else:
                     valid = True
             if valid and mon.clean:
-                mon.accept(out.pose_p, out.pose_q)
+                acc_p, acc_q = out.pose_p, out.pose_q
+                if cfg.slew_limit:
+                    acc_p, acc_q = limit_step(acc_p, acc_q / np.linalg.norm(acc_q), mon.last_p, mon.last_q,
+                                              lim.max_speed_m_s * dt_send, lim.max_rot_speed_rad_s * dt_send)
+                mon.accept(acc_p, acc_q)
         # ---------------- command
         cmd_p, cmd_q = mon.command(k)
         sent = bool(robot.command(cmd_p, cmd_q))
@@ -492,9 +550,10 @@ def _run(robot, sensor, policy, vacuum, cfg, clock, plant, compile_count, on_cyc
         first_fault=dict(mon.first_fault),
         fault_counts=dict(mon.fault_counts),
         timing=timing,
-        counters={"robot": _counters(robot), "sensor": _counters(sensor)},
+        counters=(counters := {"robot": _counters(robot), "sensor": _counters(sensor)}),
         modes=modes,
         log=log,
+        counters_run={link: _counter_delta(counters[link], counters0[link]) for link in counters},
     )
 
 

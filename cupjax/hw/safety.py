@@ -29,7 +29,7 @@ from enum import IntEnum
 import numpy as np
 
 __all__ = ["State", "FAULTS", "FAULT_CODES", "SafetyLimits", "SafetyMonitor", "validate_command", "quat_angle",
-           "tool_axis"]
+           "tool_axis", "slerp_limited", "limit_step"]
 
 
 class State(IntEnum):
@@ -134,11 +134,45 @@ def tool_axis(q: np.ndarray) -> np.ndarray:
     return np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
 
 
-def validate_command(p, q, last_p, last_q, limits: SafetyLimits, period: float) -> str | None:
+def slerp_limited(q0: np.ndarray, q1: np.ndarray, max_angle: float) -> np.ndarray:
+    """The unit quaternion on the shortest arc from ``q0`` towards ``q1`` (w-first), at most
+    ``max_angle`` (rad) from ``q0``; ``q1`` itself (normalised) if it is closer.  Plain numpy."""
+    q0 = np.asarray(q0, dtype=np.float64)
+    q1 = np.asarray(q1, dtype=np.float64)
+    d = float(np.dot(q0, q1))
+    if d < 0:
+        q1, d = -q1, -d
+    ang = 2 * np.arccos(min(1.0, d))
+    if ang <= max_angle or ang < 1e-12:
+        return q1 / np.linalg.norm(q1)
+    s = max_angle / ang
+    th = np.arccos(min(1.0, d))
+    q = (np.sin((1 - s) * th) * q0 + np.sin(s * th) * q1) / np.sin(th)
+    return q / np.linalg.norm(q)
+
+
+def limit_step(p, q, last_p, last_q, max_step_m: float, max_angle_rad: float) -> tuple[np.ndarray, np.ndarray]:
+    """Slew-rate limit: the pose reached from ``(last_p, last_q)`` towards ``(p, q)`` moving at
+    most ``max_step_m`` (m, straight line) and ``max_angle_rad`` (rad, shortest arc).
+
+    Positions in m, w-first unit quaternions; the target itself when it is within both limits.
+    Used by the loop's ``slew_limit`` option (a quasi-static controller whose step asks for
+    more than one cycle's motion is followed at the speed limits instead of being refused).
+    """
+    p = np.asarray(p, dtype=np.float64)
+    last_p = np.asarray(last_p, dtype=np.float64)
+    d = p - last_p
+    n = float(np.linalg.norm(d))
+    if n > max_step_m:
+        p = last_p + d * (max_step_m / n)
+    return p, slerp_limited(np.asarray(last_q, dtype=np.float64), np.asarray(q, dtype=np.float64), max_angle_rad)
+
+
+def validate_command(p, q, last_p, last_q, limits: SafetyLimits, period: float, check_step: bool = True) -> str | None:
     """Why a command (m, w-first quaternion) must not be sent, or None if it is safe.
 
-    Checks: shapes, finiteness, unit quaternion, workspace box, and the step from
-    the last sent command against ``max_speed_m_s · period`` and
+    Checks: shapes, finiteness, unit quaternion, workspace box, and (``check_step``) the
+    step from the last sent command against ``max_speed_m_s · period`` and
     ``max_rot_speed_rad_s · period``.
     """
     p = np.asarray(p, dtype=np.float64)
@@ -152,6 +186,8 @@ def validate_command(p, q, last_p, last_q, limits: SafetyLimits, period: float) 
         return f"quaternion norm {nq:.6g}"
     if np.any(p < np.asarray(limits.workspace_lo)) or np.any(p > np.asarray(limits.workspace_hi)):
         return f"position {np.round(p, 4).tolist()} m outside the workspace box"
+    if not check_step:
+        return None
     step = float(np.linalg.norm(p - last_p))
     if step > limits.max_speed_m_s * period * (1 + 1e-9):
         return f"step {step * 1e3:.3g} mm > {limits.max_speed_m_s * period * 1e3:.3g} mm per cycle"
