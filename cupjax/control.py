@@ -48,6 +48,7 @@ from cupjax import qp as _qp
 from cupjax import seal as _seal
 from cupjax import spatial as sp
 from cupjax import system as S
+from cupjax import estimate as _estimate
 from cupjax.estimate import V_SCALE, env_velocity_rows
 from cupjax.spatial import Pose
 from cupjax.task import SLIDING, Task
@@ -115,27 +116,40 @@ def control_qp(task: Task, K, W, g_o: Pose, g_h: Pose, R_h0, S_v, v_goal, lam_pr
     nc = task.n_contacts
     nf = 3 * nc
     n = 12 + nf + 6
-    iv, ih, il, ic = slice(0, 6), slice(6, 12), slice(12, 12 + nf), slice(12 + nf, n)
-    X = S.deformation(task, g_o, g_h)
-    JX = S.deformation_jacobian(task, g_o, g_h)
+    X, JX = _estimate.deformation_and_jacobian(task, g_o, g_h)  # closed form (no jacfwd)
     Ks = 0.5 * (K + K.T)
+    dt = JX.dtype
+
+    def place(r, *blocks):
+        """A row group (r, n) from ``(first column, block)`` pairs, zeros elsewhere (one
+        concatenate instead of a zero matrix and scatters)."""
+        parts, c = [], 0
+        for c0, blk in sorted(blocks, key=lambda b: b[0]):
+            if c0 > c:
+                parts.append(jnp.zeros((r, c0 - c), dt))
+            parts.append(jnp.asarray(blk, dt).reshape(r, -1))
+            c = c0 + parts[-1].shape[1]
+        if c < n:
+            parts.append(jnp.zeros((r, n - c), dt))
+        return jnp.concatenate(parts, 1)
 
     # ---- cost ------------------------------------------------------------------------
-    P = jnp.zeros((n, n))
-    q = jnp.zeros(n)
-    q = q.at[:12].add(S.gravity_gradient(task, g_o))
+    grav = _estimate.gravity_gradient6(task, g_o)
+    w_r = weights.rot_gain * sp.so3_log(R_h0 @ g_h.R.T)
+    z3 = jnp.zeros(3, dt)
+    d12 = 2.0 * (weights.Q_vc + jnp.concatenate([jnp.zeros(9, dt), weights.Q_w]))
+    P12 = jnp.diag(d12)
+    q12 = jnp.concatenate([grav, z3, -2.0 * weights.Q_w * w_r])
     if finger == "cup":
         F = S.conjugate_force_map(X) @ W
-        P = P.at[:12, :12].add(JX.T @ Ks @ JX)
-        q = q.at[:12].add(JX.T @ F)
-    w_r = weights.rot_gain * sp.so3_log(R_h0 @ g_h.R.T)
-    P = P.at[9:12, 9:12].add(2.0 * jnp.diag(weights.Q_w))
-    q = q.at[9:12].add(-2.0 * weights.Q_w * w_r)
+        KJ = Ks @ JX
+        P12 = P12 + JX.T @ KJ
+        q12 = q12 + JX.T @ F
     q_dl = jnp.concatenate([jnp.full(nf, weights.Q_dl_env), weights.Q_dl_cup])
     q_l = jnp.concatenate([jnp.full(nf, weights.Q_l_env), weights.Q_l_cup])
-    P = P.at[12:, 12:].add(2.0 * jnp.diag(q_dl + q_l))
-    q = q.at[12:].add(-2.0 * q_dl * lam_prev)
-    P = P.at[:12, :12].add(2.0 * jnp.diag(weights.Q_vc))
+    P = jnp.concatenate([jnp.concatenate([P12, jnp.zeros((12, n - 12), dt)], 1),
+                         jnp.concatenate([jnp.zeros((n - 12, 12), dt), jnp.diag(2.0 * (q_dl + q_l))], 1)], 0)
+    q = jnp.concatenate([q12, -2.0 * q_dl * lam_prev])
 
     # ---- equalities ------------------------------------------------------------------
     rows, rhs = [], []
@@ -144,62 +158,80 @@ def control_qp(task: Task, K, W, g_o: Pose, g_h: Pose, R_h0, S_v, v_goal, lam_pr
         rows.append(A_rows)
         rhs.append(b_rows)
 
-    Sv = jnp.zeros((S_v.shape[0], n)).at[:, :12].set(S_v)
-    add(Sv, v_goal)
+    add(place(S_v.shape[0], (0, S_v)), v_goal)
     A_env, b_env, C_ge = env_velocity_rows(task, g_o, anchors)
-    add(jnp.zeros((A_env.shape[0], n)).at[:, iv].set(A_env), b_env)
+    add(place(A_env.shape[0], (0, A_env)), b_env)
     T_o = S.object_wrench_map(task, g_o)
-    add(jnp.zeros((6, n)).at[:, 12:].set(T_o), -S.gravity_wrench(task, g_o))
+    add(place(6, (12, T_o)), -S.gravity_wrench(task, g_o))
     for i, mode in enumerate(task.env_modes):
         if mode == SLIDING:  # f_t + μ f_n s = 0
             s = task.slide_dirs[i]
             blk = jnp.concatenate([jnp.eye(2), (task.mu * s)[:, None]], 1)
-            add(jnp.zeros((2, n)).at[:, 12 + 3 * i:15 + 3 * i].set(blk), jnp.zeros(2))
+            add(place(2, (12 + 3 * i, blk)), jnp.zeros(2))
     if finger == "cup":
-        Kl = S.contact_wrench_stiffness(X, W, Ks)
-        A_f = jnp.zeros((6, n)).at[:, ic].set(jnp.eye(6)).at[:, :12].set(-Kl @ JX)
-        add(A_f, S.cup_wrench_map(X) @ W)
+        T_c, Kl = _cup_wrench_maps(X, W, Ks)
+        add(place(6, (0, -Kl @ JX), (12 + nf, jnp.eye(6))), T_c @ W)
     else:
-        add(jnp.zeros((3, n)).at[:, 12 + nf + 3:].set(jnp.eye(3)), jnp.zeros(3))
+        add(place(3, (12 + nf + 3, jnp.eye(3))), jnp.zeros(3))
         tip_h = S.cup_frame(task, g_h).p
         tip_o = S.contact_frame(task, g_o).p
         Jh = _contacts.point_velocity_jacobian(tip_h - g_h.p)
         Jo = _contacts.point_velocity_jacobian(tip_o - g_o.p)
-        A_t = jnp.zeros((3, n)).at[:, ih].set(Jh).at[:, iv].set(-Jo)
-        add(A_t, tip_o - tip_h)  # also closes any gap between the two points
+        add(place(3, (0, -Jo), (6, Jh)), tip_o - tip_h)  # also closes any gap between the two points
     A_eq = jnp.concatenate(rows, 0)
     b_eq = jnp.concatenate(rhs, 0)
 
     # ---- inequalities (l ≤ C x ≤ u) -------------------------------------------------
-    crow, lo, hi = [], [], []
+    crow, lo, hi, sides = [], [], [], []
 
     def ineq(Cr, l, u):
         crow.append(Cr)
         lo.append(jnp.broadcast_to(l, (Cr.shape[0],)))
         hi.append(jnp.broadcast_to(u, (Cr.shape[0],)))
+        # which sides are finite is known here, statically (QP.sides)
+        inf_u = isinstance(u, float) and u == float("inf")
+        inf_l = isinstance(l, float) and l == -float("inf")
+        side = "l" if inf_u else "u" if inf_l else "b"
+        sides.append(side * Cr.shape[0])
 
     if C_ge.shape[0]:
-        ineq(jnp.zeros((C_ge.shape[0], n)).at[:, iv].set(C_ge), 0.0, jnp.inf)
+        ineq(place(C_ge.shape[0], (0, C_ge)), 0.0, jnp.inf)
     oct_ = _contacts.friction_octagon(task.mu)
     nrm = _contacts.normal_force_row()
     for i, mode in enumerate(task.env_modes):
-        sl = slice(12 + 3 * i, 15 + 3 * i)
         if mode != SLIDING:
-            ineq(jnp.zeros((8, n)).at[:, sl].set(oct_), -jnp.inf, 0.0)
-        ineq(jnp.zeros((1, n)).at[:, sl].set(nrm[None]), weights.f_min, jnp.inf)
+            ineq(place(8, (12 + 3 * i, oct_)), -jnp.inf, 0.0)
+        ineq(place(1, (12 + 3 * i, nrm[None])), weights.f_min, jnp.inf)
     if finger == "cup":
         A_s, b_s = _seal.constraints(task.seal)
-        ineq(jnp.zeros((A_s.shape[0], n)).at[:, ic].set(A_s), -jnp.inf, b_s)
+        ineq(place(A_s.shape[0], (12 + nf, A_s)), -jnp.inf, b_s)
     else:
-        ic3 = slice(12 + nf, 12 + nf + 3)
-        ineq(jnp.zeros((8, n)).at[:, ic3].set(_contacts.friction_octagon(weights.mu_finger)), -jnp.inf, 0.0)
-        ineq(jnp.zeros((1, n)).at[:, ic3].set(nrm[None]), 0.0, jnp.inf)
-    ineq(jnp.zeros((6, n)).at[:, ih].set(jnp.eye(6)), -weights.v_bound, weights.v_bound)
+        ineq(place(8, (12 + nf, _contacts.friction_octagon(weights.mu_finger))), -jnp.inf, 0.0)
+        ineq(place(1, (12 + nf, nrm[None])), 0.0, jnp.inf)
+    ineq(place(6, (6, jnp.eye(6))), -weights.v_bound, weights.v_bound)
     C = jnp.concatenate(crow, 0)
     l = jnp.concatenate(lo, 0)
     u = jnp.concatenate(hi, 0)
     x_scale = jnp.concatenate([V_SCALE, V_SCALE, jnp.ones(nf), LC_SCALE])
-    return _qp.QP.make(P, q, A_eq, b_eq, C, l, u, x_scale=x_scale, eq_rank=eq_rank)
+    return _qp.QP.make(P, q, A_eq, b_eq, C, l, u, x_scale=x_scale, eq_rank=eq_rank, sides="".join(sides))
+
+
+def _cup_wrench_maps(X, W, Ks):
+    """``(T_c, ∂λ_c/∂X)`` in closed form (``system.cup_wrench_map`` and
+    ``system.contact_wrench_stiffness``): with ``R = exp(θ)``, ``T_c = −Ad⁻ᵀ(g_C'C)``,
+    ``Ad⁻ᵀ W = (Rᵀf, Rᵀ(τ − p × f))`` and ``∂(Rᵀa)/∂θ = Rᵀ[a]× J_l(θ)``:
+    ``∂λ_c/∂X = −Ad⁻ᵀ K − [[0, Rᵀ[f]× J_l], [Rᵀ[f]×, Rᵀ[τ − p×f]× J_l]]``.
+    Units: λ_c, W in N, N·m; X in m, rad."""
+    p, th = X[:3], X[3:]
+    RT = sp.so3_exp(th).T
+    f, tau = W[:3], W[3:]
+    Jl = sp.so3_left_jacobian(th)
+    Z = jnp.zeros((3, 3), X.dtype)
+    ad = jnp.concatenate([jnp.concatenate([RT, Z], 1), jnp.concatenate([-sp.hat(RT @ p) @ RT, RT], 1)], 0)
+    RTf = RT @ sp.hat(f)
+    geo = jnp.concatenate([jnp.concatenate([Z, RTf @ Jl], 1),
+                           jnp.concatenate([RTf, RT @ sp.hat(tau - jnp.cross(p, f)) @ Jl], 1)], 0)
+    return -ad, -ad @ Ks - geo
 
 
 def control_eq_rank(task: Task, n_goal: int, env_rank: int) -> int:

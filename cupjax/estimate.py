@@ -94,6 +94,37 @@ def hand_twist(g_prev: Pose, g_now: Pose) -> jnp.ndarray:
     return jnp.concatenate([g_now.p - g_prev.p, sp.so3_log(g_now.R @ g_prev.R.T)])
 
 
+def deformation_and_jacobian(task: Task, g_o: Pose, g_h: Pose) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """``(X (6,), J_X (6, 12))``: :func:`cupjax.system.deformation` and its Jacobian in closed form.
+
+    Same values as ``system.deformation_jacobian`` (forward-mode AD through ``so3_log``)
+    with one ``so3_log``: with ``C = (R_h, p_h + L R_h e_z)``, ``C' = (R_o R_oc, p_o + R_o p_oc)``,
+    ``r_oc = R_o p_oc``, ``θ = log(R_hᵀ R_C')`` and world-aligned twists per step:
+    ``∂p/∂(δp_o, ω_o, δp_h, ω_h) = R_hᵀ (I, −[r_oc]×, −I, [p_C' − p_h]×)`` and
+    ``∂θ/∂ω_o = −∂θ/∂ω_h = J_l(θ)⁻¹ R_hᵀ`` (``docs/performance.md`` §Reference).
+    Units: X in m, rad; J_X per m and rad of the twists."""
+    RT = g_h.R.T
+    p_C = g_h.p + g_h.R[:, 2] * task.gripper_length
+    R_c = g_o.R @ task.oc_R
+    r_oc = g_o.R @ task.oc_p
+    p_c = g_o.p + r_oc
+    th = sp.so3_log(RT @ R_c)
+    X = jnp.concatenate([RT @ (p_c - p_C), th])
+    Jli = sp.so3_left_jacobian_inv(th) @ RT
+    Z = jnp.zeros((3, 3), RT.dtype)
+    top = jnp.concatenate([RT, -RT @ sp.hat(r_oc), -RT, RT @ sp.hat(p_c - g_h.p)], 1)
+    bot = jnp.concatenate([Z, Jli, Z, -Jli], 1)
+    return X, jnp.concatenate([top, bot], 0)
+
+
+def gravity_gradient6(task: Task, g_o: Pose) -> jnp.ndarray:
+    """∂(m g h)/∂v_o (6,) in closed form: ``m g (0, 0, 1, c_y, −c_x, 0)``, ``c = R_o com``
+    (J per m and rad; ``system.gravity_gradient`` without its zero hand part)."""
+    c = g_o.R @ task.com
+    z = jnp.zeros((), c.dtype)
+    return task.mass * S.GRAVITY * jnp.stack([z, z, jnp.ones((), c.dtype), c[1], -c[0], z])
+
+
 def env_velocity_rows(task: Task, g_o: Pose, anchors=None) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """Contact-mode velocity constraints on v_o: ``A_eq v_o = b_eq`` and ``C_ge v_o ≥ 0``.
 
@@ -155,13 +186,12 @@ def estimation_qp(task: Task, K, X_knn, W, g_o_prev: Pose, g_h_prev: Pose, g_h: 
     if mode not in MODES:
         raise ValueError(f"estimator mode must be one of {MODES}, got {mode!r}")
     v_h = hand_twist(g_h_prev, g_h)
-    J = S.deformation_jacobian(task, g_o_prev, g_h_prev)
+    X_prev, J = deformation_and_jacobian(task, g_o_prev, g_h_prev)
     Jo, Jh = J[:, :6], J[:, 6:]
-    X_prev = S.deformation(task, g_o_prev, g_h_prev)
     Ks = 0.5 * (K + K.T)
     d = X_knn - X_prev
     dXh = Jh @ v_h  # deformation change from the hand alone
-    grav = S.gravity_gradient(task, g_o_prev)[:6]
+    grav = gravity_gradient6(task, g_o_prev)
     if mode == "energy":
         F = S.conjugate_force_map(X_prev) @ W
         P = Jo.T @ Ks @ Jo + 2.0 * jnp.diag(weights.Q_v)
@@ -178,7 +208,8 @@ def estimation_qp(task: Task, K, X_knn, W, g_o_prev: Pose, g_h_prev: Pose, g_h: 
     C = jnp.concatenate([C_ge, C_t, jnp.eye(6)], 0)
     lo = jnp.concatenate([jnp.zeros(C_ge.shape[0]), lo_t, -weights.v_bound])
     hi = jnp.concatenate([jnp.full(C_ge.shape[0] + C_t.shape[0], jnp.inf), weights.v_bound])
-    qp = _qp.QP.make(P, q, A_eq, b_eq, C, lo, hi, x_scale=V_SCALE, eq_rank=eq_rank)
+    sides = "l" * (C_ge.shape[0] + C_t.shape[0]) + "b" * 6
+    qp = _qp.QP.make(P, q, A_eq, b_eq, C, lo, hi, x_scale=V_SCALE, eq_rank=eq_rank, sides=sides)
     return qp, v_h, X_prev
 
 

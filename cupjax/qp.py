@@ -75,6 +75,13 @@ class QP:
     A_eq: (me, n), b_eq: (me,).  C: (mi, n), l, u: (mi,), ±inf allowed.
     x_scale: (n,) natural size of each variable (e.g. 1e-3 for m, 1 for N).
     eq_rank: static structural rank of ``A_eq`` (None: ``me``, full row rank).
+    sides: static string of length ``mi`` or None: per inequality row, which bounds
+      may be finite: ``"l"`` (only ``l``; ``u`` is +inf), ``"u"`` (only ``u``) or ``"b"``
+      (either or both, checked at run time).  The builder knows this statically; the
+      interior point then carries one row per finite side instead of two per row (an
+      absent bound otherwise becomes a dummy ``0·z ≤ 1`` row).  A bound declared absent
+      but finite is ignored by the interior point and caught by the validation
+      (status INVALID).  None: every row ``"b"``.
     """
 
     P: jnp.ndarray
@@ -86,6 +93,7 @@ class QP:
     u: jnp.ndarray
     x_scale: jnp.ndarray
     eq_rank: int | None = field(default=None, metadata=dict(static=True))
+    sides: str | None = field(default=None, metadata=dict(static=True))
 
     @property
     def n(self) -> int:
@@ -100,8 +108,10 @@ class QP:
         return self.l.shape[-1]
 
     @staticmethod
-    def make(P, q, A_eq=None, b_eq=None, C=None, l=None, u=None, x_scale=None, eq_rank=None) -> "QP":
-        """Build a QP, filling absent blocks with empty arrays; checks shapes."""
+    def make(P, q, A_eq=None, b_eq=None, C=None, l=None, u=None, x_scale=None, eq_rank=None,
+             sides=None) -> "QP":
+        """Build a QP, filling absent blocks with empty arrays; checks shapes (and, for
+        concrete bounds, that ``sides`` matches them)."""
         P = jnp.asarray(P, float)
         q = jnp.asarray(q, float)
         n = q.shape[-1]
@@ -121,11 +131,23 @@ class QP:
                              f"A_eq {A_eq.shape}, C {C.shape}")
         if eq_rank is not None and not 0 <= eq_rank <= min(A_eq.shape[-2], n):
             raise ValueError(f"QP: eq_rank={eq_rank} impossible for A_eq of shape {A_eq.shape}")
-        return QP(P, q, A_eq, b_eq, C, l, u, x_scale, eq_rank)
+        if sides is not None:
+            sides = str(sides)
+            if len(sides) != mi or set(sides) - set("lub"):
+                raise ValueError(f"QP: sides must be a string of {mi} characters from 'l', 'u', 'b', got {sides!r}")
+            if not isinstance(l, jax.core.Tracer) and not isinstance(u, jax.core.Tracer) and l.ndim == 1:
+                import numpy as np
+
+                ln, un = np.asarray(l), np.asarray(u)
+                bad = [i for i, c in enumerate(sides) if (c == "l" and np.isfinite(un[i]))
+                       or (c == "u" and np.isfinite(ln[i]))]
+                if bad:
+                    raise ValueError(f"QP: rows {bad} have a finite bound that sides={sides!r} declares absent")
+        return QP(P, q, A_eq, b_eq, C, l, u, x_scale, eq_rank, sides)
 
 
 jax.tree_util.register_dataclass(QP, data_fields=["P", "q", "A_eq", "b_eq", "C", "l", "u", "x_scale"],
-                                 meta_fields=["eq_rank"])
+                                 meta_fields=["eq_rank", "sides"])
 
 
 class WarmStart(NamedTuple):
@@ -194,9 +216,10 @@ class _Reduced(NamedTuple):
     cost_scale: jnp.ndarray
     eq_res: jnp.ndarray  # residual of the particular solution (inconsistency)
     V0: jnp.ndarray  # (n, nz) orthonormal null-space basis (no gradient); B = V0 at the data
-    Ur: jnp.ndarray  # (me, r) row combination; Vr (n, r) row space; M = A_r V_r (r, r)
+    Ur: jnp.ndarray  # (me, r) row combination; Vr (n, r) row space; Minv = (A_r V_r)⁻¹ (r, r)
     Vr: jnp.ndarray
-    M: jnp.ndarray
+    Minv: jnp.ndarray
+    sides: str | None = None  # static (QP.sides)
 
 
 def _row_normalise(A, *rhs):
@@ -225,7 +248,7 @@ def _reduce(qp: QP) -> _Reduced:
         V0 = B
         Ur = jnp.zeros((me, 0), Pt.dtype)
         Vr = jnp.zeros((n, 0), Pt.dtype)
-        M = jnp.zeros((0, 0), Pt.dtype)
+        Minv = jnp.zeros((0, 0), Pt.dtype)
         eq_res = jnp.max(jnp.abs(bt), initial=0.0)
     else:
         # bases from a factorisation taken without gradient; the maps below are exact for
@@ -240,8 +263,9 @@ def _reduce(qp: QP) -> _Reduced:
         Ar = Ur.T @ At  # (rank, n), full row rank
         br = Ur.T @ bt
         M = Ar @ Vr  # (rank, rank), invertible
-        x0 = Vr @ jnp.linalg.solve(M, br)
-        B = V0 - Vr @ jnp.linalg.solve(M, Ar @ V0)  # Ar B = 0 exactly; B = V0 at these data
+        Minv = jnp.linalg.inv(M)  # one LU for x0, B and the equality multipliers
+        x0 = Vr @ (Minv @ br)
+        B = V0 - Vr @ (Minv @ (Ar @ V0))  # Ar B = 0 exactly; B = V0 at these data
         eq_res = jnp.max(jnp.abs(At @ x0 - bt))
     H = B.T @ Pt @ B
     H = 0.5 * (H + H.T)
@@ -249,7 +273,7 @@ def _reduce(qp: QP) -> _Reduced:
     G = Ct @ B
     c0 = Ct @ x0
     return _Reduced(H, g, G, lt - c0, ut - c0, x0, B, D, Pt, qt, At, bt, Ct, lt, ut, eq_norm, in_norm,
-                    cost_scale, eq_res, V0, Ur, Vr, M)
+                    cost_scale, eq_res, V0, Ur, Vr, Minv, qp.sides)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -355,24 +379,40 @@ class InteriorPointBackend:
 
 
 def _two_sided(red: _Reduced):
-    """One-sided form Gz ≤ h: rows [G; −G], [u; −l]; absent bounds become 0·z ≤ 1."""
-    up = jnp.abs(red.ur) < _BIG
-    lo = jnp.abs(red.lr) < _BIG
-    G1 = jnp.concatenate([jnp.where(up[:, None], red.G, 0.0), jnp.where(lo[:, None], -red.G, 0.0)], 0)
-    h1 = jnp.concatenate([jnp.where(up, red.ur, 1.0), jnp.where(lo, -red.lr, 1.0)], 0)
-    return G1, h1
+    """One-sided form ``G₁z ≤ h₁`` and the signed map back to the duals of ``l ≤ Gz ≤ u``.
+
+    Rows declared ``"u"`` (``"l"``) in ``QP.sides`` give one row ``Gz ≤ u`` (``−Gz ≤ −l``);
+    ``"b"`` rows give both, and a side that is absent at run time becomes ``0·z ≤ 1``.
+    Returns ``(G₁, h₁, up, lo)``: the inequality rows carrying an upper / lower side
+    (static index lists), in the order of ``G₁``'s rows."""
+    mi = red.lr.shape[0]
+    sides = "b" * mi if red.sides is None else red.sides
+    up = [i for i, c in enumerate(sides) if c in "ub"]
+    lo = [i for i, c in enumerate(sides) if c in "lb"]
+    ui, li = jnp.asarray(up, int), jnp.asarray(lo, int)
+    Gu, Gl = red.G[ui], red.G[li]
+    hu, hl = red.ur[ui], red.lr[li]
+    bu = jnp.asarray([sides[i] == "b" for i in up], bool)
+    bl = jnp.asarray([sides[i] == "b" for i in lo], bool)
+    fu = ~bu | (jnp.abs(hu) < _BIG)  # declared one-sided rows are finite by construction
+    fl = ~bl | (jnp.abs(hl) < _BIG)
+    G1 = jnp.concatenate([jnp.where(fu[:, None], Gu, 0.0), jnp.where(fl[:, None], -Gl, 0.0)], 0)
+    h1 = jnp.concatenate([jnp.where(fu, hu, 1.0), jnp.where(fl, -hl, 1.0)], 0)
+    return G1, h1, up, lo
 
 
 def _interior_point(red: _Reduced, init: WarmStart | None, iters: int, tol: float, early_exit: bool = False):
     H, g = red.H, red.g
-    G, h = _two_sided(red)
+    G, h, up, lo = _two_sided(red)
     m, nz = G.shape
+    mi = red.lr.shape[0]
     z = jnp.zeros((nz,), H.dtype) if init is None else _project_init(red, init.x)
     if m == 0:
         z = jnp.linalg.solve(H, -g)
-        return z, jnp.zeros((red.lr.shape[0],)), jnp.asarray(SOLVED), jnp.asarray(1)
+        return z, jnp.zeros((mi,)), jnp.asarray(SOLVED), jnp.asarray(1)
     s = jnp.maximum(h - G @ z, 1.0)
     y = jnp.ones((m,), H.dtype)
+    eye = 1e-14 * jnp.eye(nz, dtype=H.dtype)
 
     def residuals(z, s, y):
         rd = H @ z + g + G.T @ y
@@ -387,21 +427,11 @@ def _interior_point(red: _Reduced, init: WarmStart | None, iters: int, tol: floa
         ratio = jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
         return jnp.minimum(1.0, jnp.min(ratio))
 
-    def body(carry, _):
-        z, s, y, done, it = carry
-        rd, rp, mu = residuals(z, s, y)
-        done = done | converged(rd, rp, mu)
-        # once converged the step is discarded; compute it from harmless values so that
-        # neither the forward pass nor its derivative sees inf/NaN (the "double where")
-        s_, y_ = s, y
-        s = jnp.where(done, 1.0, s)
-        y = jnp.where(done, 1.0, y)
-        rd = jnp.where(done, 0.0, rd)
-        rp = jnp.where(done, 0.0, rp)
-        mu = jnp.where(done, 1.0, mu)
+    def newton_update(z, s, y, rd, rp, mu):
+        """One Mehrotra predictor–corrector step from a point that has not converged."""
         w = y / s
         M = H + (G.T * w[None, :]) @ G
-        M = 0.5 * (M + M.T) + 1e-14 * jnp.eye(nz, dtype=H.dtype)
+        M = 0.5 * (M + M.T) + eye
         L = jnp.linalg.cholesky(M)
 
         def newton(rc):
@@ -419,34 +449,69 @@ def _interior_point(red: _Reduced, init: WarmStart | None, iters: int, tol: floa
         a = 0.99 * jnp.minimum(max_step(s, ds), max_step(y, dy))
         a = jnp.minimum(a, 1.0)
         ok = jnp.all(jnp.isfinite(dz)) & jnp.all(jnp.isfinite(ds)) & jnp.all(jnp.isfinite(dy))
-        upd = (~done) & ok
-        z = jnp.where(upd, z + a * dz, z)
-        s = jnp.where(upd, jnp.maximum(s + a * ds, 1e-300), s_)
-        y = jnp.where(upd, jnp.maximum(y + a * dy, 1e-300), y_)
+        z2 = jnp.where(ok, z + a * dz, z)
+        s2 = jnp.where(ok, jnp.maximum(s + a * ds, 1e-300), s)
+        y2 = jnp.where(ok, jnp.maximum(y + a * dy, 1e-300), y)
+        return z2, s2, y2, ok
+
+    def body(carry, _):
+        z, s, y, done, it = carry
+        rd, rp, mu = residuals(z, s, y)
+        done = done | converged(rd, rp, mu)
+
+        def frozen(ops):
+            z, s, y, *_ = ops
+            return z, s, y, jnp.asarray(False)
+
+        def unfrozen(ops):
+            z, s, y, rd, rp, mu, done = ops
+            # vmap turns the cond into a select that evaluates this branch for converged
+            # lanes too: feed it harmless values there (the "double where"), so that neither
+            # the discarded value nor its derivative sees inf/NaN
+            s = jnp.where(done, 1.0, s)
+            y = jnp.where(done, 1.0, y)
+            rd = jnp.where(done, 0.0, rd)
+            rp = jnp.where(done, 0.0, rp)
+            mu = jnp.where(done, 1.0, mu)
+            return newton_update(z, s, y, rd, rp, mu)
+
+        # a converged iteration is skipped (lax.cond: on one problem only the taken branch
+        # runs, so spare iterations cost a residual check; differentiable in both modes)
+        z, s, y, upd = jax.lax.cond(done, frozen, unfrozen, (z, s, y, rd, rp, mu, done))
         it = it + upd.astype(it.dtype)
         return (z, s, y, done, it), None
 
     carry0 = (z, s, y, jnp.asarray(False), jnp.asarray(0))
     if early_exit:
         def cond(c):
-            z, s, y, done, it = c
-            rd, rp, mu = residuals(z, s, y)
-            return (~(done | converged(rd, rp, mu))) & (it < iters)
+            z, s, y, done, it, prog = c
+            return (~done) & prog & (it < iters)
 
         def body1(c):
-            c2, _ = body(c, None)
-            z, s, y, done, it = c2
-            return (z, s, y, done | (it == c[4]), it)  # no progress (non-finite step): stop
+            z, s, y, done, it, prog = c
+            rd, rp, mu = residuals(z, s, y)
+            conv = converged(rd, rp, mu)
 
-        z, s, y, done, it = jax.lax.while_loop(cond, body1, carry0)
+            def step(_):
+                z2, s2, y2, ok = newton_update(z, s, y, rd, rp, mu)
+                return z2, s2, y2, jnp.asarray(False), it + 1, ok  # no progress (non-finite step): stop
+
+            return jax.lax.cond(conv, lambda _: (z, s, y, jnp.asarray(True), it, prog), step, None)
+
+        z, s, y, done, it, _ = jax.lax.while_loop(cond, body1, carry0 + (jnp.asarray(True),))
     else:
         (z, s, y, done, it), _ = jax.lax.scan(body, carry0, None, length=iters)
     rd, rp, mu = residuals(z, s, y)
     conv = done | converged(rd, rp, mu)
     rp_bad = jnp.max(jnp.abs(rp)) > 1e3 * tol
     status = jnp.where(conv, SOLVED, jnp.where(rp_bad, PRIMAL_INFEASIBLE, UNSOLVED))
-    mi = red.lr.shape[0]
-    y2 = y[:mi] - y[mi:]  # OSQP sign: + upper active, − lower active
+    # OSQP sign: + upper active, − lower active
+    nu_ = len(up)
+    y2 = jnp.zeros((mi,), y.dtype)
+    if up:
+        y2 = y2.at[jnp.asarray(up, int)].add(y[:nu_])
+    if lo:
+        y2 = y2.at[jnp.asarray(lo, int)].add(-y[nu_:])
     return z, y2, status, it
 
 
@@ -504,7 +569,7 @@ def solve(qp: QP, backend: Any = None, init: WarmStart | None = None, check_tol:
         r = red.Pt @ xt + red.qt + red.Ct.T @ y
         # Ãᵀν = −r on the row space: ν = −U_r M⁻ᵀ V_rᵀ r (diagnostic; no derivative)
         r = jax.lax.stop_gradient(r)
-        nu = -red.Ur @ jnp.linalg.solve(red.M.T, red.Vr.T @ r) if red.M.shape[0] else jnp.zeros(qp.n_eq)
+        nu = -red.Ur @ (red.Minv.T @ (red.Vr.T @ r)) if red.Minv.shape[0] else jnp.zeros(qp.n_eq)
         nu_orig = nu * red.cost_scale / red.eq_norm
     else:
         nu_orig = jnp.zeros((0,), x.dtype)

@@ -45,10 +45,12 @@ def _pack_inputs(inputs: dict, states: list, obss: list) -> dict:
 
     from cupjax import controller as C
 
-    leaves = [np.stack([np.asarray(x) for x in col]) for col in zip(*[jax.tree.leaves(s) for s in states])]
-    for i, a in enumerate(leaves):
-        inputs[f"state_{i}"] = a
-    inputs["n_state_leaves"] = len(leaves)
+    flat = [jax.tree_util.tree_flatten_with_path(s)[0] for s in states]
+    names = [jax.tree_util.keystr(path) for path, _ in flat[0]]
+    for i, name in enumerate(names):
+        inputs[f"state_{i}"] = np.stack([np.asarray(f[i][1]) for f in flat])
+    inputs["n_state_leaves"] = len(names)
+    inputs["state_names"] = np.asarray(names)  # leaf key paths: replay survives new State fields
     for name in C.Observation._fields:
         inputs[f"obs_{name}"] = np.stack([np.asarray(getattr(o, name)) for o in obss])
     return inputs
@@ -232,13 +234,24 @@ def unpack(inputs: dict, params) -> tuple[list, list]:
     T = int(inputs["obs_p"].shape[0])
     obs0 = C.Observation.make(inputs["obs_p"][0], inputs["obs_q"][0], inputs["obs_wrench"][0])
     template = C.init(params, obs0)
-    leaves0, treedef = jax.tree.flatten(template)
+    flat0, treedef = jax.tree_util.tree_flatten_with_path(template)
+    names0 = [jax.tree_util.keystr(path) for path, _ in flat0]
     n = int(inputs["n_state_leaves"])
-    if n != len(leaves0):
-        raise ValueError(f"inputs hold {n} state leaves, this controller's State has {len(leaves0)}")
+    if "state_names" in inputs:  # by name; a State field the recording lacks keeps init's value
+        rec = {str(nm): i for i, nm in enumerate(np.asarray(inputs["state_names"]).tolist())}
+        src = [rec.get(nm) for nm in names0]
+        unknown = sorted(set(rec) - set(names0))
+        if unknown:
+            raise ValueError(f"inputs hold state fields {unknown} that this controller's State lacks")
+    elif n == len(names0):  # older files: positional
+        src = list(range(n))
+    else:
+        raise ValueError(f"inputs hold {n} unnamed state leaves, this controller's State has {len(names0)}: "
+                         "record them again (--save-inputs)")
     states, obss = [], []
     for t in range(T):
-        leaves = [jnp.asarray(inputs[f"state_{i}"][t], dtype=l0.dtype) for i, l0 in enumerate(leaves0)]
+        leaves = [jnp.asarray(l0 if i is None else inputs[f"state_{i}"][t], dtype=l0.dtype)
+                  for i, (_, l0) in zip(src, flat0)]
         states.append(jax.tree.unflatten(treedef, leaves))
         obss.append(C.Observation.make(inputs["obs_p"][t], inputs["obs_q"][t], inputs["obs_wrench"][t],
                                        bool(inputs["obs_wrench_valid"][t]), bool(inputs["obs_sealed"][t])))
