@@ -63,7 +63,8 @@ def timing_run(rate_hz: float, cycles: int, faults: LinkFaults | None = None, th
 
 
 def timing_run_tilt(rate_hz: float, cycles: int, *, goal_deg: float = 60.0, tilt_rate_deg_s: float = 4.0,
-                    origin_m=(0.3, 0.2, 0.1), rt_priority: int | None = None, cup=None) -> dict:
+                    origin_m=(0.3, 0.2, 0.1), rt_priority: int | None = None, cup=None,
+                    all_threads: bool = True, limits: SafetyLimits | None = None) -> dict:
     """One real-time run of the jitted tilt controller through the plant-driven fakes."""
     from cupjax.experiment import make_scenario
     from cupjax.hw.frames import TaskFrameRobot
@@ -80,8 +81,8 @@ def timing_run_tilt(rate_hz: float, cycles: int, *, goal_deg: float = 60.0, tilt
         pol = make_tilt_policy(cfg, robot, rig.sensor, rig.vacuum, cup=cup)
         flush_links(robot, rig.sensor)  # drop what queued up while the step compiled
         res = run_loop(robot, rig.sensor, pol, vacuum=rig.vacuum, compile_count=counter,
-                       config=LoopConfig(rate_hz=rate_hz, cycles=cycles, slew_limit=True),
-                       clock=RealClock(rt_priority=rt_priority))
+                       config=LoopConfig(rate_hz=rate_hz, cycles=cycles, slew_limit=True, limits=limits or SafetyLimits()),
+                       clock=RealClock(rt_priority=rt_priority, all_threads=all_threads))
     finally:
         counter.close()
         rig.close()
@@ -93,7 +94,8 @@ def timing_run_tilt(rate_hz: float, cycles: int, *, goal_deg: float = 60.0, tilt
     return {"rate_hz": rate_hz, "rt_priority": rt_priority, "final_state": res.final_state.name,
             "stop_reason": res.stop_reason, "fault_counts": res.fault_counts, "timing": res.timing,
             "counters": res.counters_run, "injected": False, "fakes": "process + MuJoCo plant", "policy": "tilt",
-            "tilt": tilt, "loadavg_1min": [load0[0], load1[0]]}
+            "tilt": tilt, "loadavg_1min": [load0[0], load1[0]], "first_fault": res.first_fault,
+            "cycles_scheduled": cycles, "limits": dataclasses.asdict(limits or SafetyLimits())}
 
 
 class _NaNSensor:
@@ -233,6 +235,11 @@ def main(argv=None) -> int:
     ap.add_argument("--task-origin-mm", default="300,200,100",
                     help="tilt policy: task origin in the fake robot's base frame 'X,Y,Z' (mm)")
     ap.add_argument("--skip-faults", action="store_true", help="skip the fault-injection runs (and the lossy-link run)")
+    ap.add_argument("--hold-max-cycles", type=int, default=None,
+                    help="tilt timing runs: SafetyLimits.hold_max_cycles (cycles; default 25), larger to keep a run "
+                         "going through a loaded machine's stalls")
+    ap.add_argument("--robot-gap-cycles", type=int, default=None,
+                    help="tilt timing runs: SafetyLimits.robot_gap_cycles (cycles; default 3)")
     args = ap.parse_args(argv)
     if args.policy == "tilt":
         from cupjax._jaxconfig import low_latency_cpu
@@ -253,8 +260,10 @@ def main(argv=None) -> int:
             print(f"timing run at {rate:g} Hz, {args.cycles} cycles, SCHED_FIFO {prio}, policy {args.policy} ...",
                   file=sys.stderr)
             if args.policy == "tilt":
+                lim = SafetyLimits(**{k: v for k, v in (("hold_max_cycles", args.hold_max_cycles),
+                                                         ("robot_gap_cycles", args.robot_gap_cycles)) if v is not None})
                 r = timing_run_tilt(rate, args.cycles, goal_deg=args.goal_deg, tilt_rate_deg_s=args.tilt_rate_deg_s,
-                                    origin_m=origin, rt_priority=prio, cup=cup)
+                                    origin_m=origin, rt_priority=prio, cup=cup, limits=lim)
                 print(json.dumps({k: r[k] for k in ("final_state", "stop_reason", "fault_counts")} | {
                     "tilt": {k: r["tilt"][k] for k in ("estimated_final_deg", "true_final_deg", "controller_modes")}},
                     default=str), file=sys.stderr)

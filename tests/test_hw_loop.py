@@ -468,8 +468,8 @@ def test_real_clock_loop_keeps_its_schedule_logic(rigs):
                    config=LoopConfig(rate_hz=500.0, cycles=200), clock=RealClock())
     a = res.log.arrays()
     assert np.all(np.diff(a["cycle"]) >= 1)
-    if res.final_state != State.STOP:
-        assert res.cycles_run + a["skipped"].sum() == 200
+    if res.final_state != State.STOP:  # a late last wake-up skips past the end without a row
+        assert res.cycles_run + a["skipped"].sum() <= 200 <= res.last_cycle
     assert np.all(a["lateness"] >= 0)
 
 
@@ -572,3 +572,94 @@ def test_cli_run_on_the_mujoco_plant(capsys):
     out = json.loads(capsys.readouterr().out)
     assert rc == 0 and out["final_state"] == "RUNNING" and out["cycles_run"] == 50
     assert out["timing"]["deadline_misses"] == 0  # simulated time: compute never makes a cycle late
+
+
+def test_limit_step_closed_form():
+    from cupjax.hw.safety import limit_step, quat_angle, slerp_limited
+
+    p0, q0 = np.array([0.4, 0.0, 0.3]), Q_DOWN
+    half = 0.5 * 0.1  # 0.1 rad about x from Q_DOWN
+    q1 = np.array([-np.sin(half), np.cos(half), 0, 0])
+    p, q = limit_step(p0 + [0.003, 0.004, 0.0], q1, p0, q0, 0.001, 0.02)
+    np.testing.assert_allclose(p, p0 + [0.0006, 0.0008, 0.0], atol=1e-15)  # 1 mm along the 3-4-5 direction
+    assert quat_angle(q, q0) == pytest.approx(0.02) and quat_angle(q, q1) == pytest.approx(0.08)
+    p, q = limit_step(p0 + [0.0005, 0, 0], q1, p0, q0, 0.001, 0.2)  # within both limits: the target itself
+    np.testing.assert_allclose(p, p0 + [0.0005, 0, 0]) and np.testing.assert_allclose(q, q1)
+    np.testing.assert_allclose(slerp_limited(q0, -q1, 0.2), q1)  # −q is the same rotation
+
+
+def test_slew_limit_follows_a_far_target_at_the_speed_limit_and_still_refuses_nan(rigs):
+    rig = rigs()
+    lim = SafetyLimits()
+
+    def jump(p0, q0, clock):  # a 10 mm jump at once, then NaN on calls 30-31
+        n = [-1]
+
+        def policy(robot, w, v, now):
+            n[0] += 1
+            p = p0 + np.array([0.01, 0, 0])
+            return PolicyOutput(p * np.nan if n[0] in (30, 31) else p, q0)
+        return policy
+
+    res = drive(rig, jump, cycles=60, slew_limit=True)
+    a = res.log.arrays()
+    x = a["cmd_p"][:, 0] - a["cmd_p"][0, 0] + lim.max_speed_m_s * 0.004
+    np.testing.assert_allclose(x[:10], lim.max_speed_m_s * 0.004 * np.arange(1, 11), atol=1e-12)  # 1 mm per cycle
+    assert res.fault_counts == {"invalid_command": 2} and res.first_fault["invalid_command"] == 30
+    assert np.all(np.isfinite(a["cmd_p"])) and res.final_state == State.RUNNING
+    without = drive(rigs(), jump, cycles=20)
+    assert without.fault_counts["invalid_command"] >= 1  # the default refuses the same jump
+
+
+def test_counters_run_excludes_what_came_before_the_loop(rigs):
+    rig = rigs()
+    rig.fake_sensor.out.one_shot["drop"] = 3
+    for _ in range(5):
+        rig.advance(0.004)
+    rig.sensor.read()  # the 3-record gap is counted now, before the loop
+    res = drive(rig, cycles=50)
+    assert res.counters["sensor"]["lost"] == 3 and res.counters_run["sensor"]["lost"] == 0
+    assert 0 < res.counters_run["robot"]["received"] < res.counters["robot"]["received"]
+
+
+def test_plant_arm_sets_the_same_hand_target_as_the_plant_command():
+    pytest.importorskip("cupjax.sim.plant")
+    from cupjax.hw.fakes import PlantArm
+    from cupjax.sim import MujocoPlant, Scenario
+
+    pl = MujocoPlant(Scenario.wood())
+    arm = PlantArm(pl, base_origin=(0.3, 0.2, 0.1))
+    rng = np.random.default_rng(2)
+    for _ in range(3):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        p = rng.normal(size=3) * 0.01 + 0.2
+        arm._command(p, q)
+        mine = pl._target_p.copy(), pl._target_R.copy()
+        assert pl.robot.command(p, q)
+        np.testing.assert_allclose(mine[0], pl._target_p, atol=1e-15)
+        np.testing.assert_allclose(mine[1], pl._target_R, atol=1e-12)
+    np.testing.assert_allclose(arm.pose[0] - [0.3, 0.2, 0.1], Scenario.wood().start_hand_pose()[0], atol=1e-9)
+
+
+def test_real_clock_all_threads_priority_is_restored():
+    import os
+    import threading as th
+
+    ev = th.Event()
+    t = th.Thread(target=ev.wait, daemon=True)
+    t.start()
+    tid = t.native_id
+    before = os.sched_getscheduler(tid)
+    clock = RealClock(rt_priority=5, all_threads=True)
+    try:
+        clock.begin()
+    except RuntimeError as e:
+        ev.set()
+        pytest.skip(f"SCHED_FIFO not permitted here: {e}")
+    try:
+        assert os.sched_getscheduler(tid) == os.SCHED_FIFO
+    finally:
+        clock.end()
+        ev.set()
+    assert os.sched_getscheduler(tid) == before and os.sched_getscheduler(0) == before

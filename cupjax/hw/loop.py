@@ -29,6 +29,7 @@ The policy is any callable ``policy(robot, wrench, vacuum, now) -> PolicyOutput`
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from typing import Callable, Protocol
@@ -96,14 +97,19 @@ class RealClock:
     rt_priority: if set (1..99), the loop thread runs under ``SCHED_FIFO`` at this
     priority for the duration of :func:`run_loop` (Linux; needs CAP_SYS_NICE; the
     previous policy is restored afterwards).  None keeps the normal scheduler.
+    all_threads: also switch every other thread of the process (the jitted step's XLA
+    worker threads, which a normal-priority thread pool would leave to the mercy of the
+    machine's load while the loop thread waits for them); restored afterwards.
     """
 
     simulated = False
 
-    def __init__(self, spin_s: float = 0.0003, rt_priority: int | None = None) -> None:
+    def __init__(self, spin_s: float = 0.0003, rt_priority: int | None = None, all_threads: bool = False) -> None:
         self.spin_s = float(spin_s)
         self.rt_priority = rt_priority
+        self.all_threads = bool(all_threads)
         self._saved = None
+        self._saved_threads: dict[int, tuple] = {}
 
     def begin(self) -> None:
         if self.rt_priority is None:
@@ -116,11 +122,29 @@ class RealClock:
         except (PermissionError, OSError) as e:
             self._saved = None
             raise RuntimeError(f"cannot switch the loop to SCHED_FIFO priority {self.rt_priority}: {e}") from e
+        if self.all_threads:  # the step's XLA worker threads too (Linux: one tid per thread)
+            me = threading.get_native_id()
+            for name in os.listdir("/proc/self/task"):
+                tid = int(name)
+                if tid == me:
+                    continue
+                try:
+                    saved = (os.sched_getscheduler(tid), os.sched_getparam(tid))
+                    os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(int(self.rt_priority)))
+                    self._saved_threads[tid] = saved
+                except OSError:
+                    pass
 
     def end(self) -> None:
-        if self._saved is not None:
-            import os
+        import os
 
+        for tid, saved in self._saved_threads.items():
+            try:
+                os.sched_setscheduler(tid, *saved)
+            except OSError:
+                pass
+        self._saved_threads = {}
+        if self._saved is not None:
             os.sched_setscheduler(0, *self._saved)
             self._saved = None
 
