@@ -520,6 +520,11 @@ def test_cli_run_on_the_loopback_fakes(tmp_path, capsys):
     assert out["counters"]["robot"]["received"] > 0 and out["counters"]["sensor"]["received"] > 0
     assert main(robot="egm", sensor="sim", cycles=10) == 2
     assert "go together" in capsys.readouterr().err
+    # lock-step fakes under the simulated clock: deterministic, no tare (nothing to bias)
+    assert main(robot="fake-egm", sensor="fake-netft", fake_clock="sim", cycles=100, policy="circle", json=True) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["cycles_run"] == 100 and out["timing"]["deadline_misses"] == 0 and out["fault_counts"] == {}
+    assert out["counters_run"]["sensor"]["lost"] == 0 and out["counters_run"]["robot"]["received"] >= 99
 
 
 def test_real_clock_realtime_priority_is_restored():

@@ -43,7 +43,7 @@ def main(
     k: Annotated[int, _arg("tilt policy: neighbours of the local cup model (count)")] = 20,
     task_file: Annotated[Path | None, _arg("paper task JSON (mm, kg); its 'origin' (the task origin = block position in the robot base frame, mm) is the default of --task-origin-mm (the controller's geometry is --block/--contact)")] = None,
     task_origin_mm: Annotated[str | None, _arg("task origin in the robot base frame 'X,Y,Z' (mm; frames axis-aligned, p_base = origin + p_task; see docs/hardware.md); default: --task-file's origin, else 0,0,0. Required with --robot egm --policy tilt; with fake-egm it is also the fakes' base offset; not allowed with --robot sim (the plant's world is the task frame)")] = None,
-    fake_clock: Annotated[Literal["real", "sim"], _arg("fakes only: 'real' = the fakes run in real time (threads; with --policy tilt a child process running the MuJoCo plant behind them), 'sim' = lock-step with a simulated clock, deterministic and faster than real time (no unit)")] = "real",
+    fake_clock: Annotated[Literal["real", "sim"], _arg("fakes only: 'real' = the fakes run in real time (threads; with --policy tilt a child process running the MuJoCo plant behind them), 'sim' = lock-step with a simulated clock, deterministic and faster than real time, no tare (no unit)")] = "real",
     max_force_n: Annotated[float, _arg("safety: STOP above this force magnitude (N)")] = 60.0,
     max_torque_nm: Annotated[float, _arg("safety: STOP above this torque magnitude (N·m)")] = 5.0,
     max_speed_mm_s: Annotated[float, _arg("safety: largest commanded translational speed (mm/s)")] = 250.0,
@@ -170,7 +170,9 @@ def main(
                                 tare_max_force_n=tare_max_force_n)
                     sen.start()
                     closers.insert(0, sen.close)
-            if tare and sen is not None and policy != "tilt":  # tilt: the cup is already on the block
+            # no tare with --policy tilt (the cup is already on the block) nor on the lock-step
+            # fakes (they stream the exact wrench, and only while the loop advances them)
+            if tare and sen is not None and policy != "tilt" and not clock.simulated:
                 sen.tare()
             rob = TaskFrameRobot(rob, origin)
         if tcfg is not None:
