@@ -26,8 +26,10 @@ every backend (``docs/estimation_control.md`` §QP):
 3. The reduced problem ``min ½zᵀHz + gᵀz  s.t. l_r ≤ G z ≤ u_r`` goes to the
    backend: :class:`BoxOSQPBackend` (jaxopt's ``BoxOSQP``, infeasibility
    detection on; the default) or :class:`InteriorPointBackend` (a dense
-   Mehrotra primal–dual interior point with a fixed iteration count: fast on CPU
-   at these sizes, vmap-friendly, differentiable by unrolling).
+   Mehrotra primal–dual interior point that stops at convergence: fast on CPU
+   at these sizes, vmap-friendly, differentiable implicitly or by unrolling).
+   Rows whose bounds are one-sided by construction (``QP.sides``) enter the
+   interior point once, not as a two-sided pair with a dummy side.
 4. **Independent validation.**  Whatever the backend says, the returned ``x`` is
    checked for finiteness, equality residual and bound violation (in the
    normalised row units of step 1).  A backend "solved" that fails these checks
@@ -42,6 +44,7 @@ primal residual did not converge, or inconsistent equalities), 4 INVALID
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -316,7 +319,6 @@ class BoxOSQPBackend:
         return z, y, sol.state.status, sol.state.iter_num
 
 
-import functools  # noqa: E402
 
 
 @functools.lru_cache(maxsize=None)
@@ -357,22 +359,24 @@ def _boxosqp(tol: float, maxiter: int, eq_qp_solve: str):
 
 @dataclass(frozen=True)
 class InteriorPointBackend:
-    """Dense Mehrotra predictor–corrector interior point, fixed iteration count.
+    """Dense Mehrotra predictor–corrector interior point on the reduced problem.
 
-    iters: number of Newton iterations (each: one Cholesky of the reduced Hessian).
+    iters: the most Newton iterations (each: one Cholesky of the reduced Hessian).
     tol: convergence tolerance on normalised residuals and the duality measure.
-    early_exit: stop at convergence (``lax.while_loop``: faster, forward-mode and
-      implicit uses only — reverse-mode differentiation needs the fixed-count ``scan``,
-      the default).
-    The iteration freezes once converged, so extra iterations cost time but do
-    not change the answer.  Differentiable by unrolling; at convergence the duality
-    measure is < tol, so the central-path bias of the gradients is of that order
-    (compare qpax's ``target_kappa`` smoothing, 1e-3 by default).
+    early_exit: True (default): ``lax.while_loop`` until converged (at most ``iters``),
+      differentiated implicitly (a custom JVP that solves the iteration's own Newton
+      system at the solution: forward and reverse mode; under vmap the loop runs until
+      the slowest lane converges).  False: a ``lax.scan`` of exactly ``iters`` iterations,
+      differentiated by unrolling; a converged iteration is skipped with ``lax.cond``
+      (costs a residual check on one problem, a full select under vmap).
+    Either way the answer does not depend on ``iters`` once it suffices.  At convergence
+    the duality measure is < tol, so the central-path bias of the derivatives is of that
+    order (compare qpax's ``target_kappa`` smoothing, 1e-3 by default).
     """
 
     iters: int = 25
     tol: float = 1e-9
-    early_exit: bool = False
+    early_exit: bool = True
 
     def run(self, red: _Reduced, init: WarmStart | None):
         return _interior_point(red, init, self.iters, self.tol, self.early_exit)
@@ -401,27 +405,34 @@ def _two_sided(red: _Reduced):
     return G1, h1, up, lo
 
 
-def _interior_point(red: _Reduced, init: WarmStart | None, iters: int, tol: float, early_exit: bool = False):
-    H, g = red.H, red.g
-    G, h, up, lo = _two_sided(red)
+def _ip_residuals(H, g, G, h, z, s, y):
+    rd = H @ z + g + G.T @ y
+    rp = G @ z + s - h
+    mu = jnp.dot(s, y) / G.shape[0]
+    return rd, rp, mu
+
+
+def _ip_converged(rd, rp, mu, tol):
+    return (jnp.max(jnp.abs(rd)) < tol) & (jnp.max(jnp.abs(rp)) < tol) & (mu < tol)
+
+
+def _ip_loop(H, g, G, h, z, iters: int, tol: float, early_exit: bool):
+    """Mehrotra predictor–corrector on ``min ½zᵀHz + gᵀz s.t. Gz ≤ h`` from ``z``.
+
+    early_exit False: ``lax.scan`` of ``iters`` iterations; a converged iteration is
+    skipped by a ``lax.cond`` (on one problem only the taken branch runs, so a spare
+    iteration costs one residual check; under vmap the cond is a select).  True:
+    ``lax.while_loop`` until convergence (at most ``iters``).  Returns (z, s, y, done, it)."""
     m, nz = G.shape
-    mi = red.lr.shape[0]
-    z = jnp.zeros((nz,), H.dtype) if init is None else _project_init(red, init.x)
-    if m == 0:
-        z = jnp.linalg.solve(H, -g)
-        return z, jnp.zeros((mi,)), jnp.asarray(SOLVED), jnp.asarray(1)
     s = jnp.maximum(h - G @ z, 1.0)
     y = jnp.ones((m,), H.dtype)
     eye = 1e-14 * jnp.eye(nz, dtype=H.dtype)
 
     def residuals(z, s, y):
-        rd = H @ z + g + G.T @ y
-        rp = G @ z + s - h
-        mu = jnp.dot(s, y) / m
-        return rd, rp, mu
+        return _ip_residuals(H, g, G, h, z, s, y)
 
     def converged(rd, rp, mu):
-        return (jnp.max(jnp.abs(rd)) < tol) & (jnp.max(jnp.abs(rp)) < tol) & (mu < tol)
+        return _ip_converged(rd, rp, mu, tol)
 
     def max_step(v, dv):
         ratio = jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
@@ -454,55 +465,98 @@ def _interior_point(red: _Reduced, init: WarmStart | None, iters: int, tol: floa
         y2 = jnp.where(ok, jnp.maximum(y + a * dy, 1e-300), y)
         return z2, s2, y2, ok
 
+    def frozen(ops):
+        z, s, y, *_ = ops
+        return z, s, y, jnp.asarray(False)
+
+    def unfrozen(ops):
+        z, s, y, rd, rp, mu, done = ops
+        # vmap turns the cond into a select that evaluates this branch for converged
+        # lanes too: feed it harmless values there (the "double where"), so that neither
+        # the discarded value nor its derivative sees inf/NaN
+        s = jnp.where(done, 1.0, s)
+        y = jnp.where(done, 1.0, y)
+        rd = jnp.where(done, 0.0, rd)
+        rp = jnp.where(done, 0.0, rp)
+        mu = jnp.where(done, 1.0, mu)
+        return newton_update(z, s, y, rd, rp, mu)
+
     def body(carry, _):
         z, s, y, done, it = carry
         rd, rp, mu = residuals(z, s, y)
         done = done | converged(rd, rp, mu)
-
-        def frozen(ops):
-            z, s, y, *_ = ops
-            return z, s, y, jnp.asarray(False)
-
-        def unfrozen(ops):
-            z, s, y, rd, rp, mu, done = ops
-            # vmap turns the cond into a select that evaluates this branch for converged
-            # lanes too: feed it harmless values there (the "double where"), so that neither
-            # the discarded value nor its derivative sees inf/NaN
-            s = jnp.where(done, 1.0, s)
-            y = jnp.where(done, 1.0, y)
-            rd = jnp.where(done, 0.0, rd)
-            rp = jnp.where(done, 0.0, rp)
-            mu = jnp.where(done, 1.0, mu)
-            return newton_update(z, s, y, rd, rp, mu)
-
-        # a converged iteration is skipped (lax.cond: on one problem only the taken branch
-        # runs, so spare iterations cost a residual check; differentiable in both modes)
         z, s, y, upd = jax.lax.cond(done, frozen, unfrozen, (z, s, y, rd, rp, mu, done))
         it = it + upd.astype(it.dtype)
+        # a non-finite step (upd false while not done) leaves the point unchanged
         return (z, s, y, done, it), None
 
     carry0 = (z, s, y, jnp.asarray(False), jnp.asarray(0))
-    if early_exit:
-        def cond(c):
-            z, s, y, done, it, prog = c
-            return (~done) & prog & (it < iters)
-
-        def body1(c):
-            z, s, y, done, it, prog = c
-            rd, rp, mu = residuals(z, s, y)
-            conv = converged(rd, rp, mu)
-
-            def step(_):
-                z2, s2, y2, ok = newton_update(z, s, y, rd, rp, mu)
-                return z2, s2, y2, jnp.asarray(False), it + 1, ok  # no progress (non-finite step): stop
-
-            return jax.lax.cond(conv, lambda _: (z, s, y, jnp.asarray(True), it, prog), step, None)
-
-        z, s, y, done, it, _ = jax.lax.while_loop(cond, body1, carry0 + (jnp.asarray(True),))
-    else:
+    if not early_exit:
         (z, s, y, done, it), _ = jax.lax.scan(body, carry0, None, length=iters)
-    rd, rp, mu = residuals(z, s, y)
-    conv = done | converged(rd, rp, mu)
+        return z, s, y, done, it
+
+    def cond(c):
+        z, s, y, done, it, prog = c
+        return (~done) & prog & (it < iters)
+
+    def body1(c):
+        z, s, y, done, it, prog = c
+        rd, rp, mu = residuals(z, s, y)
+        conv = converged(rd, rp, mu)
+        z2, s2, y2, upd = jax.lax.cond(conv, frozen, unfrozen, (z, s, y, rd, rp, mu, conv))
+        return z2, s2, y2, conv, it + upd.astype(it.dtype), conv | upd  # no progress: stop
+
+    z, s, y, done, it, _ = jax.lax.while_loop(cond, body1, carry0 + (jnp.asarray(True),))
+    return z, s, y, done, it
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _ip_implicit(iters: int, tol: float, H, g, G, h, z0):
+    """The early-exit interior point, differentiated implicitly (custom JVP: forward and,
+    through its linear transpose, reverse mode).  Returns (z, s, y, iterations as float)."""
+    z, s, y, _, it = _ip_loop(H, g, G, h, z0, iters, tol, True)
+    return z, s, y, it.astype(H.dtype)
+
+
+@_ip_implicit.defjvp
+def _ip_implicit_jvp(iters, tol, primals, tangents):
+    """Tangent of the solution from the perturbed optimality conditions at the computed point:
+    ``H dz + Gᵀ dy = −(dH z + dg + dGᵀ y)``, ``G dz + ds = dh − dG z``, ``y ds + s dy = 0``
+    (complementarity at the final, fixed duality measure μ < tol), i.e. the Newton system of
+    the iteration itself: ``(H + Gᵀ diag(y/s) G) dz = −r₁ + Gᵀ diag(y/s) r₂``.  The weights
+    ``y/s`` are capped at 1e14 (an active row becomes an equality to 1e-14)."""
+    H, g, G, h, z0 = primals
+    dH, dg, dG, dh, _ = tangents
+    z, s, y, itf = _ip_implicit(iters, tol, H, g, G, h, z0)
+    w = jnp.minimum(y / s, 1e14)
+    M = H + (G.T * w[None, :]) @ G
+    M = 0.5 * (M + M.T) + 1e-14 * jnp.eye(H.shape[0], dtype=H.dtype)
+    L = jnp.linalg.cholesky(M)
+    r1 = dH @ z + dg + dG.T @ y
+    r2 = dh - dG @ z
+    dz = jax.scipy.linalg.cho_solve((L, True), -r1 + G.T @ (w * r2))
+    dy = w * (G @ dz - r2)
+    ds = r2 - G @ dz
+    return (z, s, y, itf), (dz, ds, dy, jnp.zeros_like(itf))
+
+
+def _interior_point(red: _Reduced, init: WarmStart | None, iters: int, tol: float, early_exit: bool = False):
+    H, g = red.H, red.g
+    G, h, up, lo = _two_sided(red)
+    m, nz = G.shape
+    mi = red.lr.shape[0]
+    z = jnp.zeros((nz,), H.dtype) if init is None else _project_init(red, init.x)
+    if m == 0:
+        z = jnp.linalg.solve(H, -g)
+        return z, jnp.zeros((mi,)), jnp.asarray(SOLVED), jnp.asarray(1)
+    if early_exit:
+        z, s, y, itf = _ip_implicit(iters, tol, H, g, G, h, z)
+        it = itf.astype(jnp.int32)
+        done = jnp.asarray(False)
+    else:
+        z, s, y, done, it = _ip_loop(H, g, G, h, z, iters, tol, False)
+    rd, rp, mu = _ip_residuals(H, g, G, h, z, s, y)
+    conv = done | _ip_converged(rd, rp, mu, tol)
     rp_bad = jnp.max(jnp.abs(rp)) > 1e3 * tol
     status = jnp.where(conv, SOLVED, jnp.where(rp_bad, PRIMAL_INFEASIBLE, UNSOLVED))
     # OSQP sign: + upper active, − lower active
