@@ -330,13 +330,13 @@ def run_open_loop(cfg, progress: bool = False, cup=None, weights: BaselineWeight
     The open loop has no estimator: its belief is the plan, so ``est_tilt`` is the planned
     angle and ``max_abs_estimation_error_deg`` is the execution error |plan − truth|.
     ``compile_s`` is the planner's compile time; ``step_ms`` the host time per command."""
-    from cupjax.experiment import TiltResult, load_cup_model, make_scenario, make_task
+    from cupjax.experiment import TiltResult, controller_seal, load_cup_model, make_scenario, make_task
     from cupjax.sim import MujocoPlant
 
     t_wall = time.perf_counter()
     weights = BaselineWeights() if weights is None else weights
     sc = make_scenario(cfg)
-    task = make_task(sc)
+    task = make_task(sc, controller_seal(cfg))
     cup = load_cup_model(cfg.dataset, cfg.k) if cup is None else cup
     plan = TiltPlan.make(goal_deg=float(cfg.goal_deg), rate_deg=float(cfg.rate_deg))
     fn, compile_s = _compiled_planner(task, cup, plan, weights)

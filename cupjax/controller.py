@@ -67,8 +67,10 @@ def _backend(b):
         return _qp.BoxOSQPBackend()
     if b == "interior":
         return _qp.InteriorPointBackend()
-    if b == "interior-fast":
+    if b == "interior-fast":  # the default interior point (early exit) since it became differentiable
         return _qp.InteriorPointBackend(early_exit=True)
+    if b == "interior-scan":
+        return _qp.InteriorPointBackend(early_exit=False)
     return b
 
 
@@ -79,7 +81,9 @@ class ControllerParams:
     task: :class:`cupjax.task.Task`.  cup: a cup model with ``local_fit(W) -> (K, X)``
     (``cupjax.cup.LocalLinearCup`` or ``system.LinearCup``).  plan: :class:`TiltPlan`.
     est_weights / ctl_weights: QP weights.  max_hold: cycles to hold before STOP.
-    backoff: retreat distance on vacuum loss (m).  preload_lambda: (3 nc + 6,) the static
+    backoff: retreat distance on vacuum loss (m).  init_height: :func:`init` raises the
+    object's resting pose by the table height the first wrench implies
+    (:func:`initial_height`; cup finger only; static).  preload_lambda: (3 nc + 6,) the static
     pivot equilibrium the preload servoes to (N, N·m; env forces in contact frames, λ_c at
     C').  preload_X: (6,) the cup model's deformation at that wrench (m, rad).
     preload_gain: fraction of the deformation error corrected per step (–).  max_preload:
@@ -106,6 +110,7 @@ class ControllerParams:
     ctl_backend: Any = field(default=None, metadata=dict(static=True))
     est_rank: int | None = field(default=None, metadata=dict(static=True))
     ctl_rank: int | None = field(default=None, metadata=dict(static=True))
+    init_height: bool = field(default=False, metadata=dict(static=True))
 
     @staticmethod
     def make(task: Task, cup: Any, plan: TiltPlan | None = None, *, estimator: str = "energy",
@@ -113,10 +118,12 @@ class ControllerParams:
              est_weights: _estimate.EstimatorWeights | None = None,
              ctl_weights: _control.ControlWeights | None = None, max_hold: int = 5, backoff: float = 0.02,
              wrench_limit=(40.0, 40.0, 120.0, 2.0, 2.0, 2.0), preload_gain: float = 0.5,
-             max_preload: int = 60, preload_margin: float = 0.8) -> "ControllerParams":
+             max_preload: int = 60, preload_margin: float = 0.8,
+             init_height: bool = False) -> "ControllerParams":
         """Build params (outside jit).  ``backend``: "boxosqp" (default, jaxopt BoxOSQP),
-        "interior" (dense interior point, fixed iteration count: reverse-differentiable),
-        "interior-fast" (the same with early exit: fastest, no reverse mode) or a backend object; ``est_backend`` /
+        "interior" (dense interior point, stops at convergence, implicit derivatives in both
+        modes; "interior-fast" is the same), "interior-scan" (fixed 25 iterations, derivatives
+        by unrolling) or a backend object; ``est_backend`` /
         ``ctl_backend`` override it per QP.  Wrench limits default to an ATI Mini40's
         range (N, N·m)."""
         if estimator not in _estimate.MODES:
@@ -133,10 +140,10 @@ class ControllerParams:
         env_rank = _estimate.env_velocity_rank(task)
         plan = TiltPlan.make() if plan is None else plan
         cw = _control.ControlWeights() if ctl_weights is None else ctl_weights
-        lam_pre = (preload_equilibrium(task, cw, preload_margin)
-                   if finger == "cup" else jnp.zeros(_control.n_variables(task) - 12))
-        nf = 3 * task.n_contacts
-        X_pre = cup.local_fit(-lam_pre[nf:])[1] if finger == "cup" else jnp.zeros(6)
+        if finger == "cup":
+            lam_pre, X_pre = preload_target(task, cup, cw, preload_margin)
+        else:
+            lam_pre, X_pre = jnp.zeros(_control.n_variables(task) - 12), jnp.zeros(6)
         if finger == "cup" and not bool(jnp.all(jnp.isfinite(X_pre))):
             raise ValueError("ControllerParams.make: no static equilibrium on the pivot contacts within the seal "
                              "and friction margins (preload target); check the task's mass, seal and mu")
@@ -152,6 +159,7 @@ class ControllerParams:
             est_backend=_backend(est_backend if est_backend is not None else backend),
             ctl_backend=_backend(ctl_backend if ctl_backend is not None else backend),
             est_rank=env_rank, ctl_rank=_control.control_eq_rank(task, 1, env_rank),
+            init_height=bool(init_height) and finger == "cup",
         )
 
 
@@ -159,7 +167,7 @@ jax.tree_util.register_dataclass(
     ControllerParams,
     data_fields=["task", "cup", "plan", "est_weights", "ctl_weights", "max_hold", "backoff", "wrench_limit",
                  "preload_lambda", "preload_X", "preload_gain", "max_preload"],
-    meta_fields=["estimator", "finger", "est_backend", "ctl_backend", "est_rank", "ctl_rank"],
+    meta_fields=["estimator", "finger", "est_backend", "ctl_backend", "est_rank", "ctl_rank", "init_height"],
 )
 
 
@@ -214,6 +222,7 @@ class State(NamedTuple):
     mode: jnp.ndarray  # last mode (STOP / BACKOFF latch)
     R_h0: jnp.ndarray  # initial hand orientation
     anchors: jnp.ndarray  # (nc, 3) where the sticking contacts are (world)
+    table_z: jnp.ndarray  # table height (m, world): task.table_z + the initial height correction
     est_warm: _qp.WarmStart
     ctl_warm: _qp.WarmStart
 
@@ -255,13 +264,33 @@ def _initial_forces(task: Task, g_o: Pose, X, W):
     return jnp.concatenate([f, lam_c])
 
 
+MAX_INIT_HEIGHT = 0.01  # m: larger measured height corrections are clipped (a wrong wrench, not a table)
+
+
+def initial_height(params: ControllerParams, g_o: Pose, g_h: Pose, W) -> jnp.ndarray:
+    """Height correction (m) of the object's resting pose from the first wrench: the cup
+    model's deformation at W places the contact frame C' = C · X_knn(W) in the world; its
+    height minus the nominal C' height is how far the table (or a pad on the top face)
+    sits above nominal.  Clipped to ±``MAX_INIT_HEIGHT``."""
+    X = params.cup.local_fit(W)[1]
+    c_meas = sp.pose_compose(S.cup_frame(params.task, g_h), sp.deformation_pose(X)).p
+    dz = c_meas[2] - S.contact_frame(params.task, g_o).p[2]
+    return jnp.clip(jnp.where(jnp.isfinite(dz), dz, 0.0), -MAX_INIT_HEIGHT, MAX_INIT_HEIGHT)
+
+
 def init(params: ControllerParams, obs0: Observation, g_o0: Pose | None = None) -> State:
-    """Initial state: the object at ``g_o0`` (default: at rest on the table), the hand at obs0."""
+    """Initial state: the object at ``g_o0`` (default: at rest on the table, raised by
+    :func:`initial_height` when ``params.init_height``), the hand at obs0."""
     task = params.task
     g_o = task.initial_object_pose() if g_o0 is None else g_o0
     g_h = sp.pose_from_quat(obs0.p, obs0.q)
     W = S.flange_to_cup_wrench(task, obs0.wrench)
-    W = jnp.where(jnp.all(jnp.isfinite(W)) & obs0.wrench_valid, W, jnp.zeros(6))
+    w_ok = jnp.all(jnp.isfinite(W)) & obs0.wrench_valid
+    W = jnp.where(w_ok, W, jnp.zeros(6))
+    dz = jnp.zeros((), g_o.p.dtype)
+    if params.init_height and g_o0 is None:
+        dz = jnp.where(w_ok, initial_height(params, g_o, g_h, W), 0.0)
+        g_o = Pose(g_o.R, g_o.p + jnp.array([0.0, 0.0, 1.0]) * dz)
     X = S.deformation(task, g_o, g_h)
     lam = _initial_forces(task, g_o, X, W)
     n = _control.n_variables(task)
@@ -271,7 +300,7 @@ def init(params: ControllerParams, obs0: Observation, g_o0: Pose | None = None) 
         g_o=g_o, g_h_prev=g_h, W_prev=W, lam_prev=lam,
         safe_p=obs0.p, safe_q=obs0.q, backoff_p=obs0.p, backoff_q=obs0.q,
         hold=jnp.asarray(0), t=jnp.asarray(0), preload=jnp.asarray(0), mode=jnp.asarray(RUN), R_h0=g_h.R,
-        anchors=S.env_points_world(task, g_o),
+        anchors=S.env_points_world(task, g_o), table_z=jnp.asarray(task.table_z + dz, g_o.p.dtype),
         est_warm=_qp.WarmStart(jnp.zeros(6, f), jnp.zeros(m_est, f)),
         ctl_warm=_qp.WarmStart(jnp.zeros(n, f), jnp.zeros(_n_ctl_ineq(params), f)),
     ))
@@ -299,10 +328,13 @@ def _sel(c, a, b):
     return jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)
 
 
-def preload_equilibrium(task: Task, weights: _control.ControlWeights, margin: float = 0.8):
-    """λ* (3 nc + 6,): the smallest (in natural units) forces that hold the object at rest on
-    its pivot contacts alone, with the seal bounds shrunk to ``margin`` of their size, friction
-    ``margin·μ`` and normal forces ≥ ``f_min / margin`` (N, N·m; λ_c at C', C' axes)."""
+def preload_equilibrium(task: Task, weights: _control.ControlWeights, margin: float = 0.8, K=None):
+    """λ* (3 nc + 6,): forces that hold the object at rest on its pivot contacts alone, with
+    the seal bounds shrunk to ``margin`` of their size, friction ``margin·μ`` and normal
+    forces ≥ ``f_min / margin`` (N, N·m; λ_c at C', C' axes).  Of those, the one with the
+    least cup strain energy ``½ λ_cᵀ K⁻¹ λ_c`` when the cup stiffness ``K`` (6, 6; at rest)
+    is given — the cup bends far more easily than it shears, so this is the preload that
+    needs the least deformation — else the smallest in natural units (``LC_SCALE``)."""
     from cupjax import contacts as _contacts
 
     g_o = task.initial_object_pose()
@@ -322,10 +354,58 @@ def preload_equilibrium(task: Task, weights: _control.ControlWeights, margin: fl
     rows.append(jnp.zeros((A_s.shape[0], n)).at[:, nf:].set(A_s))
     lo.append(jnp.full(A_s.shape[0], -jnp.inf))
     hi.append(margin * b_s)
-    qp = _qp.QP.make(jnp.diag(1.0 / scale**2), jnp.zeros(n), T_o, -S.gravity_wrench(task, g_o),
+    P = jnp.diag(1.0 / scale**2)
+    if K is not None:
+        Ks = 0.5 * (K + K.T)
+        Ks = Ks + 1e-9 * jnp.trace(Ks) * jnp.eye(6)
+        C_cup = jnp.linalg.inv(Ks)  # compliance (m/N, rad/(N·m))
+        C_cup = 0.5 * (C_cup + C_cup.T)
+        P = P.at[:nf, :nf].multiply(1e-6 * jnp.trace(C_cup[:3, :3]) / 3.0).at[nf:, nf:].set(C_cup)
+    qp = _qp.QP.make(P, jnp.zeros(n), T_o, -S.gravity_wrench(task, g_o),
                      jnp.concatenate(rows, 0), jnp.concatenate(lo), jnp.concatenate(hi), x_scale=scale)
     sol = _qp.solve(qp, _qp.InteriorPointBackend())
     return jnp.where(sol.ok, sol.x, jnp.nan)
+
+
+def preload_target(task: Task, cup, weights: _control.ControlWeights, margin: float = 0.8):
+    """``(λ* (3 nc + 6,), X* (6,))``: the preload's target forces and cup deformation.
+
+    With a data-backed cup model (``cup.X``, ``cup.W``: a kNN model) the target is a
+    **recorded sample**: of the samples whose wrench tips the object about its pivot
+    (moment about the pivot axis ≥ gravity's) with the pivot forces inside the friction
+    octagon and above ``f_min``, the one with the largest seal margin (``task.seal``).
+    A heavy block needs a wrench at the edge of what the cup can do (the metal block:
+    ≈ 8 N shear, 6 N push, 0.055 N·m bending), where a local linear model extrapolated
+    from the rest state is wrong; a sample is a wrench the cup is known to make.  If no
+    sample qualifies (or the model has no data) :func:`preload_equilibrium` gives λ* and
+    ``X* = cup.local_fit(W*)``.  Computed once, outside jit."""
+    nf = 3 * task.n_contacts
+    g_o = task.initial_object_pose()
+    if hasattr(cup, "X") and hasattr(cup, "W"):
+        from cupjax import contacts as _contacts
+
+        T = S.object_wrench_map(task, g_o)
+        G = S.gravity_wrench(task, g_o)
+        axis = g_o.R @ S.pivot_axis(task)
+        piv = g_o.p + g_o.R @ task.env_points[0]
+        oct_ = _contacts.friction_octagon(task.mu)
+
+        def score(X, W):
+            lam_c = S.cup_wrench_map(X) @ W
+            w = T[:, nf:] @ lam_c + G  # cup + gravity about the object origin
+            moment = jnp.dot(w[3:] + jnp.cross(g_o.p - piv, w[:3]), axis)
+            f = jnp.linalg.lstsq(T[:, :nf], -w)[0].reshape(-1, 3)
+            ok = (moment >= 0) & jnp.all(f @ oct_.T <= 0) & jnp.all(f[:, 2] >= weights.f_min)
+            m = _seal.margin(task.seal, lam_c)
+            return jnp.where(ok & (m > 0), m, -jnp.inf), jnp.concatenate([f.reshape(-1), lam_c])
+
+        sc, lam = jax.jit(jax.vmap(score))(jnp.asarray(cup.X), jnp.asarray(cup.W))
+        i = int(jnp.argmax(sc))
+        if bool(jnp.isfinite(sc[i])):
+            return lam[i], jnp.asarray(cup.X)[i]
+    K0 = cup.local_fit(jnp.zeros(6))[0]
+    lam = preload_equilibrium(task, weights, margin, K0)
+    return lam, cup.local_fit(-lam[nf:])[1]
 
 
 def _preload_command(params: ControllerParams, X_knn, g_o: Pose, g_h: Pose) -> Pose:
@@ -342,7 +422,7 @@ def _preload_command(params: ControllerParams, X_knn, g_o: Pose, g_h: Pose) -> P
 
 def step(params: ControllerParams, state: State, obs: Observation) -> tuple[State, Command, Info]:
     """One control cycle (pure).  Returns ``(new_state, command, info)``."""
-    task = params.task
+    task = _qp.replace(params.task, table_z=state.table_z)
     g_h_obs = sp.pose_from_quat(obs.p, obs.q)
     pose_ok = jnp.all(jnp.isfinite(obs.p)) & jnp.all(jnp.isfinite(obs.q)) & (jnp.linalg.norm(obs.q) > 0.5)
     g_h = _sel(pose_ok, g_h_obs, state.g_h_prev)
@@ -395,7 +475,7 @@ def step(params: ControllerParams, state: State, obs: Observation) -> tuple[Stat
         backoff_p=backoff_p, backoff_q=backoff_q,
         hold=hold, t=jnp.where(run & ~preloading, state.t + 1, state.t),
         preload=state.preload + (run & preloading).astype(state.preload.dtype), mode=mode.astype(state.mode.dtype),
-        R_h0=state.R_h0, anchors=state.anchors,
+        R_h0=state.R_h0, anchors=state.anchors, table_z=state.table_z,
         est_warm=_sel(est.ok, est.solution.warm(), state.est_warm),
         ctl_warm=_sel(ctl.ok, ctl.solution.warm(), state.ctl_warm),
     ))

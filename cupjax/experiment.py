@@ -24,7 +24,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-__all__ = ["TiltConfig", "TiltResult", "ControllerPolicy", "make_scenario", "make_task", "make_controller",
+__all__ = ["TiltConfig", "TiltResult", "ControllerPolicy", "make_scenario", "make_task", "make_controller", "controller_seal",
            "run_tilt", "plot_tilt", "plot_tilt_seeds", "plot_wrench_conditions"]
 
 
@@ -42,6 +42,12 @@ class TiltConfig:
     k: neighbours of the local cup model. settle_steps: extra control steps after the plan.
     ft_lowpass_hz: the wrist sensor's on-board low-pass filter (Hz; 0 = raw samples).
     cup_coords: wrench coordinates of the cup model's SPD fit ("physical" or "conjugate").
+    seal: the controller's seal constraints: "box" (the paper's published bounds), "ring"
+        (Dex-Net ring model with the plant cup's identified parameters) or "auto" (box for the
+        wooden cube; ring for the metal block, which only the ring's push-for-shear allowance
+        can tilt: see docs/results.md §Metal block).
+    init_height: the controller corrects the block's resting height from the first wrench
+        (``controller.initial_height``: a table-height calibration; wrong for a pad).
     plant_contact: the plant's block–table contact model: "sticky" (elliptic friction cones,
         impratio 10, stiff solimp: the pivot edge creeps 0.2 mm over a 60° tilt) or "soft"
         (MuJoCo's pyramidal default of the original plant: 4.7 mm of creep).
@@ -66,6 +72,8 @@ class TiltConfig:
     ft_lowpass_hz: float = 10.0
     cup_coords: str = "physical"
     plant_contact: str = "sticky"
+    seal: str = "auto"
+    init_height: bool = False
 
 
 def make_scenario(cfg: TiltConfig):
@@ -95,11 +103,17 @@ def make_scenario(cfg: TiltConfig):
     raise ValueError(f"block must be 'wood' or 'metal', got {cfg.block!r}")
 
 
-def make_task(scenario):
-    """The controller's task: the scenario's *nominal* values only (no errors)."""
+def make_task(scenario, seal: str = "box"):
+    """The controller's task: the scenario's *nominal* values only (no errors).
+
+    seal: "box" (the paper's bounds, :data:`cupjax.seal.PAPER_BOX`) or "ring" (the ring model
+    with the scenario cup's seal parameters, i.e. a seal identified on this cup)."""
     from cupjax.task import box_task
 
+    if seal not in ("box", "ring"):
+        raise ValueError(f"seal must be 'box' or 'ring', got {seal!r}")
     return box_task(
+        seal=scenario.seal if seal == "ring" else None,
         mass=float(scenario.mass),
         half_sizes=tuple(float(x) for x in scenario.half_size),
         cup_position=tuple(float(x) for x in scenario.contact_position),
@@ -121,15 +135,25 @@ def load_cup_model(dataset: str | Path | None = None, k: int = 20, coords: str =
     return LocalLinearCup.fit(CupDataset.load(path), k=int(k), coords=coords)
 
 
+def controller_seal(cfg: TiltConfig) -> str:
+    """The seal model the controller uses for ``cfg`` ("auto" resolved)."""
+    if cfg.seal == "auto":
+        return "ring" if cfg.block == "metal" else "box"
+    if cfg.seal not in ("box", "ring"):
+        raise ValueError(f"seal must be 'auto', 'box' or 'ring', got {cfg.seal!r}")
+    return cfg.seal
+
+
 def make_controller(cfg: TiltConfig, scenario, cup=None):
     """ControllerParams for the scenario's nominal task and the configured plan."""
     from cupjax.controller import ControllerParams
     from cupjax.plan import TiltPlan
 
-    task = make_task(scenario)
+    task = make_task(scenario, controller_seal(cfg))
     cup = load_cup_model(cfg.dataset, cfg.k, coords=cfg.cup_coords) if cup is None else cup
     plan = TiltPlan.make(goal_deg=float(cfg.goal_deg), rate_deg=float(cfg.rate_deg))
-    return ControllerParams.make(task, cup, plan, estimator=cfg.estimator, finger=cfg.finger, backend=cfg.backend)
+    return ControllerParams.make(task, cup, plan, estimator=cfg.estimator, finger=cfg.finger, backend=cfg.backend,
+                                 init_height=cfg.init_height)
 
 
 class ControllerPolicy:

@@ -336,3 +336,31 @@ def test_preload_servoes_then_tilts_the_heavy_block():
     assert all(m == C.RUN for m in modes)
     assert max(tilt[:n_pre]) < 1e-6  # the block did not move while preloading
     assert abs(np.degrees(tilt[-1]) - 10.0) < 0.5
+
+
+def test_initial_height_recovers_a_raised_table():
+    """With an exact cup model the first wrench says how far the table sits above nominal."""
+    params = C.ControllerParams.make(TASK, CUP, TiltPlan.make(20.0, rate_deg=2.0, ramp_steps=2),
+                                     backend="interior", init_height=True)
+    g_h = start_hand()
+    g0 = TASK.initial_object_pose()
+    tilts = []
+    for dz in (0.0, 0.002, -0.0015):
+        g_true = sp.Pose(g0.R, g0.p + jnp.array([0.0, 0.0, dz]))
+        W = CUP.wrench(S.deformation(TASK, g_true, g_h))
+        np.testing.assert_allclose(float(C.initial_height(params, g0, g_h, W)), dz, atol=1e-9)
+        st = C.init(params, observe(g_h, W))
+        np.testing.assert_allclose(np.asarray(st.g_o.p), np.asarray(g_true.p), atol=1e-9)
+        np.testing.assert_allclose(float(st.table_z), float(TASK.table_z) + dz, atol=1e-9)
+        # the step from there: the block is at rest; the estimate moves as little as on the
+        # nominal table (it may sink by the table rows' 0.1 mm slack: ≈ 1.3 mrad)
+        st2, cmd, info = JSTEP(params, st, observe(g_h, W))
+        assert int(info.est_status) == Q.SOLVED and abs(float(info.tilt)) < 2e-3
+        tilts.append(float(info.tilt))
+    np.testing.assert_allclose(tilts, tilts[0], atol=2e-4)
+    # off by default: the nominal resting pose, whatever the wrench says
+    st = C.init(dataclasses.replace(params, init_height=False), observe(g_h, W))
+    np.testing.assert_allclose(np.asarray(st.g_o.p), np.asarray(g0.p), atol=1e-12)
+    # a wildly wrong wrench is clipped, not believed
+    W_bad = CUP.wrench(S.deformation(TASK, sp.Pose(g0.R, g0.p + jnp.array([0, 0, 0.05])), g_h))
+    assert abs(float(C.initial_height(params, g0, g_h, W_bad))) == pytest.approx(C.MAX_INIT_HEIGHT)

@@ -50,3 +50,41 @@ def test_bad_block_is_refused():
         make_scenario(TiltConfig(block="steel"))
     with pytest.raises(ValueError, match="contact"):
         make_scenario(TiltConfig(block="metal", contact=2))
+
+
+def test_metal_preload_target_is_a_recorded_sample_that_tips_the_block():
+    """The metal block's preload target (controller.preload_target) is a sample of the shipped
+    dataset whose wrench tips the block about its pivot inside the controller's seal; the
+    paper's box admits no such sample (see docs/results.md §Metal block)."""
+    import jax.numpy as jnp
+
+    from cupjax import controller as C
+    from cupjax import seal as SE
+    from cupjax import system as S
+    from cupjax.control import ControlWeights
+    from cupjax.experiment import controller_seal, load_cup_model
+
+    cfg = TiltConfig(block="metal")
+    assert controller_seal(cfg) == "ring" and controller_seal(TiltConfig()) == "box"
+    with pytest.raises(ValueError, match="seal"):
+        controller_seal(TiltConfig(seal="square"))
+    sc = make_scenario(cfg)
+    task = make_task(sc, "ring")
+    assert isinstance(task.seal, SE.RingSeal)
+    cup = load_cup_model()
+    lam, X = C.preload_target(task, cup, ControlWeights())
+    i = int(np.argmin(np.linalg.norm(np.asarray(cup.X) - np.asarray(X), axis=1)))
+    np.testing.assert_array_equal(np.asarray(cup.X)[i], np.asarray(X))  # a recorded deformation
+    lam_c = S.cup_wrench_map(X) @ cup.W[i]
+    np.testing.assert_allclose(lam[6:], lam_c, atol=1e-12)
+    assert float(SE.margin(task.seal, lam_c)) > 0
+    # its moment about the pivot edge beats gravity's (0.978 kg × g × 27.25 mm)
+    g_o = task.initial_object_pose()
+    r = np.asarray(S.contact_frame(task, g_o).p - (g_o.p + task.env_points[0]))
+    f = np.asarray(task.oc_R) @ np.asarray(lam_c[:3])
+    t = np.asarray(task.oc_R) @ np.asarray(lam_c[3:])
+    assert np.cross(r, f)[1] + t[1] >= 0.978 * 9.81 * 0.02725 - 1e-9
+    # with the paper's box no sample qualifies: the fallback is the static QP equilibrium
+    lam_b, X_b = C.preload_target(make_task(sc, "box"), cup, ControlWeights())
+    assert np.min(np.linalg.norm(np.asarray(cup.X) - np.asarray(X_b), axis=1)) > 0
+    assert np.all(np.isfinite(np.asarray(lam_b)))

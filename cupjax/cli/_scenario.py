@@ -27,6 +27,8 @@ class ScenarioArgs:
     dataset: Annotated[Path | None, tyro.conf.arg(help="cup dataset checkpoint (SI); default: the shipped data/cup_dataset")] = None
     k: Annotated[int, tyro.conf.arg(help="neighbours of the local cup model")] = 20
     ft_lowpass_hz: Annotated[float, tyro.conf.arg(help="wrist sensor's on-board low-pass filter cut-off (Hz; 0 = raw 1 kHz samples)")] = 10.0
+    init_height: Annotated[bool, tyro.conf.arg(help="correct the block's resting height (m, world z) from the first wrench through the cup model: calibrates a table-height error (±2 mm → within 0.5°), wrong for a foam pad")] = False
+    seal: Annotated[Literal["auto", "box", "ring"], tyro.conf.arg(help="controller's seal limits: box = the paper's bounds (N, N·m), ring = Dex-Net ring with this cup's identified μ, V (N), r (m), κ (N); auto = box for wood, ring for metal")] = "auto"
 
     def config(self, **extra):
         """The :class:`cupjax.experiment.TiltConfig` of these options (+ verb-specific fields)."""
@@ -37,7 +39,7 @@ class ScenarioArgs:
                           table_offset_mm=self.table_offset_mm, pad_mm=self.pad_mm, mass_scale=self.mass_scale,
                           stiffness_scale=self.stiffness_scale, friction=self.friction, seed=self.seed,
                           dataset=str(self.dataset) if self.dataset else None, k=self.k,
-                          ft_lowpass_hz=self.ft_lowpass_hz, **extra)
+                          ft_lowpass_hz=self.ft_lowpass_hz, seal=self.seal, init_height=self.init_height, **extra)
 
 
 Scenario = Annotated[ScenarioArgs, tyro.conf.OmitArgPrefixes, tyro.conf.arg(name="")]
