@@ -359,11 +359,14 @@ def _backend_obj(name: str):
         return Q.BoxOSQPBackend()
     if name == "interior":
         return Q.InteriorPointBackend()
-    if name.startswith("interior:"):  # interior:ITERS
+    if name.startswith("interior:"):  # interior:ITERS (early exit, at most ITERS)
         return Q.InteriorPointBackend(iters=int(name.split(":")[1]))
+    if name.startswith("interior-scan:"):  # interior-scan:ITERS (fixed-count scan, unrolled derivatives)
+        return Q.InteriorPointBackend(iters=int(name.split(":")[1]), early_exit=False)
     if name.startswith("boxosqp:"):  # boxosqp:TOL
         return Q.BoxOSQPBackend(tol=float(name.split(":")[1]))
-    raise ValueError(f"unknown backend {name!r} (boxosqp, interior, interior:ITERS, boxosqp:TOL)")
+    raise ValueError(f"unknown backend {name!r} (boxosqp, interior, interior:ITERS, interior-scan:ITERS, "
+                     "boxosqp:TOL)")
 
 
 def _cmd_np(cmd) -> np.ndarray:
@@ -487,7 +490,7 @@ def _cost(compiled) -> dict:
     return res
 
 
-def run_bench(inputs: dict, *, n_steps: int = 1000, backends=("boxosqp", "interior"), levers=(),
+def run_bench(inputs: dict, *, n_steps: int = 1000, backends=("interior", "boxosqp"), levers=(),
               batches=(1, 64, 1024), skip_reference: bool = False, components: bool = True,
               progress: bool = True, ref_steps: int | None = None, cmd_tol: float = 1e-4,
               batch_backends=None) -> dict:
@@ -653,7 +656,7 @@ def main(
     n_samples: Annotated[int, tyro.conf.arg(help="cup dataset size (samples)")] = 10_000,
     k: Annotated[int, tyro.conf.arg(help="neighbours of the local cup model")] = 20,
     jitter: Annotated[float, tyro.conf.arg(help="synthetic dataset: Gaussian jitter (fraction of each column's std)")] = 0.02,
-    backend: Annotated[tuple[str, ...], tyro.conf.arg(help="QP backends timed for the full step (first = headline): boxosqp, interior, interior:ITERS, boxosqp:TOL")] = ("boxosqp", "interior"),
+    backend: Annotated[tuple[str, ...], tyro.conf.arg(help="QP backends timed for the full step (first = headline): interior (early exit), interior:ITERS (early exit, at most ITERS), interior-scan:ITERS (fixed count), boxosqp, boxosqp:TOL")] = ("interior", "boxosqp"),
     lever: Annotated[tuple[str, ...], tyro.conf.arg(help="extra backend variants to time (same syntax), e.g. interior:12")] = (),
     batch: Annotated[tuple[int, ...], tyro.conf.arg(help="vmap batch sizes (independent steps per call); on a GPU add 16384")] = (1, 64, 1024),
     batch_backend: Annotated[tuple[str, ...] | None, tyro.conf.arg(help="QP backends for the vmap runs (default: --backend)")] = None,
