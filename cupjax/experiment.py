@@ -170,6 +170,7 @@ class ControllerPolicy:
 
         self._C = C
         self.params = params
+        self._x64 = bool(jax.config.read("jax_enable_x64"))
         self._step = jax.jit(C.step)
         self._init = jax.jit(C.init)
         obs0 = self._obs(robot0, wrench0, vacuum0)
@@ -186,7 +187,11 @@ class ControllerPolicy:
         w = np.zeros(6) if wrench is None else np.asarray(wrench.wrench, float)
         valid = wrench is not None and not wrench.saturated and wrench.status == 0
         sealed = True if vacuum is None else bool(vacuum.sealed)
-        return self._C.Observation.make(robot.pose_p, robot.pose_q, w, valid, sealed)
+        # host numpy with the dtypes of Observation.make (float64 / bool): the jitted step takes
+        # them as they are, without the five eager device transfers of jnp.asarray (≈ 1 ms/cycle)
+        f = np.float64 if self._x64 else np.float32
+        return self._C.Observation(np.asarray(robot.pose_p, f), np.asarray(robot.pose_q, f), np.asarray(w, f),
+                                   np.asarray(bool(valid)), np.asarray(bool(sealed)))
 
     def __call__(self, robot, wrench, vacuum, now):
         from cupjax.hw.loop import PolicyOutput
