@@ -72,6 +72,7 @@ _EXPORTS: dict[str, str] = {
     "rollout_batch": "cupjax.rollout",
     "make_episode": "cupjax.rollout",
     "episode_scenario": "cupjax.rollout",
+    "main_job_scenario": "cupjax.rollout",
     "run_sweep": "cupjax.sweep",
     "calibrate_scenario": "cupjax.calibrate",
     "fit_cup_model": "cupjax.calibrate",

@@ -9,7 +9,9 @@ least-squares wrench misfit
 
     L(θ) = ½ Σ_t ‖ D (Ŵ_t(θ) − W_t) ‖²,     D = diag(1 / σ_axis)
 
-(σ_axis: the sensor's noise std, so each axis counts in units of its noise).  The plant
+(σ_axis: the std of one reading — the sensor's noise std, or less through its
+on-board low-pass, ``rollout.reading_noise_std`` — so each axis counts in units of
+its noise).  The plant
 is differentiable in forward mode only, so the Gauss–Newton normal equations are
 built from the forward Jacobian ``J = ∂Ŵ/∂θ`` (``jax.jacfwd``, one tangent per
 parameter); the step is then taken by optax (``optax.scale_by_lbfgs``-free: a plain
@@ -37,8 +39,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cupjax.sim import sensor as _sensor
-
 __all__ = ["CalibrationLog", "CalibrationResult", "calibrate_scenario", "simulate_log", "save_calibration",
            "load_calibration", "CupFitResult", "fit_cup_model", "cup_rmse", "CAL_PARAMS"]
 
@@ -57,12 +57,14 @@ class CalibrationLog(NamedTuple):
 
 def simulate_log(episode, truth, p, R, seed: int = 0, noise: bool = True) -> CalibrationLog:
     """A log with known truth: replay targets (p, R) on the plant of ``truth``
-    (``rollout.EpisodeScenario``), plus sensor noise (std ``sensor.NOISE_STD``)."""
-    from cupjax.rollout import replay_open_loop
+    (``rollout.EpisodeScenario``), plus sensor noise (std of one reading,
+    ``rollout.reading_noise_std(episode.base)``: ``sensor.NOISE_STD`` for raw samples,
+    less through the sensor's low-pass)."""
+    from cupjax.rollout import reading_noise_std
 
-    W, _ = jax.jit(lambda e: replay_open_loop(episode, e, p, R))(truth)
+    W, _ = _replay_fn(episode)(truth, jnp.asarray(p), jnp.asarray(R))
     if noise:
-        W = W + jnp.asarray(_sensor.NOISE_STD) * jax.random.normal(jax.random.PRNGKey(seed), W.shape)
+        W = W + jnp.asarray(reading_noise_std(episode.base)) * jax.random.normal(jax.random.PRNGKey(seed), W.shape)
     return CalibrationLog(jnp.asarray(p), jnp.asarray(R), W)
 
 
@@ -80,17 +82,51 @@ class CalibrationResult:
     history: np.ndarray
 
 
+def _replay_fn(episode):
+    """``jit(replay_open_loop)`` of the episode, (es, p, R) → (W, tilt); compiled once per
+    episode (and log length), shared by :func:`simulate_log` and the line searches."""
+    from cupjax.rollout import episode_fn, replay_open_loop
+
+    return episode_fn("calibrate.replay", episode, None,
+                      lambda: jax.jit(lambda es, p, R: replay_open_loop(episode, es, p, R)))
+
+
+def _residual_jacobian_fn(episode, names):
+    """jit of (z, base, p, R, W, wts) → (r, J): the weighted residual ``(Ŵ(θ) − W)·wts``
+    (flattened, T·6) and its forward Jacobian (T·6, k) at the scaled parameters z
+    (θ = z ⊙ scale), from one ``vmap`` of ``jvp`` over the k unit tangents (the primal is
+    computed once, as ``jax.jacfwd`` does)."""
+    from cupjax.rollout import episode_fn, replay_open_loop
+
+    names = tuple(names)
+    scale = jnp.asarray([CAL_PARAMS[n] for n in names])
+
+    def build():
+        def res_jac(z, base, p, R, W, wts):
+            def resid(zz):
+                es = dataclasses.replace(base, **{n: zz[i] * scale[i] for i, n in enumerate(names)})
+                Wh, _ = replay_open_loop(episode, es, p, R)
+                return ((Wh - W) * wts).ravel()
+
+            return jax.vmap(lambda t: jax.jvp(resid, (z,), (t,)), out_axes=(None, 1))(jnp.eye(len(names), dtype=z.dtype))
+
+        return jax.jit(res_jac)
+
+    return episode_fn("calibrate.res_jac", episode, names, build)
+
+
 def calibrate_scenario(episode, log: CalibrationLog, names=("table_offset", "stiffness_scale"), init=None,
                        base=None, iters: int = 8, weights=None, progress: bool = False) -> CalibrationResult:
     """Gauss–Newton least squares (forward-mode Jacobians, optax update) of ``names``.
 
     episode: ``rollout.make_episode`` (nominal plant).  base: the other scenario values
     (``EpisodeScenario``; default nominal).  init: starting values (SI; default nominal).
-    weights: (6,) residual weights (default 1/``sensor.NOISE_STD``).
+    weights: (6,) residual weights (default 1/std of one reading,
+    ``rollout.reading_noise_std(episode.base)``).
     """
     import optax
 
-    from cupjax.rollout import episode_scenario, replay_open_loop
+    from cupjax.rollout import episode_scenario, reading_noise_std
 
     bad = [n for n in names if n not in CAL_PARAMS]
     if bad or not names:
@@ -102,15 +138,18 @@ def calibrate_scenario(episode, log: CalibrationLog, names=("table_offset", "sti
     scale = jnp.asarray([CAL_PARAMS[n] for n in names])
     init = {} if init is None else dict(init)
     z0 = jnp.asarray([float(init.get(n, getattr(base, n))) for n in names]) / scale
-    wts = jnp.asarray(1.0 / _sensor.NOISE_STD if weights is None else weights)
+    wts = jnp.asarray(1.0 / reading_noise_std(episode.base) if weights is None else weights)
 
-    def resid(z):
+    rj = _residual_jacobian_fn(episode, names)
+    replay = _replay_fn(episode)
+
+    def res_jac(z):
+        return rj(z, base, log.p, log.R, log.W, wts)
+
+    def cost_fn(z):
         es = dataclasses.replace(base, **{n: z[i] * scale[i] for i, n in enumerate(names)})
-        W, _ = replay_open_loop(episode, es, log.p, log.R)
-        return ((W - log.W) * wts).ravel()
-
-    res_jac = jax.jit(lambda z: (resid(z), jax.jacfwd(resid)(z)))
-    cost_fn = jax.jit(lambda z: 0.5 * jnp.sum(resid(z) ** 2))
+        W, _ = replay(es, log.p, log.R)
+        return 0.5 * jnp.sum(((W - log.W) * wts) ** 2)
     opt = optax.sgd(1.0)  # the update is the Gauss–Newton step times a line-searched factor
     z, st = z0, opt.init(z0)
     hist = []

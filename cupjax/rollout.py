@@ -5,9 +5,11 @@ control steps, each one
 
 1. builds the controller's :class:`~cupjax.controller.Observation` from the plant state
    at the end of the previous period: the flange pose (robot feedback), the wrist
-   wrench (the last physics substep's flange wrench, tared, plus the sensor noise of
-   ``cupjax.sim.sensor`` drawn from the scenario's PRNG key; saturated → invalid) and
-   the vacuum flag (the plant's latched seal state);
+   wrench (the last physics substep's flange wrench — through the sensor's on-board
+   first-order low-pass when ``Scenario.ft_lowpass_hz > 0``, exactly as the C plant
+   filters its samples — tared, plus the sensor noise of ``cupjax.sim.sensor`` drawn
+   from the scenario's PRNG key with the std of one (filtered) reading; saturated →
+   invalid) and the vacuum flag (the plant's latched seal state);
 2. runs :func:`cupjax.controller.step` → the flange target (a STOP holds the hand);
 3. runs an inner ``lax.scan`` over the period's physics substeps with the same
    per-substep kernel as the MJX plant (``cupjax.sim.mjx_plant._physics`` →
@@ -17,6 +19,11 @@ Everything is pure, so ``jax.vmap(rollout, (None, None, 0, None))`` runs a batch
 scenarios, :func:`rollout_batch` shards the batch over every local device, and
 ``jax.jvp`` / ``jax.jacfwd`` differentiate an episode w.r.t. its scenario parameters
 (forward mode only: MJX's solver loop is a ``while_loop``).
+
+The plant's contact model (friction cone, impratio, solimp) and the sensor filter are
+those of the episode's nominal ``Scenario`` (static); by default the main job's
+(:func:`main_job_scenario`: elliptic cones, impratio 10, solimp (0.99, 0.9999, 0.001),
+10 Hz filter), which MJX supports as is.
 
 The scenario values that vary are a :class:`EpisodeScenario` (traced arrays):
 table offset (m), pad thickness (m), mass scale, cup stiffness scale, friction and the
@@ -46,7 +53,7 @@ from cupjax.sim.scene import Scenario
 
 __all__ = ["EpisodeScenario", "EpisodeTrajectory", "Episode", "make_episode", "episode_scenario",
            "stack_scenarios", "rollout", "rollout_batch", "summarize", "synthetic_cup_dataset",
-           "default_cup_model", "replay_open_loop", "SWEPT"]
+           "default_cup_model", "replay_open_loop", "reading_noise_std", "main_job_scenario", "SWEPT"]
 
 #: the swept scenario parameters (names of :class:`EpisodeScenario` fields; SI)
 SWEPT = ("table_offset", "pad", "mass_scale", "stiffness_scale", "friction")
@@ -95,11 +102,27 @@ class Episode(NamedTuple):
     arrays: mjx_plant.ScenarioArrays  # the nominal scenario's traced values (built outside jit)
 
 
+def main_job_scenario(block: str = "wood", plant_contact: str | None = None, ft_lowpass_hz: float | None = None,
+                      **overrides) -> Scenario:
+    """The plant of the main job (``cupjax tilt``'s defaults, ``experiment.make_scenario(TiltConfig())``):
+    the nominal ``block`` ("wood" | "metal") on the sticking pivot contact (elliptic cones,
+    impratio 10, solimp (0.99, 0.9999, 0.001)) with the wrist sensor's 10 Hz low-pass.
+    ``plant_contact`` ("sticky" | "soft") and ``ft_lowpass_hz`` (Hz) as ``TiltConfig``
+    (None: its default); ``overrides`` (``Scenario`` fields, SI) on top."""
+    from cupjax.experiment import TiltConfig, make_scenario
+
+    kw = {k: v for k, v in dict(plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz).items() if v is not None}
+    return make_scenario(TiltConfig(block=block, **kw)).replace(**overrides)
+
+
 def make_episode(base: Scenario | None = None, n_steps: int | None = None, params=None,
                  settle_steps: int = 10, settle: float = 0.3) -> Episode:
-    """Build the nominal MJX model once (outside jit).  ``n_steps`` default: the plan's
-    steps + ``settle_steps`` (as ``experiment.run_tilt``); ``settle`` (s) before the loop."""
-    base = Scenario.wood() if base is None else base
+    """Build the nominal MJX model once (outside jit).  ``base`` default: the main job's
+    plant (:func:`main_job_scenario`: sticky contact, 10 Hz F/T filter).  ``n_steps``
+    default: the plan's steps + ``settle_steps`` (as ``experiment.run_tilt``); ``settle``
+    (s) before the loop.  The plant's contact model (cone, impratio, solimp) and the
+    sensor's low-pass come from ``base``."""
+    base = main_job_scenario() if base is None else base
     if base.pad_thickness != 0 or base.mass_scale != 1 or base.cup_stiffness_scale != 1:
         raise ValueError("make_episode: the base scenario must be nominal (no pad, scales 1); "
                          "put errors in the EpisodeScenario")
@@ -109,6 +132,7 @@ def make_episode(base: Scenario | None = None, n_steps: int | None = None, param
         n_steps = int(params.plan.n_steps) + int(settle_steps)
     if int(n_steps) < 1:
         raise ValueError(f"n_steps must be ≥ 1, got {n_steps}")
+    _lowpass_weights(base, base.substeps)  # checks the sensor rate against the control period
     return Episode(base, mjx_plant.make_mjx_model(base, settle=settle), int(n_steps), mjx_plant.scenario_arrays(base))
 
 
@@ -171,24 +195,78 @@ def _plant_init(model: mjx_plant.MjxModel, m, sa: mjx_plant.ScenarioArrays):
     return carry, fl[-1] if model.settle_steps > 1 else c.flange
 
 
-def _period(model, m, kp, carry, target):
-    """One control period: ``model.substeps`` physics steps holding ``target``."""
+def _lowpass_weights(base: Scenario, substeps: int):
+    """The F/T's on-board first-order low-pass over one control period, in closed form.
+
+    The C plant updates ``y ← y + a (x − y)``, ``a = 1 − exp(−2π f_c Δt_s)``, at every
+    sensor sample (every ``sensor_dt / physics_dt`` physics steps, on the last physics
+    step's flange wrench x).  Over a period with n samples at substeps i_0 < … < i_{n−1}:
+    ``y' = b^n y + Σ_r a b^{n−1−r} x_{i_r}`` (b = 1 − a).  Returns ``(b^n, w)``: the factor
+    b^n and the (substeps,) weights (zero off the sample instants); ``None`` when the filter
+    is off (``ft_lowpass_hz = 0``: the reading is the last sample)."""
+    fc = float(base.ft_lowpass_hz)
+    if fc <= 0:
+        return None
+    every = int(round(base.sensor_dt / base.physics_dt))
+    if substeps % every:
+        raise ValueError(f"ft_lowpass_hz > 0 needs control_dt a multiple of sensor_dt "
+                         f"({base.control_dt} vs {base.sensor_dt})")
+    a = 1.0 - np.exp(-2.0 * np.pi * fc * float(base.sensor_dt))
+    idx = np.arange(every - 1, substeps, every)
+    n = len(idx)
+    w = np.zeros(substeps)
+    w[idx] = a * (1.0 - a) ** (n - 1 - np.arange(n))
+    return (1.0 - a) ** n, w
+
+
+def reading_noise_std(base: Scenario) -> np.ndarray:
+    """Per-axis std (N, N·m) of one control-rate wrench reading of the simulated sensor.
+
+    Raw samples: the MA(1) noise's std σ (``sensor.NOISE_STD``).  Through the on-board
+    first-order low-pass (coefficient a, b = 1 − a) the stationary std of
+    ``y = a Σ_k b^k n_{t−k}`` with lag-1 autocorrelation ρ is
+    ``σ · a · sqrt((1 + 2ρb) / (1 − b²))``.  Readings one control period apart (100 samples,
+    weight b^100 ≈ 2e-3 at 10 Hz) are independent to that accuracy."""
+    sd = np.asarray(_sensor.NOISE_STD, float)
+    fc = float(base.ft_lowpass_hz)
+    if fc <= 0:
+        return sd
+    th = _sensor.ma1_theta(_sensor.NOISE_RHO1)
+    rho = th / (1.0 + th**2)
+    a = 1.0 - np.exp(-2.0 * np.pi * fc * float(base.sensor_dt))
+    b = 1.0 - a
+    return sd * a * np.sqrt((1.0 + 2.0 * rho * b) / (1.0 - b * b))
+
+
+def _period(model, m, kp, carry, target, y=None, lp=None):
+    """One control period: ``model.substeps`` physics steps holding ``target``.
+
+    ``y``: the sensor's low-pass state (6,) before the period, ``lp``: ``_lowpass_weights``
+    (None: no filter).  ``out["reading"]`` is the noise-free reading at the period's end
+    (the filter state, or the last substep's flange wrench)."""
 
     def sub(carry, _):
         carry, c = mjx_plant._physics(model, m, kp, carry, target)
         return carry, (c.margin, c.flange, c.lam, c.X)
 
     carry, (margins, fl, lam, X) = jax.lax.scan(sub, carry, None, length=model.substeps)
-    return carry, dict(min_margin=jnp.min(margins), flange=fl[-1], cup_wrench=lam[-1], X=X[-1],
+    reading = fl[-1] if lp is None else lp[0] * y + jnp.asarray(lp[1]) @ fl
+    return carry, dict(min_margin=jnp.min(margins), flange=fl[-1], reading=reading, cup_wrench=lam[-1], X=X[-1],
                        peak_cup_force=jnp.max(jnp.linalg.norm(lam[:, :3], axis=-1)))
 
 
 def _table_normal(m, d):
-    """Total normal force (N) of the block–table contacts.  Pyramidal cones (the scene's):
-    a condim-3 contact's 4 edge forces sum to its normal force."""
+    """Total normal force (N) of the block–table contacts (condim 3).  Pyramidal cones: a
+    contact's 4 edge forces sum to its normal force; elliptic cones: a contact's first
+    constraint row is its normal force (then the 2 friction rows)."""
+    from mujoco import mjx
+
     con = d._impl.contact
-    idx = jnp.clip(con.efc_address, 0)[:, None] + jnp.arange(4)[None]
-    f = jnp.sum(d._impl.efc_force[idx], axis=1)
+    a = jnp.clip(con.efc_address, 0)
+    if m.opt.cone == mjx.ConeType.ELLIPTIC:
+        f = d._impl.efc_force[a]
+    else:
+        f = jnp.sum(d._impl.efc_force[a[:, None] + jnp.arange(4)[None]], axis=1)
     return jnp.sum(jnp.where((con.efc_address >= 0) & (con.dim == 3), f, 0.0))
 
 
@@ -207,10 +285,15 @@ def _tare_error(key):
     return jnp.asarray(sd) * jax.random.normal(jax.random.fold_in(key, 2**31), (6,))
 
 
-def _reading(flange, key, k, tare_err):
+def _reading(flange, key, k, tare_err, std=None):
+    """Tared reading of the noise-free (filtered) wrench ``flange``: + bias + noise of
+    ``std`` (default the raw std), clipped at the ranges (saturated → invalid; checked on
+    the reading itself — the C plant checks the raw sample before its filter)."""
     bias = jnp.asarray(_sensor.BAG_MEAN)
     sat = jnp.asarray(_sensor.SATURATION)
-    raw = flange + bias + _sensor_noise(key, k)
+    noise = _sensor_noise(key, k) if std is None else \
+        jnp.asarray(std) * jax.random.normal(jax.random.fold_in(key, k), (6,))
+    raw = flange + bias + noise
     saturated = jnp.any(jnp.abs(raw) > sat)
     return jnp.clip(raw, -sat, sat) - (bias + tare_err), ~saturated
 
@@ -258,33 +341,37 @@ def rollout(params, episode: Episode, es: EpisodeScenario, noise: bool = True) -
     carry, flange = _plant_init(model, m, sa)
     key = es.key
     tare = _tare_error(key) if noise else jnp.zeros(6)
+    # the sensor's on-board low-pass (Scenario.ft_lowpass_hz): started on the first sample
+    # at the end of the settle period, as the C plant; its reading's noise std is smaller
+    lp = _lowpass_weights(episode.base, model.substeps)
+    std_f = reading_noise_std(episode.base)
 
-    def observe(carry, flange, k):
+    def observe(carry, w_clean, k, std):
         d, p_h, R_h, sealed = carry
         if noise:
-            w, valid = _reading(flange, key, k, tare)
+            w, valid = _reading(w_clean, key, k, tare, std)
         else:
-            w, valid = flange, jnp.asarray(True)
+            w, valid = w_clean, jnp.asarray(True)
         return C.Observation(p_h, spatial.matrix_to_quat(R_h), w, valid, sealed > 0.5)
 
-    obs0 = observe(carry, flange, 0)
+    obs0 = observe(carry, flange, 0, np.asarray(_sensor.NOISE_STD))  # the filter's first (raw) sample
     state = C.init(params, obs0)
 
     def control_step(c, k):
-        carry, flange, state = c
-        obs = observe(carry, flange, k + 1)
+        carry, reading, state = c
+        obs = observe(carry, reading, k + 1, std_f)
         state, cmd, info = C.step(params, state, obs)
         R_cmd = spatial.quat_to_matrix(cmd.q)
         p_t = jnp.where(cmd.valid, cmd.p, carry[1])
         R_t = jnp.where(cmd.valid, R_cmd, carry[2])
-        carry, out = _period(model, m, kp, carry, (p_t, R_t))
+        carry, out = _period(model, m, kp, carry, (p_t, R_t), reading, lp)
         d, p_h, R_h, sealed = carry
         R_o = spatial.quat_to_matrix(d.qpos[3:7])
         tr = EpisodeTrajectory(
             tilt=kernel.tilt_angle(R_o), est_tilt=info.tilt, mode=cmd.mode, good=info.good, sealed=sealed,
             min_margin=out["min_margin"], cup_wrench=out["cup_wrench"], peak_cup_force=out["peak_cup_force"],
             table_normal=_table_normal(m, d), wrench=obs.wrench, hand_p=p_h, X=out["X"])
-        return (carry, out["flange"], state), tr
+        return (carry, out["reading"], state), tr
 
     _, traj = jax.lax.scan(control_step, (carry, flange, state), jnp.arange(episode.n_steps))
     return traj
@@ -292,11 +379,15 @@ def rollout(params, episode: Episode, es: EpisodeScenario, noise: bool = True) -
 
 def summarize(traj: EpisodeTrajectory, goal: float, tol: float = np.radians(1.0)) -> dict:
     """Per-episode numbers (arrays; works batched): final tilt (rad), error (rad), seal
-    lost, success (|final − goal| ≤ tol and sealed throughout), peaks (N)."""
+    lost, success (|final − goal| ≤ tol and sealed throughout), peaks (N), and the final
+    estimation error ``est_error`` (rad): the estimate made at the last control step minus
+    the true tilt it observed (the plant after the step before; 0 for a 1-step episode)."""
     final = traj.tilt[..., -1]
     err = final - goal
     lost = jnp.any(traj.sealed < 0.5, axis=-1)
+    est_err = (traj.est_tilt[..., -1] - traj.tilt[..., -2]) if traj.tilt.shape[-1] > 1 else jnp.zeros_like(final)
     return dict(final_tilt=final, error=err, seal_lost=lost, success=(jnp.abs(err) <= tol) & ~lost,
+                est_error=est_err,
                 peak_cup_force=jnp.max(traj.peak_cup_force, axis=-1),
                 peak_table_normal=jnp.max(traj.table_normal, axis=-1),
                 min_margin=jnp.min(traj.min_margin, axis=-1),
@@ -337,32 +428,41 @@ def rollout_batch(params, episode: Episode, es: EpisodeScenario, noise: bool = T
 _FN_CACHE: dict = {}
 
 
-def _batched_fn(episode: Episode, noise: bool):
-    # one jitted function per (episode, noise): rebuilding it would recompile
-    key = (id(episode.model), episode.n_steps, id(episode.base), bool(noise))
-    fn = _FN_CACHE.get(key)
-    if fn is None:
-        fn = jax.jit(jax.vmap(lambda p, e: rollout(p, episode, e, noise), in_axes=(None, 0)))
-        _FN_CACHE.clear()
-        _FN_CACHE[key] = fn
+def episode_fn(kind: str, episode: Episode, extra, build):
+    """A jitted function of ``episode`` built once by ``build()`` and reused while the same
+    episode object (and ``extra``, hashable) is asked for again: rebuilding a closure over
+    the episode would recompile it.  One entry per ``kind``; the entry holds the episode,
+    so its identity cannot be reused by another object while cached."""
+    hit = _FN_CACHE.get(kind)
+    if hit is not None and hit[0] is episode and hit[1] == extra:
+        return hit[2]
+    fn = build()
+    _FN_CACHE[kind] = (episode, extra, fn)
     return fn
+
+
+def _batched_fn(episode: Episode, noise: bool):
+    return episode_fn("rollout_batch", episode, bool(noise),
+                      lambda: jax.jit(jax.vmap(lambda p, e: rollout(p, episode, e, noise), in_axes=(None, 0))))
 
 
 # ----------------------------------------------------------------------------- open-loop replay (calibration)
 def replay_open_loop(episode: Episode, es: EpisodeScenario, p_cmd, R_cmd):
     """Replay logged flange targets (T, 3) m / (T, 3, 3) open loop on the plant of ``es``;
     returns the noise-free flange wrenches (T, 6) (flange axes, N, N·m) the sensor would
-    read at each step's start (the last substep of the previous period) and the tilt (T,) rad."""
+    read at each step's start (the last substep of the previous period, through the
+    sensor's low-pass when ``episode.base.ft_lowpass_hz > 0``) and the tilt (T,) rad."""
     model = episode.model
     sa = plant_arrays(episode, es)
     m = _plant_model(model, sa, es.mass_scale)
     carry, flange0 = _plant_init(model, m, sa)
+    lp = _lowpass_weights(episode.base, model.substeps)
 
     def body(c, tgt):
-        carry, flange = c
-        carry, out = _period(model, m, sa.kernel, carry, tgt)
+        carry, reading = c
+        carry, out = _period(model, m, sa.kernel, carry, tgt, reading, lp)
         R_o = spatial.quat_to_matrix(carry[0].qpos[3:7])
-        return (carry, out["flange"]), (flange, kernel.tilt_angle(R_o))
+        return (carry, out["reading"]), (reading, kernel.tilt_angle(R_o))
 
     _, (W, tilt) = jax.lax.scan(body, (carry, flange0), (jnp.asarray(p_cmd), jnp.asarray(R_cmd)))
     return W, tilt

@@ -9,10 +9,11 @@ import pytest
 from cupjax import calibrate as CAL
 from cupjax import rollout as R
 from cupjax import spatial
-from cupjax.sim import Scenario
+from cupjax.sim.sensor import NOISE_STD
 from cupjax.sim.scene import pivot_tilt_commands
 
-SC = Scenario.wood(physics_dt=0.002, control_dt=0.02, sensor_dt=0.002, robot_dt=0.002)
+# the main job's plant (sticky contact, 10 Hz F/T filter), short: 2 ms physics, 20 ms control
+SC = R.main_job_scenario(physics_dt=0.002, control_dt=0.02, sensor_dt=0.002, robot_dt=0.002)
 
 
 @pytest.fixture(scope="module")
@@ -23,6 +24,12 @@ def log_and_episode():
     P, Rm = jnp.asarray(p), spatial.quat_to_matrix(jnp.asarray(q))
     clean = CAL.simulate_log(ep, R.episode_scenario(**truth), P, Rm, noise=False)
     noisy = CAL.simulate_log(ep, R.episode_scenario(**truth), P, Rm, noise=True, seed=0)
+    # one compiled replay serves both logs: the noisy one is the clean one plus the
+    # noise of one (filtered) reading
+    sd = R.reading_noise_std(SC)
+    assert np.all(sd < 0.5 * np.asarray(NOISE_STD))
+    r = np.asarray(noisy.W - clean.W) / sd
+    assert 0.8 < float(np.std(r)) < 1.2 and abs(float(np.mean(r))) < 0.3
     return ep, clean, noisy, truth
 
 
@@ -61,3 +68,28 @@ def test_fit_cup_model_lowers_held_out_error():
     after = np.sum((r.fitted_test / norm) ** 2)
     assert after < before  # held-out (never used in the fit) normalised error decreases
     assert np.all(np.isfinite(r.correction)) and r.history[-1] <= r.history[0]
+
+
+def test_replay_reads_what_the_c_plant_sensor_reads(log_and_episode):
+    """The MJX replay's noise-free readings — sticky contact, the sensor's 10 Hz low-pass —
+    equal the C-engine plant's sensor (its noise switched off) under the same targets."""
+    from cupjax.sim.plant import MujocoPlant
+    from cupjax.sim.sensor import FTSensorModel
+
+    ep, clean, _, truth = log_and_episode
+    plant = MujocoPlant(SC.replace(table_offset=truth["table_offset"], cup_stiffness_scale=truth["stiffness_scale"]),
+                        settle=0.04)
+    plant._sensor = FTSensorModel(seed=0, std=np.zeros(6))
+    plant._sensor.tare(plant._sensor.bias)
+    plant._ft_lp = None
+    plant._emit_ft()  # restart the filter on a noise-free sample
+    q = np.asarray(spatial.matrix_to_quat(clean.R))
+    W = []
+    for k in range(clean.W.shape[0]):
+        W.append(plant.ft.read().wrench)
+        assert plant.robot.command(np.asarray(clean.p[k]), q[k])
+        plant.advance(SC.control_dt)
+    W = np.asarray(W)
+    err = np.abs(W - np.asarray(clean.W))
+    assert np.ptp(W[:, 4]) > 0.01  # the readings change along the tilt (N·m) …
+    assert np.all(err <= np.r_[[2e-3] * 3, [1e-4] * 3]), err.max(0)  # … identically in both engines

@@ -13,6 +13,7 @@ from cupjax.sim import cup_truth as ct
 from cupjax.sim import mjx_plant as M
 from cupjax.sim import sensor as S
 from cupjax.sim.plant import MujocoPlant
+from cupjax.rollout import main_job_scenario
 from cupjax.sim.scene import Scenario, pivot_tilt_commands
 
 P = ct.CupTruthParams()
@@ -129,7 +130,11 @@ def test_unsealed_cup_only_pushes():
 # ----------------------------------------------------------------------------- engines
 @pytest.fixture(scope="module")
 def tilt_runs():
-    sc = Scenario.wood()
+    """A scripted open-loop 60° tilt on the main job's plant (sticky contact: elliptic cones,
+    impratio 10) in both engines.  One compiled MJX function serves every MJX test here: the
+    ``jax.jvp`` of the whole rollout w.r.t. the table offset (its primal is the rollout)."""
+    sc = main_job_scenario()
+    assert sc.contact_cone == "elliptic" and sc.contact_impratio == 10.0
     Pc, Qc = pivot_tilt_commands(sc, np.radians(60), 60)
     plant = MujocoPlant(sc)
     c_tilt, speeds, margins = [], [], []
@@ -141,20 +146,26 @@ def tilt_runs():
         speeds.append(tr.block_speed)
         margins.append(tr.seal_margin)
     model = M.make_mjx_model(sc)
-    roll = jax.jit(M.mjx_rollout)
     sa = M.scenario_arrays(sc)
     cmd = M.commands_from_poses(Pc, Qc)
-    traj = roll(model, sa, cmd)
-    return dict(sc=sc, plant=plant, c_tilt=np.array(c_tilt), speeds=np.array(speeds), traj=traj, roll=roll,
-                model=model, sa=sa, cmd=cmd)
+
+    def traj_of(offset):
+        return M.mjx_rollout(model, dataclasses.replace(sa, table_offset=offset), cmd)
+
+    jvp = jax.jit(lambda o: jax.jvp(traj_of, (o,), (jnp.ones(()),)))
+    traj, dtraj = jvp(jnp.asarray(0.0))
+    return dict(sc=sc, plant=plant, c_tilt=np.array(c_tilt), speeds=np.array(speeds), traj=traj, dtraj=dtraj,
+                jvp=jvp)
 
 
 @pytest.mark.slow
 def test_engines_agree_over_60_degree_tilt(tilt_runs):
     c = np.degrees(tilt_runs["c_tilt"])
     m = np.degrees(np.asarray(tilt_runs["traj"].tilt))
-    assert np.max(np.abs(c - m)) < 0.1
-    assert 50 < c[-1] < 70  # the scripted open-loop tilt does tilt the block
+    # elliptic cones: the two engines' Newton solvers differ in detail (3.7e-4° measured;
+    # the pyramidal default agreed to 1e-13°, docs/plant.md)
+    assert np.max(np.abs(c - m)) < 0.01
+    assert 55 < c[-1] < 65  # the scripted open-loop tilt does tilt the block
     assert np.all(np.diff(c) > 0)
     assert bool(np.all(np.asarray(tilt_runs["traj"].sealed) == 1.0))
 
@@ -164,9 +175,8 @@ def test_quasi_static_and_no_warnings(tilt_runs):
     plant = tilt_runs["plant"]
     assert all(v == 0 for v in plant.warnings().values()), plant.warnings()
     assert plant.truth().sealed and plant.seal_break_time is None
-    # speed of the block at the end of each control period: settled up to MuJoCo's
-    # soft-contact creep at the pivot corner (≈ 2.4 mm/s early in the tilt, i.e. ≈ 0.24 mm
-    # per period against ≈ 4 mm/period of commanded motion; docs/plant.md §5)
+    # speed of the block at the end of each control period: settled (the sticky pivot
+    # creeps 0.2 mm over the whole tilt, against ≈ 4 mm/period of commanded motion)
     assert np.max(tilt_runs["speeds"]) < 3e-3
     # holding the last command for another period changes the tilt by < 0.05°
     before = plant.truth().tilt
@@ -176,18 +186,15 @@ def test_quasi_static_and_no_warnings(tilt_runs):
 
 @pytest.mark.slow
 def test_mjx_forward_derivative_matches_finite_differences(tilt_runs):
-    model, sa, cmd, roll = tilt_runs["model"], tilt_runs["sa"], tilt_runs["cmd"], tilt_runs["roll"]
-
-    def final_tilt(offset):
-        return M.mjx_rollout(model, dataclasses.replace(sa, table_offset=offset), cmd).tilt[-1]
-
-    _, d = jax.jit(lambda o: jax.jvp(final_tilt, (o,), (jnp.ones(()),)))(jnp.asarray(0.0))
+    jvp = tilt_runs["jvp"]
+    d = float(tilt_runs["dtraj"].tilt[-1])
     h = 2e-4
-    tp = roll(model, dataclasses.replace(sa, table_offset=jnp.asarray(h)), cmd).tilt[-1]
-    tm = roll(model, dataclasses.replace(sa, table_offset=jnp.asarray(-h)), cmd).tilt[-1]
-    fd = (tp - tm) / (2 * h)
-    assert np.isfinite(float(d)) and abs(float(d)) > 1e-3
-    assert float(d) == pytest.approx(float(fd), rel=0.05)
+    fd = (float(jvp(jnp.asarray(h))[0].tilt[-1]) - float(jvp(jnp.asarray(-h))[0].tilt[-1])) / (2 * h)
+    assert np.isfinite(d) and abs(d) > 1e-3
+    assert d == pytest.approx(fd, rel=0.05)
+    # every tangent is finite (MJX's elliptic-cone solver takes sqrt(0) on idle contacts;
+    # cupjax.sim.mjx_plant makes its derivative 0 there)
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in tilt_runs["dtraj"])
 
 
 # ----------------------------------------------------------------------------- seal

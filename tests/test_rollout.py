@@ -1,5 +1,9 @@
-"""Closed-loop episodes on the MJX plant: vmap = loop, forward derivatives = finite differences,
-sharded = unsharded (2 host devices in a subprocess), the MJX loop vs the C-engine loop."""
+"""Closed-loop episodes on the MJX plant (the main job's sticky contact and F/T filter):
+vmap = loop, forward derivatives = finite differences, sharded = unsharded (2 host devices
+in a subprocess), the sensor filter's closed form = the C plant's recursion.
+
+Compile budget: one batched function (``rollout_batch``) and one single-episode function
+(the ``jax.jvp`` of ``rollout``, whose primal is the episode) serve every test here."""
 
 from __future__ import annotations
 
@@ -20,10 +24,20 @@ from cupjax import system as S
 from cupjax.controller import ControllerParams
 from cupjax.experiment import make_task
 from cupjax.plan import TiltPlan
-from cupjax.sim import Scenario
 
-# short, fast episodes: 5 ms physics, 20 ms control period, a 4° plan
-SC = Scenario.wood(physics_dt=0.002, control_dt=0.02, sensor_dt=0.002, robot_dt=0.002)
+# short, fast episodes on the main job's plant (sticky contact): 2 ms physics, 20 ms control
+# period, a 4° plan; the F/T low-pass scaled with the period (50 Hz: τ = 3.2 ms of 20 ms, as
+# the main job's 10 Hz is 16 ms of 100 ms — at 10 Hz this loop lags and the tilt falls back)
+SC = R.main_job_scenario(physics_dt=0.002, control_dt=0.02, sensor_dt=0.002, robot_dt=0.002, ft_lowpass_hz=50.0)
+
+
+def _same(a, b, name):
+    """vmap = loop = sharded: two compilations of one episode agree up to MJX's solver
+    tolerance (elliptic cones, Newton to 1e-10: measured ≤ 6e-7 N on readings of ~9 N),
+    so each field is compared to 1e-5 relative, 1e-6 of its largest value absolute; a
+    mixed-up batch would be off by the scenarios' differences (> 1e-3 rad of tilt)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6 * max(float(np.max(np.abs(b))), 1e-3), err_msg=name)
 
 
 def _setup(backend="interior", goal=4.0, settle_steps=2):
@@ -33,51 +47,91 @@ def _setup(backend="interior", goal=4.0, settle_steps=2):
     return params, R.make_episode(SC, params=params, settle_steps=settle_steps, settle=0.04)
 
 
-@pytest.fixture(scope="module")
-def setup():
-    return _setup()
-
-
 def _batch(n):
     rng = np.random.default_rng(1)
     return [R.episode_scenario(rng.uniform(-2e-3, 2e-3), rng.uniform(0, 6e-3), rng.uniform(0.8, 1.2),
                                rng.uniform(0.8, 1.2), 1.0, int(i)) for i in range(n)]
 
 
-def test_vmap_equals_python_loop(setup):
-    params, ep = setup
+def _x(es):
+    return jnp.stack([getattr(es, k) for k in R.SWEPT])
+
+
+@pytest.fixture(scope="module")
+def setup():
+    params, ep = _setup()
+    # the jvp of one episode w.r.t. the swept vector x (5,), noise on (a fixed key: the
+    # noise does not depend on x); its primal output is the episode itself
+    jvp = jax.jit(lambda x, key, v: jax.jvp(
+        lambda y: R.rollout(params, ep, R.EpisodeScenario(*(y[i] for i in range(5)), key)), (x,), (v,)))
     items = _batch(3)
+    # item 3: item 0's scenario with another noise seed
+    items.append(dataclasses.replace(items[0], key=jax.random.key_data(jax.random.PRNGKey(99))))
     tb = R.rollout_batch(params, ep, R.stack_scenarios(items), shard=False)
-    one = jax.jit(lambda e: R.rollout(params, ep, e))
-    for i, e in enumerate(items):
-        ti = one(e)
+    return params, ep, jvp, items, tb
+
+
+def test_sensor_filter_closed_form_equals_the_recursion():
+    base = R.main_job_scenario(physics_dt=0.001, control_dt=0.1, sensor_dt=0.002, robot_dt=0.004)
+    b_n, w = R._lowpass_weights(base, base.substeps)
+    a = 1.0 - np.exp(-2 * np.pi * base.ft_lowpass_hz * base.sensor_dt)
+    rng = np.random.default_rng(0)
+    x, y0 = rng.standard_normal((base.substeps, 6)), rng.standard_normal(6)
+    y = y0.copy()
+    for i in range(base.substeps):  # the C plant: one update per sensor sample (every 2nd step)
+        if (i + 1) % 2 == 0:
+            y = y + a * (x[i] - y)
+    np.testing.assert_allclose(b_n * y0 + w @ x, y, rtol=1e-12, atol=1e-14)
+    assert R._lowpass_weights(base.replace(ft_lowpass_hz=0.0), base.substeps) is None
+    # the std of one filtered reading: simulate the MA(1) noise through the filter
+    from cupjax.sim.sensor import FTSensorModel
+
+    m = FTSensorModel(seed=1, bias=np.zeros(6))
+    lp, out = np.zeros(6), []
+    a1 = 1.0 - np.exp(-2 * np.pi * base.ft_lowpass_hz * 0.001)
+    for k in range(60000):
+        lp = lp + a1 * (m.raw(np.zeros(6))[0] - lp)
+        if k > 200 and k % 50 == 0:
+            out.append(lp.copy())
+    sd = R.reading_noise_std(base.replace(sensor_dt=0.001))
+    np.testing.assert_allclose(np.std(out, axis=0), sd, rtol=0.08)
+    assert np.all(sd < 0.5 * R.reading_noise_std(base.replace(ft_lowpass_hz=0.0)))
+
+
+def test_vmap_equals_python_loop(setup):
+    params, ep, jvp, items, tb = setup
+    zero = jnp.zeros(5)
+    for i, e in enumerate(items[:3]):
+        ti, _ = jvp(_x(e), e.key, zero)
         for name, a, b in zip(ti._fields, ti, tb):
-            np.testing.assert_allclose(np.asarray(b[i]), np.asarray(a), rtol=1e-7, atol=1e-9, err_msg=name)
+            _same(b[i], a, name)
     # the episodes differ (the scenarios do), the block tilted, the seal held
     tilt = np.degrees(np.asarray(tb.tilt[:, -1]))
-    assert np.ptp(tilt) > 1e-3 and np.all(tilt > 1.0)
+    assert np.ptp(tilt[:3]) > 1e-3 and np.all(tilt > 1.0)
     assert np.all(np.asarray(tb.sealed) == 1.0)
+    assert np.all(np.asarray(tb.table_normal) > 0.1)  # the block stands on the table (elliptic rows read)
     # the controller read noisy wrenches: same scenario, another seed → another reading
-    e2 = dataclasses.replace(items[0], key=jax.random.key_data(jax.random.PRNGKey(99)))
-    assert not np.allclose(np.asarray(one(e2).wrench), np.asarray(tb.wrench[0]))
+    assert not np.allclose(np.asarray(tb.wrench[3]), np.asarray(tb.wrench[0]))
 
 
 def test_forward_derivatives_match_finite_differences(setup):
-    from cupjax.sensitivity import outcomes
+    params, ep, jvp, items, _ = setup
+    es = R.episode_scenario(0.0, 3e-3, 1.0, 1.0, 1.0, 0)
+    x0 = _x(es)
 
-    params, ep = setup
-    x0 = jnp.array([0.0, 3e-3, 1.0, 1.0, 1.0])
-    f = jax.jit(lambda x: outcomes(params, ep, x)[0])
-    jvp = jax.jit(lambda x, e: jax.jvp(lambda y: outcomes(params, ep, y)[0], (x,), (e,))[1])
-    # directional derivatives (one jvp each) along table offset (5 %) and stiffness scale:
-    # measured −3.31e-3 (jvp) vs −3.13e-3 rad (FD, h = 0.01): 6 % apart — the closed loop
-    # is only piecewise smooth (QP active sets), so the small stiffness term gets 10 %
+    def final(x):
+        return float(jvp(x, es.key, jnp.zeros(5))[0].tilt[-1])
+
+    # directional derivatives (one jvp each) along the table offset and the stiffness scale;
+    # the closed loop is only piecewise smooth (QP active sets): 5 % / 10 %
     for i, h, rel in ((0, 1e-4, 0.05), (3, 1e-2, 0.10)):
         e = jnp.zeros(5).at[i].set(1.0)
-        d = jvp(x0, e)
-        fd = (f(x0 + h * e) - f(x0 - h * e)) / (2 * h)
-        assert np.isfinite(float(d)) and abs(float(fd)) > 1e-4
-        assert float(d) == pytest.approx(float(fd), rel=rel, abs=1e-5)
+        tr, dtr = jvp(x0, es.key, e)
+        d = float(dtr.tilt[-1])
+        fd = (final(x0 + h * e) - final(x0 - h * e)) / (2 * h)
+        assert np.isfinite(d) and abs(fd) > 1e-4
+        assert d == pytest.approx(fd, rel=rel, abs=1e-5)
+        assert all(bool(jnp.all(jnp.isfinite(t))) for t in dtr)
 
 
 def test_bad_episode_inputs():
@@ -85,31 +139,34 @@ def test_bad_episode_inputs():
         R.make_episode(SC.replace(pad_thickness=1e-3), n_steps=3)
     with pytest.raises(ValueError, match="n_steps"):
         R.make_episode(SC)
+    with pytest.raises(ValueError, match="sensor_dt"):
+        R.make_episode(SC.replace(control_dt=0.006, sensor_dt=0.004), n_steps=3)
 
 
 _SHARD = textwrap.dedent("""
-    import os, json
+    import os, sys
     os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
     import jax, numpy as np
     import cupjax
-    sys_path = None
     from tests import test_rollout as T
     assert len(jax.devices()) == 2, jax.devices()
     params, ep = T._setup()
     es = T.R.stack_scenarios(T._batch(3))   # odd: padded to 4 over 2 devices
     a = T.R.rollout_batch(params, ep, es, shard=True)
-    b = T.R.rollout_batch(params, ep, es, shard=False)
-    d = max(float(np.max(np.abs(np.asarray(x, float) - np.asarray(y, float)))) for x, y in zip(a, b))
-    print(json.dumps(dict(diff=d, n=int(a.tilt.shape[0]), devices=len(jax.devices()))))
+    np.savez(sys.argv[1], devices=len(jax.devices()), **{k: np.asarray(v, float) for k, v in a._asdict().items()})
 """)
 
 
-def test_sharded_equals_unsharded_on_two_host_devices():
+def test_sharded_equals_unsharded_on_two_host_devices(setup, tmp_path):
+    _, _, _, _, tb = setup
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", PYTHONPATH=root)
-    out = subprocess.run([sys.executable, "-c", _SHARD], cwd=root, env=env, capture_output=True, text=True,
-                         timeout=900)
+    path = tmp_path / "sharded.npz"
+    out = subprocess.run([sys.executable, "-c", _SHARD, str(path)], cwd=root, env=env, capture_output=True,
+                         text=True, timeout=900)
     assert out.returncode == 0, out.stderr[-3000:]
-    r = json.loads(out.stdout.strip().splitlines()[-1])
-    assert r["devices"] == 2 and r["n"] == 3
-    assert r["diff"] < 1e-9
+    z = np.load(path)
+    assert int(z["devices"]) == 2 and z["tilt"].shape[0] == 3
+    # the sharded batch (2 devices, another process) equals the unsharded one (1 device, here)
+    for k, v in tb._asdict().items():
+        _same(z[k], np.asarray(v)[:3], k)

@@ -19,6 +19,9 @@ def main(
     tilt_deg: Annotated[float, tyro.conf.arg(help="simulated log: scripted tilt about the nominal pivot (deg)")] = 20.0,
     steps: Annotated[int, tyro.conf.arg(help="simulated log: control steps (count)")] = 20,
     block: Literal["wood", "metal"] = "wood",
+    plant_contact: Annotated[Literal["sticky", "soft"], tyro.conf.arg(
+        help="plant's block–table contact: sticky = the main job's (elliptic cones, impratio 10), soft = MuJoCo's pyramidal default")] = "sticky",
+    ft_lowpass_hz: Annotated[float, tyro.conf.arg(help="wrist sensor's on-board low-pass cut-off the log was read through (Hz; 0 = raw samples)")] = 10.0,
     iters: Annotated[int, tyro.conf.arg(help="Gauss–Newton iterations (count)")] = 8,
     seed: Annotated[int, tyro.conf.arg(help="sensor-noise seed of the simulated log")] = 0,
     out: Annotated[Path | None, tyro.conf.arg(help="save the calibrated parameters (SI) as an orbax checkpoint here")] = None,
@@ -37,11 +40,10 @@ def main(
 
     from cupjax import spatial
     from cupjax.calibrate import CalibrationLog, calibrate_scenario, save_calibration, simulate_log
-    from cupjax.rollout import episode_scenario, make_episode
-    from cupjax.sim import Scenario
+    from cupjax.rollout import episode_scenario, main_job_scenario, make_episode
     from cupjax.sim.scene import pivot_tilt_commands
 
-    base = Scenario.wood() if block == "wood" else Scenario.metal()
+    base = main_job_scenario(block, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz)
     truth = None
     if log is None:
         p, q = pivot_tilt_commands(base, np.radians(tilt_deg), steps)

@@ -20,6 +20,9 @@ def main(
     goal_deg: Annotated[float, tyro.conf.arg(help="final tilt angle (deg)")] = 20.0,
     rate_deg: Annotated[float, tyro.conf.arg(help="planned tilt per control step (deg/step)")] = 1.0,
     settle_steps: Annotated[int, tyro.conf.arg(help="extra control steps after the plan (count)")] = 3,
+    plant_contact: Annotated[Literal["sticky", "soft"], tyro.conf.arg(
+        help="plant's block–table contact: sticky = the main job's (elliptic cones, impratio 10), soft = MuJoCo's pyramidal default")] = "sticky",
+    ft_lowpass_hz: Annotated[float, tyro.conf.arg(help="wrist sensor's on-board low-pass cut-off (Hz; 0 = raw samples)")] = 10.0,
     rtol: Annotated[float, tyro.conf.arg(help="relative agreement tolerance vs finite differences (–)")] = 0.05,
     json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the result as JSON")] = False,
 ) -> int:
@@ -34,11 +37,10 @@ def main(
     from cupjax.controller import ControllerParams
     from cupjax.experiment import make_task
     from cupjax.plan import TiltPlan
-    from cupjax.rollout import SWEPT, default_cup_model, make_episode
+    from cupjax.rollout import SWEPT, default_cup_model, main_job_scenario, make_episode
     from cupjax.sensitivity import OUTCOMES, sensitivities
-    from cupjax.sim import Scenario
 
-    base = Scenario.wood() if block == "wood" else Scenario.metal()
+    base = main_job_scenario(block, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz)
     params = ControllerParams.make(make_task(base), default_cup_model(), TiltPlan.make(goal_deg=goal_deg, rate_deg=rate_deg),
                                    backend="interior")
     ep = make_episode(base, params=params, settle_steps=settle_steps)

@@ -31,6 +31,10 @@ def main(
     backend: Annotated[Literal["boxosqp", "interior"], tyro.conf.arg(help="QP backend")] = "boxosqp",
     dataset: Annotated[Path | None, tyro.conf.arg(help="cup dataset checkpoint; default: shipped data/cup_dataset, "
                                                        "else a synthetic one from the nominal cup law")] = None,
+    plant_contact: Annotated[Literal["sticky", "soft"], tyro.conf.arg(
+        help="plant's block–table contact: sticky = the main job's (elliptic cones, impratio 10, "
+             "solimp 0.99/0.9999/1 mm; pivot creep 0.2 mm over 60°), soft = MuJoCo's pyramidal default (4.7 mm)")] = "sticky",
+    ft_lowpass_hz: Annotated[float, tyro.conf.arg(help="wrist sensor's on-board low-pass cut-off (Hz; 0 = raw samples)")] = 10.0,
     no_noise: Annotated[bool, tyro.conf.arg(help="no sensor noise")] = False,
     seed: Annotated[int, tyro.conf.arg(help="seed of the random scenario draw")] = 0,
     out: Annotated[Path, tyro.conf.arg(help="results file (.npz); the PNG is written beside it")] = Path("sweep.npz"),
@@ -48,8 +52,7 @@ def main(
     from cupjax.controller import ControllerParams
     from cupjax.experiment import make_task
     from cupjax.plan import TiltPlan
-    from cupjax.rollout import default_cup_model, make_episode
-    from cupjax.sim import Scenario
+    from cupjax.rollout import default_cup_model, main_job_scenario, make_episode
 
     given = dict(table_offset=(table_offset_mm, 1e-3), pad=(pad_mm, 1e-3), mass_scale=(mass_scale, 1.0),
                  stiffness_scale=(stiffness_scale, 1.0), friction=(friction, 1.0))
@@ -62,8 +65,8 @@ def main(
         table = SW.grid_table(ranges, seeds)
     dt = physics_dt_ms * 1e-3
     # the episode reads sensor and robot once per control period; keep their rates multiples of dt
-    base = (Scenario.wood if block == "wood" else Scenario.metal)(
-        physics_dt=dt, sensor_dt=dt, robot_dt=dt * max(1, round(0.004 / dt)))
+    base = main_job_scenario(block, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz,
+                             physics_dt=dt, sensor_dt=dt, robot_dt=dt * max(1, round(0.004 / dt)))
     cup = default_cup_model(dataset)
     plan = TiltPlan.make(goal_deg=goal_deg, rate_deg=rate_deg)
     params = ControllerParams.make(make_task(base), cup, plan, estimator=estimator, backend=backend)
@@ -77,7 +80,9 @@ def main(
                    batch=res["batch"], devices=res["devices"], backend=res["backend"],
                    seal_loss_fraction=float(np.mean(res["seal_lost"])),
                    median_abs_error_deg=float(np.median(err)), max_abs_error_deg=float(np.max(err)),
-                   goal_deg=goal_deg, out=str(path), plot=str(png))
+                   median_abs_est_error_deg=float(np.median(np.degrees(np.abs(res["est_error"])))),
+                   goal_deg=goal_deg, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz,
+                   out=str(path), plot=str(png))
     if json_out:
         print(json.dumps(summary, indent=2))
     else:

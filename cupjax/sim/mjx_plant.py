@@ -21,10 +21,19 @@ Differentiation: MJX's constraint solver iterates in a ``while_loop``, which JAX
 differentiate in **forward mode** only; use ``jax.jvp`` / ``jax.jacfwd`` with respect to
 the (few) scenario parameters (``jax.grad`` raises).  One Newton iteration (which MJX
 runs without the loop) was tried for reverse mode and gives wrong dynamics here.
+
+Elliptic friction cones (the main job's sticky contact) are supported by MJX as they are
+(same MJCF options, ``opt.cone``, ``opt.impratio``, per-geom solimp).  Their line search
+takes ``sqrt(|u_T|²)`` of every contact's tangential row, which is exactly 0 on contacts
+that are idle (the block's box–plane contacts not touching): the forward derivative of
+``sqrt`` there is ∞ · 0 = NaN and poisons every tangent.  :func:`make_mjx_model` therefore
+gives MJX's solver module a ``sqrt`` whose derivative is 0 at 0 (values unchanged; the
+tangent it multiplies is 0 there anyway) — ``_safe_solver_sqrt``.
 """
 
 from __future__ import annotations
 
+import types
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -103,10 +112,46 @@ class Trajectory(NamedTuple):
     block_speed: jnp.ndarray
 
 
+@jax.custom_jvp
+def _sqrt0(x):
+    """``sqrt`` with derivative 0 at x = 0 (instead of ∞), for MJX's elliptic-cone solver."""
+    return jnp.sqrt(x)
+
+
+@_sqrt0.defjvp
+def _sqrt0_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    y = jnp.sqrt(x)
+    pos = x > 0
+    return y, jnp.where(pos, 0.5 / jnp.where(pos, y, 1.0), 0.0) * dx
+
+
+class _JnpSqrt0(types.ModuleType):
+    """``jax.numpy`` with :func:`_sqrt0` as ``sqrt`` (everything else delegated)."""
+
+    sqrt = staticmethod(_sqrt0)
+
+    def __getattr__(self, name):
+        return getattr(jnp, name)
+
+
+def _safe_solver_sqrt() -> None:
+    """Make MJX's solver use :func:`_sqrt0` (idempotent).  Forward values are unchanged;
+    only the derivative at an exact 0 (idle elliptic contacts) goes from NaN to 0."""
+    from mujoco.mjx._src import solver
+
+    if not isinstance(solver.jp, _JnpSqrt0):
+        solver.jp = _JnpSqrt0("jax.numpy (cupjax: sqrt with derivative 0 at 0)")
+
+
 def make_mjx_model(sc: Scenario, settle: float = 0.3) -> MjxModel:
-    """Build the MJX model of a scenario's scene (outside jit).  ``settle`` (s) as in MujocoPlant."""
+    """Build the MJX model of a scenario's scene (outside jit).  ``settle`` (s) as in MujocoPlant.
+
+    The contact model (friction cone, impratio, solimp) is the scenario's; MJX supports
+    both cones.  Also makes the solver's ``sqrt`` forward-differentiable at 0 (module doc)."""
     from mujoco import mjx
 
+    _safe_solver_sqrt()
     mm = build_model(sc)
     m = mjx.put_model(mm, impl="jax")
     return MjxModel(m=m, substeps=sc.substeps, settle_steps=int(round(settle / sc.physics_dt)),
