@@ -290,9 +290,15 @@ def report_2(ctx, runs):
                  f"**{PAPER_METAL[0]:.2f}° ± {PAPER_METAL[1]:.2f}°** (10 runs)"])
     first = tilt_of(next(iter(runs.values()))) if runs else None
     figs = ctx.link(plot_tilt(first, ctx.fig("paper_metal_seed0.png"))) if first is not None and len(first.true_tilt) else ""
+    try:
+        from cupjax.experiment import controller_seal
+
+        seal = f" Controller seal model: `{controller_seal(ctx.cfg(block='metal'))}` (`TiltConfig.seal = {ctx.base.seal!r}`)."
+    except ImportError:
+        seal = ""
     return "\n".join([
         f"Goal {ctx.base.goal_deg:.0f}°; paper (hardware, 10 runs): **{PAPER_METAL[0]:.2f}° ± {PAPER_METAL[1]:.2f}°**"
-        " (actual final angle).",
+        f" (actual final angle).{seal}",
         "",
         table(["run", "final (truth)", "final (estimate)", "max \\|est. error\\|", "peak table normal", "peak cup force",
                "seal lost", "QP failures / steps", "final mode", "paper (hardware)"], rows),
@@ -634,9 +640,9 @@ def report_6(ctx, runs):
                    "held" if d["sealed_at_end"] else f"**broke** at t = {d['seal_break_time_s']:.2f} s"])
     lines += [
         "**(c) Lifting instead of tilting.** Static check: the cup wrench that holds the block level in the"
-        " air (no table force), against the controller's seal model (the paper's box, |f_z| ≤ 10 N,"
-        " |τ_y| ≤ 0.056 N·m) and the plant's true ring seal (V = 12 N, μ = 0.8, κ = 5.5 N); margin < 0 means"
-        " the seal breaks. Lift run: on the plant, the flange rises straight up 2 mm per 0.1 s from the start"
+        " air (no table force), against the paper's box seal bounds (|f_z| ≤ 10 N, |τ_y| ≤ 0.056 N·m) and the"
+        " plant cup's true ring seal (V = 12 N, μ = 0.8, κ = 5.5 N; the controller's seal model for the metal"
+        " block under `TiltConfig.seal = \"auto\"`); margin < 0 means the seal breaks. Lift run: on the plant, the flange rises straight up 2 mm per 0.1 s from the start"
         " pose (cup compressed 16 mm), no feedback.",
         "",
         table(["block", "weight", "holding wrench (C' axes)", "box-seal margin", "ring-seal margin",
