@@ -103,7 +103,8 @@ def run_sweep(params, episode, table: dict[str, np.ndarray], batch: int = 256, p
     """Run every row of ``table`` in batches of ``batch`` (the last one padded to a full
     batch so one compiled function serves all).  Returns the table plus per-episode
     ``final_tilt``, ``error`` (rad), ``seal_lost``, ``success``, ``peak_cup_force``,
-    ``peak_table_normal`` (N), ``min_margin`` (N), ``stopped`` and the summary numbers
+    ``peak_table_normal`` (N), ``min_margin`` (N), ``stopped``, ``est_error`` (rad, the
+    last estimate minus the truth it observed) and the summary numbers
     ``success_fraction``, ``scenarios``, ``seconds`` (wall, including compilation),
     ``compile_seconds`` (first batch), ``scenarios_per_s`` (after the first batch, or
     overall if there is one batch)."""
