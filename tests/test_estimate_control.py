@@ -146,3 +146,37 @@ def test_point_finger_only_pushes():
     X = S.deformation(task, tilted_pose(task, np.radians(5.0)), g_h)
     qp = _ctl_problem(task, "cup", 1.0, 5.0, g_h, CUP.wrench(X))
     assert bool(Q.solve(qp, b).ok)
+
+
+def test_closed_form_maps_match_autodiff():
+    """The closed-form J_X, gravity gradient and cup-wrench maps used by both QPs equal the
+    forward-mode-AD maps of cupjax.system at random poses (off the rest pose, large θ)."""
+    rng = np.random.default_rng(3)
+    for _ in range(4):
+        g_o = sp.retract(TASK.initial_object_pose(), jnp.asarray(rng.normal(size=6) * np.r_[[0.01] * 3, [0.4] * 3]))
+        g_h = sp.Pose(sp.so3_exp(jnp.asarray(rng.normal(size=3) * 0.5)), jnp.asarray(rng.normal(size=3) * 0.1))
+        X, J = E.deformation_and_jacobian(TASK, g_o, g_h)
+        np.testing.assert_allclose(X, S.deformation(TASK, g_o, g_h), atol=1e-13)
+        np.testing.assert_allclose(J, S.deformation_jacobian(TASK, g_o, g_h), atol=1e-12)
+        np.testing.assert_allclose(E.gravity_gradient6(TASK, g_o), S.gravity_gradient(TASK, g_o)[:6], atol=1e-13)
+        W = jnp.asarray(rng.normal(size=6))
+        M = rng.normal(size=(6, 6))
+        K = jnp.asarray(M @ M.T)
+        T_c, Kl = Ct._cup_wrench_maps(X, W, K)
+        np.testing.assert_allclose(T_c, S.cup_wrench_map(X), atol=1e-13)
+        np.testing.assert_allclose(Kl, S.contact_wrench_stiffness(X, W, K), atol=1e-11)
+
+
+def test_builders_declare_one_sided_rows():
+    """QP.sides of both builders matches their bounds (one-sided rows really have an infinite
+    other side), and the interior point gives the same answer without the declaration."""
+    args, _, _ = _est_problem("energy")
+    qp, _, _ = E.estimation_qp(*args)
+    l, u = np.asarray(qp.l), np.asarray(qp.u)
+    assert len(qp.sides) == l.size and set(qp.sides) == {"l", "b"}
+    for c, lo, hi in zip(qp.sides, l, u):
+        assert (c != "l" or np.isinf(hi)) and (c != "u" or np.isinf(lo))
+    b = Q.InteriorPointBackend()
+    x1 = Q.solve(qp, b).x
+    x2 = Q.solve(Q.replace(qp, sides=None), b).x
+    np.testing.assert_allclose(x1, x2, atol=1e-7 * float(np.max(np.abs(x2))))

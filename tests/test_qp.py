@@ -169,3 +169,37 @@ def test_boxosqp_no_false_infeasibility_when_no_bound_is_active():
         sol = Q.solve(qp, backend)
         assert int(sol.status) == Q.SOLVED
         np.testing.assert_allclose(sol.x, [-0.5, 1.0], atol=1e-6)
+
+
+def test_sides_checked_and_both_interior_modes_agree():
+    qp, data, _ = random_qp(5)
+    l, u = np.asarray(qp.l), np.asarray(qp.u)
+    sides = "".join("u" if np.isinf(a) else "l" if np.isinf(b) else "b" for a, b in zip(l, u))
+    x_ref = cvx_solve(*data)
+    declared = Q.QP.make(qp.P, qp.q, qp.A_eq, qp.b_eq, qp.C, qp.l, qp.u, qp.x_scale, qp.eq_rank, sides=sides)
+    for b in (Q.InteriorPointBackend(early_exit=True), Q.InteriorPointBackend(iters=30, early_exit=False)):
+        sol = Q.solve(declared, b)
+        assert int(sol.status) == Q.SOLVED
+        np.testing.assert_allclose(np.asarray(sol.x) / np.asarray(qp.x_scale), x_ref / np.asarray(qp.x_scale),
+                                   atol=1e-5)
+    with pytest.raises(ValueError, match="declares absent"):
+        Q.QP.make(qp.P, qp.q, qp.A_eq, qp.b_eq, qp.C, qp.l, qp.u, qp.x_scale, qp.eq_rank, sides="l" * len(sides))
+    with pytest.raises(ValueError, match="sides must be"):
+        Q.QP.make(qp.P, qp.q, qp.A_eq, qp.b_eq, qp.C, qp.l, qp.u, qp.x_scale, qp.eq_rank, sides="x")
+
+
+def test_scan_interior_point_grad_matches_finite_differences():
+    """The fixed-count scan (derivatives by unrolling) beside the default implicit ones."""
+    qp, _, _ = random_qp(4, n=6, me=2, mi=6, redundant=False)
+    w = jnp.linspace(0.5, 1.5, qp.n)
+
+    def f(theta, backend):
+        p = Q.QP(qp.P, qp.q + theta * w, qp.A_eq, qp.b_eq.at[0].add(0.3 * theta), qp.C, qp.l, qp.u,
+                 qp.x_scale, qp.eq_rank)
+        return jnp.sum(Q.solve(p, backend).x * w)
+
+    scan, implicit = Q.InteriorPointBackend(iters=30, early_exit=False), Q.InteriorPointBackend()
+    fd = (f(1e-5, scan) - f(-1e-5, scan)) / 2e-5
+    for b in (scan, implicit):
+        np.testing.assert_allclose(jax.grad(f)(0.0, b), fd, rtol=2e-3, atol=1e-8)
+        np.testing.assert_allclose(jax.jacfwd(f)(0.0, b), fd, rtol=2e-3, atol=1e-8)
