@@ -81,9 +81,11 @@ class ControllerParams:
     task: :class:`cupjax.task.Task`.  cup: a cup model with ``local_fit(W) -> (K, X)``
     (``cupjax.cup.LocalLinearCup`` or ``system.LinearCup``).  plan: :class:`TiltPlan`.
     est_weights / ctl_weights: QP weights.  max_hold: cycles to hold before STOP.
-    backoff: retreat distance on vacuum loss (m).  init_height: :func:`init` raises the
-    object's resting pose by the table height the first wrench implies
-    (:func:`initial_height`; cup finger only; static).  preload_lambda: (3 nc + 6,) the static
+    backoff: retreat distance on vacuum loss (m).  init_height: what :func:`init` does with
+    the height error Δz the first wrench implies (:func:`initial_height`; cup finger only;
+    static): "off" (nothing: the paper's method), "table" (the table is Δz higher: raise
+    the object's resting pose and the table) or "pad" (the cup sits Δz above the nominal
+    top face, e.g. on a foam pad: raise C' on the object).  preload_lambda: (3 nc + 6,) the static
     pivot equilibrium the preload servoes to (N, N·m; env forces in contact frames, λ_c at
     C').  preload_X: (6,) the cup model's deformation at that wrench (m, rad).
     preload_gain: fraction of the deformation error corrected per step (–).  max_preload:
@@ -110,7 +112,7 @@ class ControllerParams:
     ctl_backend: Any = field(default=None, metadata=dict(static=True))
     est_rank: int | None = field(default=None, metadata=dict(static=True))
     ctl_rank: int | None = field(default=None, metadata=dict(static=True))
-    init_height: bool = field(default=False, metadata=dict(static=True))
+    init_height: str = field(default="off", metadata=dict(static=True))
 
     @staticmethod
     def make(task: Task, cup: Any, plan: TiltPlan | None = None, *, estimator: str = "energy",
@@ -119,7 +121,7 @@ class ControllerParams:
              ctl_weights: _control.ControlWeights | None = None, max_hold: int = 5, backoff: float = 0.02,
              wrench_limit=(40.0, 40.0, 120.0, 2.0, 2.0, 2.0), preload_gain: float = 0.5,
              max_preload: int = 60, preload_margin: float = 0.8,
-             init_height: bool = False) -> "ControllerParams":
+             init_height: str = "off") -> "ControllerParams":
         """Build params (outside jit).  ``backend``: "boxosqp" (default, jaxopt BoxOSQP),
         "interior" (dense interior point, stops at convergence, implicit derivatives in both
         modes; "interior-fast" is the same), "interior-scan" (fixed 25 iterations, derivatives
@@ -132,6 +134,8 @@ class ControllerParams:
             raise ValueError(f"finger must be 'cup' or 'point', got {finger!r}")
         if not hasattr(cup, "local_fit"):
             raise TypeError(f"cup model {type(cup).__name__} has no local_fit(W) -> (K, X)")
+        if init_height not in INIT_HEIGHT_MODES:
+            raise ValueError(f"init_height must be one of {INIT_HEIGHT_MODES}, got {init_height!r}")
         if int(max_hold) < 0:
             raise ValueError(f"max_hold must be ≥ 0, got {max_hold}")
         if not (0.0 < float(preload_gain) <= 1.0) or int(max_preload) < 0 or not (0 < preload_margin <= 1):
@@ -159,7 +163,7 @@ class ControllerParams:
             est_backend=_backend(est_backend if est_backend is not None else backend),
             ctl_backend=_backend(ctl_backend if ctl_backend is not None else backend),
             est_rank=env_rank, ctl_rank=_control.control_eq_rank(task, 1, env_rank),
-            init_height=bool(init_height) and finger == "cup",
+            init_height=init_height if finger == "cup" else "off",
         )
 
 
@@ -222,7 +226,8 @@ class State(NamedTuple):
     mode: jnp.ndarray  # last mode (STOP / BACKOFF latch)
     R_h0: jnp.ndarray  # initial hand orientation
     anchors: jnp.ndarray  # (nc, 3) where the sticking contacts are (world)
-    table_z: jnp.ndarray  # table height (m, world): task.table_z + the initial height correction
+    table_z: jnp.ndarray  # table height (m, world): task.table_z (+ Δz with init_height="table")
+    oc_p: jnp.ndarray  # (3,) C' in the object frame (m): task.oc_p (+ Δz up with init_height="pad")
     est_warm: _qp.WarmStart
     ctl_warm: _qp.WarmStart
 
@@ -264,6 +269,7 @@ def _initial_forces(task: Task, g_o: Pose, X, W):
     return jnp.concatenate([f, lam_c])
 
 
+INIT_HEIGHT_MODES = ("off", "table", "pad")
 MAX_INIT_HEIGHT = 0.01  # m: larger measured height corrections are clipped (a wrong wrench, not a table)
 
 
@@ -279,8 +285,8 @@ def initial_height(params: ControllerParams, g_o: Pose, g_h: Pose, W) -> jnp.nda
 
 
 def init(params: ControllerParams, obs0: Observation, g_o0: Pose | None = None) -> State:
-    """Initial state: the object at ``g_o0`` (default: at rest on the table, raised by
-    :func:`initial_height` when ``params.init_height``), the hand at obs0."""
+    """Initial state: the object at ``g_o0`` (default: at rest on the table; see
+    ``ControllerParams.init_height`` for the height correction), the hand at obs0."""
     task = params.task
     g_o = task.initial_object_pose() if g_o0 is None else g_o0
     g_h = sp.pose_from_quat(obs0.p, obs0.q)
@@ -288,9 +294,16 @@ def init(params: ControllerParams, obs0: Observation, g_o0: Pose | None = None) 
     w_ok = jnp.all(jnp.isfinite(W)) & obs0.wrench_valid
     W = jnp.where(w_ok, W, jnp.zeros(6))
     dz = jnp.zeros((), g_o.p.dtype)
-    if params.init_height and g_o0 is None:
+    oc_p = task.oc_p
+    if params.init_height != "off" and g_o0 is None:
         dz = jnp.where(w_ok, initial_height(params, g_o, g_h, W), 0.0)
-        g_o = Pose(g_o.R, g_o.p + jnp.array([0.0, 0.0, 1.0]) * dz)
+        up = jnp.array([0.0, 0.0, 1.0]) * dz
+        if params.init_height == "table":
+            g_o = Pose(g_o.R, g_o.p + up)
+        else:
+            oc_p = oc_p + g_o.R.T @ up
+            dz = jnp.zeros_like(dz)
+            task = _qp.replace(task, oc_p=oc_p)
     X = S.deformation(task, g_o, g_h)
     lam = _initial_forces(task, g_o, X, W)
     n = _control.n_variables(task)
@@ -301,6 +314,7 @@ def init(params: ControllerParams, obs0: Observation, g_o0: Pose | None = None) 
         safe_p=obs0.p, safe_q=obs0.q, backoff_p=obs0.p, backoff_q=obs0.q,
         hold=jnp.asarray(0), t=jnp.asarray(0), preload=jnp.asarray(0), mode=jnp.asarray(RUN), R_h0=g_h.R,
         anchors=S.env_points_world(task, g_o), table_z=jnp.asarray(task.table_z + dz, g_o.p.dtype),
+        oc_p=jnp.asarray(oc_p, g_o.p.dtype),
         est_warm=_qp.WarmStart(jnp.zeros(6, f), jnp.zeros(m_est, f)),
         ctl_warm=_qp.WarmStart(jnp.zeros(n, f), jnp.zeros(_n_ctl_ineq(params), f)),
     ))
@@ -408,10 +422,9 @@ def preload_target(task: Task, cup, weights: _control.ControlWeights, margin: fl
     return lam, cup.local_fit(-lam[nf:])[1]
 
 
-def _preload_command(params: ControllerParams, X_knn, g_o: Pose, g_h: Pose) -> Pose:
+def _preload_command(params: ControllerParams, task: Task, X_knn, g_o: Pose, g_h: Pose) -> Pose:
     """One preload step: move the hand (object still) by ``preload_gain`` of the cup model's
     deformation error ``X_knn(W*) − X_knn(W)``; twist scaled onto v_bound."""
-    task = params.task
     dX = params.preload_gain * (params.preload_X - X_knn)
     Jh = S.deformation_jacobian(task, g_o, g_h)[:, 6:]
     v_h = jnp.linalg.solve(Jh, dX)
@@ -422,7 +435,7 @@ def _preload_command(params: ControllerParams, X_knn, g_o: Pose, g_h: Pose) -> P
 
 def step(params: ControllerParams, state: State, obs: Observation) -> tuple[State, Command, Info]:
     """One control cycle (pure).  Returns ``(new_state, command, info)``."""
-    task = _qp.replace(params.task, table_z=state.table_z)
+    task = _qp.replace(params.task, table_z=state.table_z, oc_p=state.oc_p)
     g_h_obs = sp.pose_from_quat(obs.p, obs.q)
     pose_ok = jnp.all(jnp.isfinite(obs.p)) & jnp.all(jnp.isfinite(obs.q)) & (jnp.linalg.norm(obs.q) > 0.5)
     g_h = _sel(pose_ok, g_h_obs, state.g_h_prev)
@@ -445,7 +458,7 @@ def step(params: ControllerParams, state: State, obs: Observation) -> tuple[Stat
     preloading = (state.t == 0) & (params.max_preload > 0) & infeasible & est_good
     g_h_cmd = ctl.g_h_cmd
     if params.finger == "cup":
-        g_h_cmd = _sel(preloading, _preload_command(params, X_knn, g_o, g_h), g_h_cmd)
+        g_h_cmd = _sel(preloading, _preload_command(params, task, X_knn, g_o, g_h), g_h_cmd)
     cmd_p, cmd_q = sp.pose_to_quat(g_h_cmd)
     ctl_ok = jnp.where(preloading, state.preload < params.max_preload, ctl.ok)
     good = est_good & ctl_ok & jnp.all(jnp.isfinite(cmd_p)) & jnp.all(jnp.isfinite(cmd_q))
@@ -475,7 +488,7 @@ def step(params: ControllerParams, state: State, obs: Observation) -> tuple[Stat
         backoff_p=backoff_p, backoff_q=backoff_q,
         hold=hold, t=jnp.where(run & ~preloading, state.t + 1, state.t),
         preload=state.preload + (run & preloading).astype(state.preload.dtype), mode=mode.astype(state.mode.dtype),
-        R_h0=state.R_h0, anchors=state.anchors, table_z=state.table_z,
+        R_h0=state.R_h0, anchors=state.anchors, table_z=state.table_z, oc_p=state.oc_p,
         est_warm=_sel(est.ok, est.solution.warm(), state.est_warm),
         ctl_warm=_sel(ctl.ok, ctl.solution.warm(), state.ctl_warm),
     ))

@@ -46,8 +46,9 @@ class TiltConfig:
         (Dex-Net ring model with the plant cup's identified parameters) or "auto" (box for the
         wooden cube; ring for the metal block, which only the ring's push-for-shear allowance
         can tilt: see docs/results.md §Metal block).
-    init_height: the controller corrects the block's resting height from the first wrench
-        (``controller.initial_height``: a table-height calibration; wrong for a pad).
+    init_height: what the controller does with the height error the first wrench implies
+        (``controller.initial_height``): "off" (the paper's method), "table" (a table-height
+        calibration) or "pad" (the cup sits that much above the top face).
     plant_contact: the plant's block–table contact model: "sticky" (elliptic friction cones,
         impratio 10, stiff solimp: the pivot edge creeps 0.2 mm over a 60° tilt) or "soft"
         (MuJoCo's pyramidal default of the original plant: 4.7 mm of creep).
@@ -73,7 +74,7 @@ class TiltConfig:
     cup_coords: str = "physical"
     plant_contact: str = "sticky"
     seal: str = "auto"
-    init_height: bool = False
+    init_height: str = "off"
 
 
 def make_scenario(cfg: TiltConfig):

@@ -341,7 +341,7 @@ def test_preload_servoes_then_tilts_the_heavy_block():
 def test_initial_height_recovers_a_raised_table():
     """With an exact cup model the first wrench says how far the table sits above nominal."""
     params = C.ControllerParams.make(TASK, CUP, TiltPlan.make(20.0, rate_deg=2.0, ramp_steps=2),
-                                     backend="interior", init_height=True)
+                                     backend="interior", init_height="table")
     g_h = start_hand()
     g0 = TASK.initial_object_pose()
     tilts = []
@@ -358,8 +358,17 @@ def test_initial_height_recovers_a_raised_table():
         assert int(info.est_status) == Q.SOLVED and abs(float(info.tilt)) < 2e-3
         tilts.append(float(info.tilt))
     np.testing.assert_allclose(tilts, tilts[0], atol=2e-4)
+    # "pad": the same Δz put on the cup's contact point (object frame), the object left alone
+    pad_task = dataclasses.replace(TASK, oc_p=TASK.oc_p + jnp.array([0.0, 0.0, 0.003]))
+    W_pad = CUP.wrench(S.deformation(pad_task, g0, g_h))
+    st = C.init(dataclasses.replace(params, init_height="pad"), observe(g_h, W_pad))
+    np.testing.assert_allclose(np.asarray(st.oc_p), np.asarray(pad_task.oc_p), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(st.g_o.p), np.asarray(g0.p), atol=1e-12)
+    np.testing.assert_allclose(float(st.table_z), float(TASK.table_z), atol=1e-12)
+    with pytest.raises(ValueError, match="init_height"):
+        C.ControllerParams.make(TASK, CUP, TiltPlan.make(5.0), backend="interior", init_height="both")
     # off by default: the nominal resting pose, whatever the wrench says
-    st = C.init(dataclasses.replace(params, init_height=False), observe(g_h, W))
+    st = C.init(dataclasses.replace(params, init_height="off"), observe(g_h, W))
     np.testing.assert_allclose(np.asarray(st.g_o.p), np.asarray(g0.p), atol=1e-12)
     # a wildly wrong wrench is clipped, not believed
     W_bad = CUP.wrench(S.deformation(TASK, sp.Pose(g0.R, g0.p + jnp.array([0, 0, 0.05])), g_h))

@@ -27,7 +27,7 @@ class ScenarioArgs:
     dataset: Annotated[Path | None, tyro.conf.arg(help="cup dataset checkpoint (SI); default: the shipped data/cup_dataset")] = None
     k: Annotated[int, tyro.conf.arg(help="neighbours of the local cup model")] = 20
     ft_lowpass_hz: Annotated[float, tyro.conf.arg(help="wrist sensor's on-board low-pass filter cut-off (Hz; 0 = raw 1 kHz samples)")] = 10.0
-    init_height: Annotated[bool, tyro.conf.arg(help="correct the block's resting height (m, world z) from the first wrench through the cup model: calibrates a table-height error (±2 mm → within 0.5°), wrong for a foam pad")] = False
+    init_height: Annotated[Literal["off", "table", "pad"], tyro.conf.arg(help="use the height error (mm) the first wrench implies through the cup model: off (the paper's method); table = the table is that much higher (raise block and table); pad = the cup sits that much above the top face (raise the cup's contact point on the block)")] = "off"
     seal: Annotated[Literal["auto", "box", "ring"], tyro.conf.arg(help="controller's seal limits: box = the paper's bounds (N, N·m), ring = Dex-Net ring with this cup's identified μ, V (N), r (m), κ (N); auto = box for wood, ring for metal")] = "auto"
 
     def config(self, **extra):
