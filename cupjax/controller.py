@@ -426,7 +426,7 @@ def _preload_command(params: ControllerParams, task: Task, X_knn, g_o: Pose, g_h
     """One preload step: move the hand (object still) by ``preload_gain`` of the cup model's
     deformation error ``X_knn(W*) − X_knn(W)``; twist scaled onto v_bound."""
     dX = params.preload_gain * (params.preload_X - X_knn)
-    Jh = S.deformation_jacobian(task, g_o, g_h)[:, 6:]
+    Jh = _estimate.deformation_and_jacobian(task, g_o, g_h)[1][:, 6:]  # closed form
     v_h = jnp.linalg.solve(Jh, dX)
     vb = params.ctl_weights.v_bound
     v_h = v_h / jnp.maximum(jnp.max(jnp.abs(v_h) / vb), 1.0)
