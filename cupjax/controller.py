@@ -21,16 +21,16 @@ finite, both QPs are SOLVED and validated, and the command is finite.
   little and the first control QP reaches it; a heavy one (the metal block: ≈ 0.26 N·m
   about the pivot) needs millimetres of shear and tens of degrees of bending, far beyond
   one step's ``v_bound``, so the first control QP is infeasible.  While the control QP
-  is infeasible or unconverged at step 0 (not for an INVALID solve, nor a bad estimate) the step servoes the cup towards the deformation
-  ``preload_X = X_knn(W*)`` that the cup model says carries ``preload_lambda``
-  (λ*: a static equilibrium on the pivot with seal and friction margins, computed once
-  in :meth:`ControllerParams.make`; W* = −λ*_c, its wrench on the cup at rest):
-  ``ΔX = preload_gain · (X_knn(W*) − X_knn(W))`` — a secant step on the cup model's own
-  inverse map, so the servo converges where the *measured* wrench reaches W* even
-  though a single local stiffness extrapolates badly over such a large deformation —
-  then the hand twist that makes ΔX with the object still, scaled onto ``v_bound``.  The object rests on its whole bottom face meanwhile (the estimator's
-  table rows keep it from sinking).  The plan starts at the first feasible control QP;
-  more than ``max_preload`` preload steps count as bad steps.
+  is infeasible or unconverged at step 0 (not for an INVALID solve, nor a bad estimate)
+  the step servoes the cup towards ``preload_X`` (:func:`preload_target`: a recorded
+  sample whose wrench tips the object inside the seal, computed once in
+  :meth:`ControllerParams.make`): ``ΔX = preload_gain · (preload_X − X_knn(W))`` — a
+  secant step on the cup model's own inverse map, so the servo converges where the
+  *measured* wrench reaches the target's even though one local stiffness extrapolates
+  badly over such a deformation — then the hand twist that makes ΔX with the object
+  still, scaled onto ``v_bound``.  The object rests on its whole bottom face meanwhile
+  (the estimator's table rows keep it from sinking).  The plan starts at the first
+  feasible control QP; more than ``max_preload`` preload steps count as bad steps.
 * vacuum lost (``obs.sealed`` false) → BACKOFF (latched): stop tilting and retreat
   ``backoff`` (m) along the cup axis, away from the object, from the hand pose at
   the moment of the loss.
