@@ -458,7 +458,9 @@ def step(params: ControllerParams, state: State, obs: Observation) -> tuple[Stat
     preloading = (state.t == 0) & (params.max_preload > 0) & infeasible & est_good
     g_h_cmd = ctl.g_h_cmd
     if params.finger == "cup":
-        g_h_cmd = _sel(preloading, _preload_command(params, task, X_knn, g_o, g_h), g_h_cmd)
+        # only a preload step pays for the preload command (under vmap, cond becomes a select)
+        g_h_cmd = jax.lax.cond(preloading, lambda: _preload_command(params, task, X_knn, g_o, g_h),
+                               lambda: g_h_cmd)
     cmd_p, cmd_q = sp.pose_to_quat(g_h_cmd)
     ctl_ok = jnp.where(preloading, state.preload < params.max_preload, ctl.ok)
     good = est_good & ctl_ok & jnp.all(jnp.isfinite(cmd_p)) & jnp.all(jnp.isfinite(cmd_q))
