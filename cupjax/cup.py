@@ -385,22 +385,32 @@ def _smallest_k_scan(d: jnp.ndarray, k: int) -> jnp.ndarray:
     return jax.lax.fori_loop(0, k, body, (d, jnp.zeros(k, iota.dtype)))[1]
 
 
-def smallest_k(d: jnp.ndarray, k: int, chunk: int = 32) -> jnp.ndarray:
-    """Exact indices of the k smallest entries of ``d`` (n,), ascending (ties: any order).
+def smallest_k(d: jnp.ndarray, k: int, chunk: int = 64) -> jnp.ndarray:
+    """Exact indices of the k smallest entries of ``d`` (n,), ascending (ties: lowest index first).
 
-    Blocked: split ``d`` into chunks of ``chunk``; the k smallest entries lie in the k
-    chunks with the smallest minima (each chunk holding one of them has its minimum ≤ the
-    k-th smallest value, and at most k chunks can), so only those k·chunk candidates are
-    searched. Same set as ``jax.lax.top_k(-d, k)`` (up to ties).
+    A tournament over blocks: split ``d`` into chunks of ``chunk`` and keep each chunk's
+    minimum; each of the k rounds takes the chunk with the smallest minimum (one argmin
+    over n/chunk values), its smallest entry (one argmin over ``chunk``), removes that
+    entry and refreshes that chunk's minimum.  k rounds of a few small kernels instead of
+    the 2k full passes of a selection scan (XLA's CPU ``top_k``/sort is ~15× slower
+    still at n = 10⁴).  Same set as ``jax.lax.top_k(-d, k)`` (up to ties).
     """
     n = d.shape[-1]
-    if n <= 4 * k * chunk:
+    if n <= 4 * chunk:
         return _smallest_k_scan(d, k)
-    pad = (-n) % chunk
-    blocks = jnp.pad(d, (0, pad), constant_values=jnp.inf).reshape(-1, chunk)
-    ci = _smallest_k_scan(jnp.min(blocks, axis=-1), k)
-    j = _smallest_k_scan(blocks[ci].reshape(-1), k)
-    return ci[j // chunk] * chunk + j % chunk
+    blocks = jnp.pad(d, (0, (-n) % chunk), constant_values=jnp.inf).reshape(-1, chunk)
+
+    def body(i, carry):
+        blocks, cmin, idx = carry
+        c = jnp.argmin(cmin)
+        row = jax.lax.dynamic_index_in_dim(blocks, c, 0, keepdims=False)
+        j = jnp.argmin(row)
+        row = jnp.where(jnp.arange(chunk) == j, jnp.inf, row)
+        return (jax.lax.dynamic_update_index_in_dim(blocks, row, c, 0), cmin.at[c].set(jnp.min(row)),
+                idx.at[i].set((c * chunk + j).astype(idx.dtype)))
+
+    carry = (blocks, jnp.min(blocks, axis=-1), jnp.zeros(k, jnp.int32))
+    return jax.lax.fori_loop(0, k, body, carry)[2]
 
 
 class LocalFit(NamedTuple):
@@ -619,7 +629,10 @@ class LocalLinearCup:
             neg, idx = jax.lax.top_k(-d2, self.k)
             return idx, -neg
         flat = d2.reshape((-1, d2.shape[-1]))
-        idx = jax.vmap(lambda d: smallest_k(d, self.k))(flat).reshape(d2.shape[:-1] + (self.k,))
+        if flat.shape[0] == 1:  # one query (the control step): no batched gathers/scatters in the rounds
+            idx = smallest_k(flat[0], self.k).reshape(d2.shape[:-1] + (self.k,))
+        else:
+            idx = jax.vmap(lambda d: smallest_k(d, self.k))(flat).reshape(d2.shape[:-1] + (self.k,))
         return idx, jnp.take_along_axis(d2, idx, axis=-1)
 
     def _block(self, Wq: jnp.ndarray) -> LocalFit:

@@ -494,28 +494,90 @@ def _ip_loop(H, g, G, h, z, iters: int, tol: float, early_exit: bool):
     if not early_exit:
         (z, s, y, done, it), _ = jax.lax.scan(body, carry0, None, length=iters)
         return z, s, y, done, it
+    z, s, y, done, it, _ = _ip_while(H, g, G, h, z, iters, tol)
+    return z, s, y, done, it
+
+
+def _ip_while(H, g, G, h, z, iters: int, tol: float):
+    """The early-exit Mehrotra loop, written for few XLA kernels per iteration.
+
+    The iterate travels packed as one vector ``v = (z, s, y)`` and its residuals as one
+    ``r = (r_d, r_p) = K v + (g, −h)`` with the constant ``K = [[H, 0, Gᵀ], [G, I, 0]]``
+    (one matrix–vector product); they are computed once at the end of each iteration,
+    where they also serve as the finiteness test of the step, so the loop predicate is a
+    carried flag and the body needs no ``lax.cond``.  The residual norm and each
+    step-length ratio test (over ``s`` and ``y`` together) are one reduction each.
+    Returns (z, s, y, converged, iterations, max primal residual)."""
+    m, nz = G.shape
+    dt = H.dtype
+    s = jnp.maximum(h - G @ z, 1.0)
+    y = jnp.ones((m,), dt)
+    eye_n = jnp.eye(nz, dtype=dt)
+    eye = 1e-14 * eye_n
+    K = jnp.concatenate([jnp.concatenate([H, jnp.zeros((nz, m), dt), G.T], 1),
+                         jnp.concatenate([G, jnp.eye(m, dtype=dt), jnp.zeros((m, m), dt)], 1)], 0)
+    k0 = jnp.concatenate([g, -h])
+    floor = jnp.concatenate([jnp.full((nz,), -jnp.inf, dt), jnp.full((2 * m,), 1e-300, dt)])
+
+    def res(v):  # r, μ = sᵀy / m and max |r|: one variadic reduction for both norms
+        r = K @ v + k0
+        rmax, sy = jax.lax.reduce((jnp.abs(r), jnp.pad(v[nz:nz + m] * v[nz + m:], (0, nz))), (0.0, 0.0),
+                                  lambda p, q: (jnp.maximum(p[0], q[0]), p[1] + q[1]), (0,))
+        return r, sy / m, rmax
+
+    def ratio(v, dv):  # v + a dv ≥ 0 for a ≤ this (inf where dv ≥ 0)
+        return jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
 
     def cond(c):
-        z, s, y, done, it, prog = c
-        return (~done) & prog & (it < iters)
+        return (~c[3]) & c[5] & (c[4] < iters)
 
-    def body1(c):
-        z, s, y, done, it, prog = c
-        rd, rp, mu = residuals(z, s, y)
-        conv = converged(rd, rp, mu)
-        z2, s2, y2, upd = jax.lax.cond(conv, frozen, unfrozen, (z, s, y, rd, rp, mu, conv))
-        return z2, s2, y2, conv, it + upd.astype(it.dtype), conv | upd  # no progress: stop
+    def body(c):
+        v, r, mu, _, it, _ = c
+        s, y = v[nz:nz + m], v[nz + m:]
+        rd, rp = r[:nz], r[nz:]
+        w = y / s
+        M = H + (G.T * w[None, :]) @ G
+        L = jax.lax.linalg.cholesky(0.5 * (M + M.T) + eye, symmetrize_input=False)
+        Li = jax.lax.linalg.triangular_solve(L, eye_n, left_side=True, lower=True)
+        Minv = Li.T @ Li  # both Newton solves are then one product each
 
-    z, s, y, done, it, _ = jax.lax.while_loop(cond, body1, carry0 + (jnp.asarray(True),))
-    return z, s, y, done, it
+        def newton(rc):
+            dz = Minv @ (G.T @ ((rc - y * rp) / s) - rd)
+            ds = -rp - G @ dz
+            return dz, ds, -(rc + y * ds) / s
+
+        # predictor; its step length and μ_aff = (s + a ds)ᵀ(y + a dy) / m from one reduction
+        dz_a, ds_a, dy_a = newton(s * y)
+        a_s, a_y, c1, c2 = jax.lax.reduce(
+            (ratio(s, ds_a), ratio(y, dy_a), s * dy_a + ds_a * y, ds_a * dy_a), (jnp.inf, jnp.inf, 0.0, 0.0),
+            lambda p, q: (jnp.minimum(p[0], q[0]), jnp.minimum(p[1], q[1]), p[2] + q[2], p[3] + q[3]), (0,))
+        a_aff = jnp.minimum(1.0, jnp.minimum(a_s, a_y))
+        mu_aff = mu + a_aff * (c1 + a_aff * c2) / m
+        sigma = jnp.clip((mu_aff / jnp.maximum(mu, 1e-300)) ** 3, 0.0, 1.0)
+        dz, ds, dy = newton(s * y + ds_a * dy_a - sigma * mu)
+        a_s, a_y = jax.lax.reduce((ratio(s, ds), ratio(y, dy)), (jnp.inf, jnp.inf),
+                                  lambda p, q: (jnp.minimum(p[0], q[0]), jnp.minimum(p[1], q[1])), (0,))
+        a = 0.99 * jnp.minimum(1.0, jnp.minimum(a_s, a_y))
+        v2 = jnp.maximum(v + a * jnp.concatenate([dz, ds, dy]), floor)
+        r2, mu2, rmax2 = res(v2)
+        ok = jnp.isfinite(rmax2 + mu2)  # a non-finite step leaves the point unchanged and stops
+        v2, r2, mu2 = jnp.where(ok, v2, v), jnp.where(ok, r2, r), jnp.where(ok, mu2, mu)
+        conv = ok & (rmax2 < tol) & (mu2 < tol)
+        return v2, r2, mu2, conv, it + ok.astype(it.dtype), ok
+
+    v = jnp.concatenate([z, s, y])
+    r, mu, rmax = res(v)
+    c0 = (v, r, mu, (rmax < tol) & (mu < tol), jnp.asarray(0), jnp.asarray(True))
+    v, r, mu, conv, it, _ = jax.lax.while_loop(cond, body, c0)
+    return v[:nz], v[nz:nz + m], v[nz + m:], conv, it, jnp.max(jnp.abs(r[nz:]))
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
 def _ip_implicit(iters: int, tol: float, H, g, G, h, z0):
     """The early-exit interior point, differentiated implicitly (custom JVP: forward and,
-    through its linear transpose, reverse mode).  Returns (z, s, y, iterations as float)."""
-    z, s, y, _, it = _ip_loop(H, g, G, h, z0, iters, tol, True)
-    return z, s, y, it.astype(H.dtype)
+    through its linear transpose, reverse mode).  Returns (z, s, y, iterations, converged (both as float), max |primal residual|); the last three carry zero tangents."""
+    z, s, y, conv, it, rpmax = _ip_while(H, g, G, h, z0, iters, tol)
+    return z, s, y, it.astype(H.dtype), conv.astype(H.dtype), rpmax
 
 
 @_ip_implicit.defjvp
@@ -527,7 +589,7 @@ def _ip_implicit_jvp(iters, tol, primals, tangents):
     ``y/s`` are capped at 1e14 (an active row becomes an equality to 1e-14)."""
     H, g, G, h, z0 = primals
     dH, dg, dG, dh, _ = tangents
-    z, s, y, itf = _ip_implicit(iters, tol, H, g, G, h, z0)
+    z, s, y, itf, convf, rpmax = _ip_implicit(iters, tol, H, g, G, h, z0)
     w = jnp.minimum(y / s, 1e14)
     M = H + (G.T * w[None, :]) @ G
     M = 0.5 * (M + M.T) + 1e-14 * jnp.eye(H.shape[0], dtype=H.dtype)
@@ -537,7 +599,8 @@ def _ip_implicit_jvp(iters, tol, primals, tangents):
     dz = jax.scipy.linalg.cho_solve((L, True), -r1 + G.T @ (w * r2))
     dy = w * (G @ dz - r2)
     ds = r2 - G @ dz
-    return (z, s, y, itf), (dz, ds, dy, jnp.zeros_like(itf))
+    zero = jnp.zeros_like(itf)
+    return (z, s, y, itf, convf, rpmax), (dz, ds, dy, zero, zero, zero)
 
 
 def _interior_point(red: _Reduced, init: WarmStart | None, iters: int, tol: float, early_exit: bool = False):
@@ -550,14 +613,15 @@ def _interior_point(red: _Reduced, init: WarmStart | None, iters: int, tol: floa
         z = jnp.linalg.solve(H, -g)
         return z, jnp.zeros((mi,)), jnp.asarray(SOLVED), jnp.asarray(1)
     if early_exit:
-        z, s, y, itf = _ip_implicit(iters, tol, H, g, G, h, z)
+        z, s, y, itf, convf, rpmax = _ip_implicit(iters, tol, H, g, G, h, z)
         it = itf.astype(jnp.int32)
-        done = jnp.asarray(False)
+        conv = convf > 0.5
     else:
         z, s, y, done, it = _ip_loop(H, g, G, h, z, iters, tol, False)
-    rd, rp, mu = _ip_residuals(H, g, G, h, z, s, y)
-    conv = done | _ip_converged(rd, rp, mu, tol)
-    rp_bad = jnp.max(jnp.abs(rp)) > 1e3 * tol
+        rd, rp, mu = _ip_residuals(H, g, G, h, z, s, y)
+        conv = done | _ip_converged(rd, rp, mu, tol)
+        rpmax = jnp.max(jnp.abs(rp))
+    rp_bad = rpmax > 1e3 * tol
     status = jnp.where(conv, SOLVED, jnp.where(rp_bad, PRIMAL_INFEASIBLE, UNSOLVED))
     # OSQP sign: + upper active, − lower active
     nu_ = len(up)

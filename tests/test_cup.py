@@ -281,12 +281,18 @@ def test_blocked_knn_matches_top_k():
     from cupjax.cup import smallest_k
 
     rng = np.random.default_rng(12)
-    for n in (50, 3000):  # below and above the blocking threshold
+    for n in (50, 3000, 10_000):  # below and above the tournament threshold (3000: a padded last chunk)
         d = jnp.asarray(rng.exponential(size=n))
         ref = np.sort(np.asarray(jax.lax.top_k(-d, 20)[1]))
         got = np.asarray(jax.jit(lambda x: smallest_k(x, 20))(d))
         np.testing.assert_array_equal(np.sort(got), ref)
         assert np.all(np.diff(np.asarray(d)[got]) >= 0)  # ascending
+    # ties and several of the k smallest in one chunk: the values are the k smallest, no index twice
+    d = np.round(rng.exponential(size=3000), 1)
+    d[64:80] = -1.0
+    got = np.asarray(jax.jit(lambda x: smallest_k(x, 20))(jnp.asarray(d)))
+    assert len(set(got.tolist())) == 20
+    np.testing.assert_array_equal(d[got], np.sort(d)[:20])
     _, _, X, W = linear_data(rng, n=3000)
     ds = CupDataset(X, W + rng.normal(size=W.shape) * 0.01)
     q = jnp.asarray(W[:70] * 1.01)  # > one query block
