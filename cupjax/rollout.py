@@ -52,7 +52,7 @@ from cupjax.sim import sensor as _sensor
 from cupjax.sim.scene import Scenario
 
 __all__ = ["EpisodeScenario", "EpisodeTrajectory", "Episode", "make_episode", "episode_scenario",
-           "stack_scenarios", "rollout", "rollout_batch", "summarize", "synthetic_cup_dataset",
+           "stack_scenarios", "rollout", "rollout_batch", "place_batch", "summary_batch_fn", "summarize", "synthetic_cup_dataset",
            "default_cup_model", "replay_open_loop", "reading_noise_std", "main_job_scenario", "SWEPT"]
 
 #: the swept scenario parameters (names of :class:`EpisodeScenario` fields; SI)
@@ -116,12 +116,13 @@ def main_job_scenario(block: str = "wood", plant_contact: str | None = None, ft_
 
 
 def make_episode(base: Scenario | None = None, n_steps: int | None = None, params=None,
-                 settle_steps: int = 10, settle: float = 0.3) -> Episode:
+                 settle_steps: int = 10, settle: float = 0.3, solver: mjx_plant.MjxSolver | None = None) -> Episode:
     """Build the nominal MJX model once (outside jit).  ``base`` default: the main job's
     plant (:func:`main_job_scenario`: sticky contact, 10 Hz F/T filter).  ``n_steps``
     default: the plan's steps + ``settle_steps`` (as ``experiment.run_tilt``); ``settle``
     (s) before the loop.  The plant's contact model (cone, impratio, solimp) and the
-    sensor's low-pass come from ``base``."""
+    sensor's low-pass come from ``base``; ``solver``: MJX solver overrides
+    (:class:`~cupjax.sim.mjx_plant.MjxSolver`; None: the scene's, as the C plant)."""
     base = main_job_scenario() if base is None else base
     if base.pad_thickness != 0 or base.mass_scale != 1 or base.cup_stiffness_scale != 1:
         raise ValueError("make_episode: the base scenario must be nominal (no pad, scales 1); "
@@ -133,7 +134,8 @@ def make_episode(base: Scenario | None = None, n_steps: int | None = None, param
     if int(n_steps) < 1:
         raise ValueError(f"n_steps must be ≥ 1, got {n_steps}")
     _lowpass_weights(base, base.substeps)  # checks the sensor rate against the control period
-    return Episode(base, mjx_plant.make_mjx_model(base, settle=settle), int(n_steps), mjx_plant.scenario_arrays(base))
+    return Episode(base, mjx_plant.make_mjx_model(base, settle=settle, solver=solver), int(n_steps),
+                   mjx_plant.scenario_arrays(base))
 
 
 # ----------------------------------------------------------------------------- scenario → plant arrays
@@ -401,28 +403,44 @@ def _mesh():
     return Mesh(np.array(jax.devices()), ("batch",))
 
 
-def rollout_batch(params, episode: Episode, es: EpisodeScenario, noise: bool = True, shard: bool | None = None):
-    """``vmap`` of :func:`rollout` over the leading axis of ``es``, jitted; with several
-    local devices (or ``shard=True``) the batch is split over a 1-D mesh of
-    ``jax.devices()`` (NamedSharding, axis "batch"; padded to a multiple of the device
-    count, the padding dropped from the result).  Returns an :class:`EpisodeTrajectory`
-    with a leading batch axis."""
+def place_batch(params, es: EpisodeScenario, shard: bool | None = None):
+    """Put a batch on the devices: with several local devices (or ``shard=True``) ``es`` is
+    split over a 1-D mesh of ``jax.devices()`` (NamedSharding, axis "batch"; padded with
+    repeats of its last row to a multiple of the device count) and ``params`` replicated.
+    Returns ``(params, es, n)``, n the batch size before padding."""
     n = int(jax.tree.leaves(es)[0].shape[0])
     ndev = len(jax.devices())
     shard = ndev > 1 if shard is None else shard
-    fn = _batched_fn(episode, noise)
     if not shard:
-        return fn(params, es)
+        return params, es, n
     from jax.sharding import NamedSharding, PartitionSpec as P
 
     pad = (-n) % ndev
     if pad:
         es = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), es)
     mesh = _mesh()
-    es = jax.device_put(es, NamedSharding(mesh, P("batch")))
-    params = jax.device_put(params, NamedSharding(mesh, P()))
-    out = fn(params, es)
-    return jax.tree.map(lambda x: x[:n], out) if pad else out
+    return jax.device_put(params, NamedSharding(mesh, P())), jax.device_put(es, NamedSharding(mesh, P("batch"))), n
+
+
+def rollout_batch(params, episode: Episode, es: EpisodeScenario, noise: bool = True, shard: bool | None = None):
+    """``vmap`` of :func:`rollout` over the leading axis of ``es``, jitted; with several
+    local devices (or ``shard=True``) the batch is split over a 1-D mesh of
+    ``jax.devices()`` (:func:`place_batch`; the padding dropped from the result).  Returns
+    an :class:`EpisodeTrajectory` with a leading batch axis."""
+    params, es, n = place_batch(params, es, shard)
+    out = _batched_fn(episode, noise)(params, es)
+    return jax.tree.map(lambda x: x[:n], out) if int(out.tilt.shape[0]) != n else out
+
+
+def summary_batch_fn(episode: Episode, noise: bool, goal: float, tol: float):
+    """``jit`` of :func:`summarize` ∘ ``vmap(rollout)``: ``fn(params, es) -> dict`` of
+    per-episode numbers (:func:`summarize`), so only those leave the device (a sweep
+    needs no trajectories).  Built once per (episode, noise, goal, tol); place the batch
+    with :func:`place_batch` first; ``fn.lower(params, es).compile()`` separates the
+    compilation from the runs."""
+    return episode_fn("summary_batch", episode, (bool(noise), float(goal), float(tol)),
+                      lambda: jax.jit(lambda p, e: summarize(
+                          jax.vmap(lambda x: rollout(p, episode, x, noise))(e), goal, tol)))
 
 
 _FN_CACHE: dict = {}

@@ -100,21 +100,29 @@ def _scenarios(table: dict, idx: np.ndarray):
 
 def run_sweep(params, episode, table: dict[str, np.ndarray], batch: int = 256, progress: bool = True,
               noise: bool = True, tol_deg: float = 1.0) -> dict:
-    """Run every row of ``table`` in batches of ``batch`` (the last one padded to a full
-    batch so one compiled function serves all).  Returns the table plus per-episode
-    ``final_tilt``, ``error`` (rad), ``seal_lost``, ``success``, ``peak_cup_force``,
-    ``peak_table_normal`` (N), ``min_margin`` (N), ``stopped``, ``est_error`` (rad, the
-    last estimate minus the truth it observed) and the summary numbers
-    ``success_fraction``, ``scenarios``, ``seconds`` (wall, including compilation),
-    ``compile_seconds`` (first batch), ``scenarios_per_s`` (after the first batch, or
-    overall if there is one batch)."""
+    """Run every row of ``table`` in batches of ``batch`` episodes (rounded up to a multiple
+    of the device count; the last batch padded with repeats so one compiled function serves
+    all).  The batched function (``rollout.summary_batch_fn``: per-episode summaries only
+    leave the device) is compiled ahead of the runs (``lower().compile()``), then every
+    batch is dispatched before the previous one's numbers are fetched, so the device does
+    not wait on the host between batches.
+
+    Returns the table plus per-episode ``final_tilt``, ``error`` (rad), ``seal_lost``,
+    ``success``, ``peak_cup_force``, ``peak_table_normal`` (N), ``min_margin`` (N),
+    ``stopped``, ``est_error`` (rad, the last estimate minus the truth it observed) and the
+    summary numbers ``success_fraction``, ``scenarios``, ``seconds`` (wall, all of it),
+    ``compile_seconds`` (tracing + compiling, or loading it from the persistent cache),
+    ``run_seconds`` (every batch, after compiling) and ``scenarios_per_s`` (scenarios /
+    run_seconds: the steady state after compilation)."""
     import jax
 
-    from cupjax.rollout import rollout_batch, summarize
+    from cupjax.rollout import place_batch, summary_batch_fn
 
     table = _check({k: np.asarray(v) for k, v in table.items()})
     n = len(table["seed"])
+    ndev = len(jax.devices())
     batch = max(1, min(int(batch), n))
+    batch = -(-batch // ndev) * ndev
     goal = float(params.plan.goal)
     out: dict[str, list] = {}
     bar = None
@@ -123,29 +131,40 @@ def run_sweep(params, episode, table: dict[str, np.ndarray], batch: int = 256, p
 
         bar = tqdm(total=n, desc="sweep", unit="scen")
     t0 = time.perf_counter()
-    t_first = None
-    for s in range(0, n, batch):
-        idx = np.arange(s, s + batch)
-        idx = np.minimum(idx, n - 1)  # pad the last batch with repeats
-        keep = min(batch, n - s)
-        tr = rollout_batch(params, episode, _scenarios(table, idx), noise=noise)
-        summ = jax.device_get(summarize(tr, goal, np.radians(tol_deg)))
-        for k, v in summ.items():
+    fn = summary_batch_fn(episode, noise, goal, float(np.radians(tol_deg)))
+
+    def batch_at(s):
+        idx = np.minimum(np.arange(s, s + batch), n - 1)  # pad the last batch with repeats
+        p, es, _ = place_batch(params, _scenarios(table, idx))
+        return p, es, min(batch, n - s)
+
+    p0, es0, _ = batch_at(0)
+    compiled = fn.lower(p0, es0).compile()
+    t1 = time.perf_counter()
+    pending = []
+
+    def collect():
+        keep, summ = pending.pop(0)
+        for k, v in jax.device_get(summ).items():
             out.setdefault(k, []).append(np.asarray(v)[:keep])
-        if t_first is None:
-            t_first = time.perf_counter() - t0
         if bar is not None:
             bar.update(keep)
+
+    for s in range(0, n, batch):
+        p, es, keep = (p0, es0, min(batch, n)) if s == 0 else batch_at(s)
+        pending.append((keep, compiled(p, es)))  # asynchronous: returns before the batch has run
+        if len(pending) > 1:
+            collect()
+    while pending:
+        collect()
     if bar is not None:
         bar.close()
-    total = time.perf_counter() - t0
+    t2 = time.perf_counter()
     res = {k: np.concatenate(v) for k, v in out.items()}
     res.update({k: np.asarray(v) for k, v in table.items()})
-    after = n - batch
-    rate = after / (total - t_first) if after > 0 and total > t_first else n / total
-    res.update(success_fraction=float(np.mean(res["success"])), scenarios=int(n), seconds=float(total),
-               compile_seconds=float(t_first), scenarios_per_s=float(rate), goal=goal, batch=int(batch),
-               devices=len(jax.devices()), backend=jax.default_backend())
+    res.update(success_fraction=float(np.mean(res["success"])), scenarios=int(n), seconds=float(t2 - t0),
+               compile_seconds=float(t1 - t0), run_seconds=float(t2 - t1), scenarios_per_s=float(n / (t2 - t1)),
+               goal=goal, batch=int(batch), devices=ndev, backend=jax.default_backend())
     return res
 
 

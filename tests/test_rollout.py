@@ -170,3 +170,60 @@ def test_sharded_equals_unsharded_on_two_host_devices(setup, tmp_path):
     # the sharded batch (2 devices, another process) equals the unsharded one (1 device, here)
     for k, v in tb._asdict().items():
         _same(z[k], np.asarray(v)[:3], k)
+
+
+def test_early_exit_line_search_equals_mjx_scan():
+    """``mjx_plant._while_loop_early`` (the line search's loop as a while_loop, so a vmapped
+    batch stops once every member is done) returns exactly what MJX's scan-based loop
+    returns, batched or not, with the cap binding or not, and forward-differentiates."""
+    from cupjax.sim import mjx_plant as M
+
+    def scan(cond_fun, body_fun, init_val, max_iter):  # mujoco-mjx 3.17's solver._while_loop_scan
+        def _iter(val):
+            nxt = body_fun(val)
+            return nxt, cond_fun(nxt)
+
+        def _fun(tup, it):
+            val, c = tup
+            return jax.lax.cond(c, _iter, lambda v: (v, False), val), it
+
+        return jax.lax.scan(_fun, (init_val, cond_fun(init_val)), None, length=max_iter)[0][0]
+
+    def cond(v):
+        return v[0] < v[1]
+
+    def body(v):
+        return (v[0] * 1.7 + 0.3, v[1])
+
+    x = jnp.array([0.1, 1.0, 5.0, 40.0, 1e4])  # 0 … many iterations; the cap (6) binds for the small ones
+    lim = jnp.full_like(x, 900.0)
+    a = jax.vmap(lambda s, t: M._while_loop_early(cond, body, (s, t), 6))(x, lim)
+    b = jax.vmap(lambda s, t: scan(cond, body, (s, t), 6))(x, lim)
+    np.testing.assert_array_equal(np.asarray(a[0]), np.asarray(b[0]))
+    for xi, ai in zip(np.asarray(x), np.asarray(a[0])):  # the plain loop
+        v, n = float(xi), 0
+        while v < 900.0 and n < 6:
+            v, n = v * 1.7 + 0.3, n + 1
+        assert ai == pytest.approx(v, rel=1e-15)
+    one = M._while_loop_early(cond, body, (jnp.asarray(2.0), jnp.asarray(900.0)), 6)
+    assert float(one[0]) == float(scan(cond, body, (jnp.asarray(2.0), jnp.asarray(900.0)), 6)[0])
+    # forward mode through the early-exit loop: d/dx0 of 6 affine steps = 1.7^n
+    f = lambda s: M._while_loop_early(cond, body, (s, jnp.asarray(900.0)), 6)[0]  # noqa: E731
+    y, dy = jax.jvp(f, (jnp.asarray(2.0),), (jnp.asarray(1.0),))
+    n = 0
+    v = 2.0
+    while v < 900.0 and n < 6:
+        v, n = v * 1.7 + 0.3, n + 1
+    assert float(y) == pytest.approx(v) and float(dy) == pytest.approx(1.7**n)
+
+
+def test_mjx_solver_settings():
+    from cupjax.sim import mjx_plant as M
+    from cupjax.sim.scene import build_model
+
+    mm = build_model(SC)
+    M.MjxSolver(ls_iterations=14, tolerance=1e-8).apply(mm)
+    assert (mm.opt.iterations, mm.opt.ls_iterations, mm.opt.tolerance) == (50, 14, 1e-8)  # iterations: the scene's
+    for bad in (dict(iterations=0), dict(ls_iterations=-1), dict(tolerance=0.0)):
+        with pytest.raises(ValueError, match="MjxSolver"):
+            M.MjxSolver(**bad).apply(mm)

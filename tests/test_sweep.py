@@ -42,8 +42,12 @@ def test_sweep_verb_json_npz_png(tmp_path, capsys):
               backend="interior", out=out, json_out=True)
     assert rc == 0
     s = json.loads(capsys.readouterr().out)
-    for k in ("success_fraction", "scenarios", "seconds", "scenarios_per_s"):
+    for k in ("success_fraction", "scenarios", "seconds", "scenarios_per_s", "compile_seconds", "run_seconds"):
         assert k in s
+    # compilation is timed apart: the rate is the runs' (2 batches of 3) after compiling
+    assert s["seconds"] >= s["compile_seconds"] + s["run_seconds"] - 1e-6
+    assert s["scenarios_per_s"] == pytest.approx(4 / s["run_seconds"])
+    assert s["mjx_solver"] == dict(iterations=50, ls_iterations=20, tolerance=1e-10)  # the C plant's, by default
     assert s["scenarios"] == 4 and 0.0 <= s["success_fraction"] <= 1.0
     z = np.load(out)
     assert z["error"].shape == (4,) and z["final_tilt"].shape == (4,)

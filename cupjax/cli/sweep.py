@@ -35,6 +35,9 @@ def main(
         help="plant's block–table contact: sticky = the main job's (elliptic cones, impratio 10, "
              "solimp 0.99/0.9999/1 mm; pivot creep 0.2 mm over 60°), soft = MuJoCo's pyramidal default (4.7 mm)")] = "sticky",
     ft_lowpass_hz: Annotated[float, tyro.conf.arg(help="wrist sensor's on-board low-pass cut-off (Hz; 0 = raw samples)")] = 10.0,
+    mjx_iterations: Annotated[int | None, tyro.conf.arg(help="MJX Newton iterations cap (count; default: the scene's 50, as the C plant)")] = None,
+    mjx_ls_iterations: Annotated[int | None, tyro.conf.arg(help="MJX line-search iterations cap (count; default: the scene's 20; 8 diverges on this contact)")] = None,
+    mjx_tolerance: Annotated[float | None, tyro.conf.arg(help="MJX solver tolerance (–; default: the scene's 1e-10)")] = None,
     no_noise: Annotated[bool, tyro.conf.arg(help="no sensor noise")] = False,
     seed: Annotated[int, tyro.conf.arg(help="seed of the random scenario draw")] = 0,
     out: Annotated[Path, tyro.conf.arg(help="results file (.npz); the PNG is written beside it")] = Path("sweep.npz"),
@@ -70,24 +73,32 @@ def main(
     cup = default_cup_model(dataset)
     plan = TiltPlan.make(goal_deg=goal_deg, rate_deg=rate_deg)
     params = ControllerParams.make(make_task(base), cup, plan, estimator=estimator, backend=backend)
-    episode = make_episode(base, params=params, settle_steps=settle_steps)
+    from cupjax.sim.mjx_plant import MjxSolver
+
+    solver = MjxSolver(mjx_iterations, mjx_ls_iterations, mjx_tolerance)
+    episode = make_episode(base, params=params, settle_steps=settle_steps, solver=solver)
     res = SW.run_sweep(params, episode, table, batch=batch, progress=not json_out, noise=not no_noise)
     path = SW.save_sweep(res, out)
     png = SW.plot_sweep(res, path.with_suffix(".png"))
     err = np.degrees(np.abs(res["error"]))
     summary = dict(success_fraction=res["success_fraction"], scenarios=res["scenarios"], seconds=res["seconds"],
                    scenarios_per_s=res["scenarios_per_s"], compile_seconds=res["compile_seconds"],
+                   run_seconds=res["run_seconds"],
                    batch=res["batch"], devices=res["devices"], backend=res["backend"],
                    seal_loss_fraction=float(np.mean(res["seal_lost"])),
                    median_abs_error_deg=float(np.median(err)), max_abs_error_deg=float(np.max(err)),
                    median_abs_est_error_deg=float(np.median(np.degrees(np.abs(res["est_error"])))),
                    goal_deg=goal_deg, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz,
+                   mjx_solver=dict(iterations=int(episode.model.m.opt.iterations),
+                                   ls_iterations=int(episode.model.m.opt.ls_iterations),
+                                   tolerance=float(episode.model.m.opt.tolerance)),
                    out=str(path), plot=str(png))
     if json_out:
         print(json.dumps(summary, indent=2))
     else:
         print(f"{summary['scenarios']} scenarios in {summary['seconds']:.1f} s "
-              f"({summary['scenarios_per_s']:.2f} scenarios/s after compiling, first batch {summary['compile_seconds']:.1f} s)")
+              f"(compile {summary['compile_seconds']:.1f} s, then {summary['run_seconds']:.1f} s: "
+              f"{summary['scenarios_per_s']:.2f} scenarios/s)")
         print(f"  success (|final − goal| ≤ 1°, sealed)  {100 * summary['success_fraction']:.1f}%")
         print(f"  seal lost                             {100 * summary['seal_loss_fraction']:.1f}%")
         print(f"  |final − goal| median / max          {summary['median_abs_error_deg']:.2f}° / {summary['max_abs_error_deg']:.2f}°")

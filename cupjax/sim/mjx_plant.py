@@ -45,7 +45,7 @@ from cupjax import spatial
 from cupjax.sim import kernel
 from cupjax.sim.scene import Scenario, build_model
 
-__all__ = ["MjxModel", "ScenarioArrays", "Commands", "Trajectory", "make_mjx_model", "scenario_arrays",
+__all__ = ["MjxModel", "MjxSolver", "ScenarioArrays", "Commands", "Trajectory", "make_mjx_model", "scenario_arrays",
            "mjx_rollout", "commands_from_poses"]
 
 
@@ -144,15 +144,68 @@ def _safe_solver_sqrt() -> None:
         solver.jp = _JnpSqrt0("jax.numpy (cupjax: sqrt with derivative 0 at 0)")
 
 
-def make_mjx_model(sc: Scenario, settle: float = 0.3) -> MjxModel:
-    """Build the MJX model of a scenario's scene (outside jit).  ``settle`` (s) as in MujocoPlant.
+@dataclass(frozen=True)
+class MjxSolver:
+    """MJX constraint-solver settings (MuJoCo ``<option>``): Newton ``iterations`` (count),
+    line-search ``ls_iterations`` (count) and ``tolerance`` (–).  ``None`` fields keep the
+    scene's (``scene.build_model``: 50, 20, 1e-10 — the C plant's).
+
+    Under ``vmap`` MJX's line search runs all ``ls_iterations`` for every scenario (its
+    early exit is a ``lax.cond``, which becomes a select), so the cap costs time on every
+    solver iteration; it must not bind, though: with this scene's stiff sticky contact a
+    cap of 8 line-search iterations makes the scripted 60° tilt diverge (docs/sweeps.md)."""
+
+    iterations: int | None = None
+    ls_iterations: int | None = None
+    tolerance: float | None = None
+
+    def apply(self, mm) -> None:
+        """Set the given fields on a ``mujoco.MjModel``'s ``opt`` (in place)."""
+        for k in ("iterations", "ls_iterations", "tolerance"):
+            v = getattr(self, k)
+            if v is None:
+                continue
+            if (k != "tolerance" and int(v) < 1) or (k == "tolerance" and not float(v) > 0):
+                raise ValueError(f"MjxSolver.{k} must be positive, got {v}")
+            setattr(mm.opt, k, int(v) if k != "tolerance" else float(v))
+
+
+def _while_loop_early(cond_fun, body_fun, init_val, max_iter):
+    """MJX's ``solver._while_loop_scan`` (at most ``max_iter`` bodies while ``cond_fun``
+    holds) as a ``while_loop``: the same values, but under ``vmap`` it stops once every
+    batch member is done instead of running all ``max_iter`` bodies as selects.  Forward
+    mode differentiates it; reverse mode (the reason MJX uses a scan) is out anyway: the
+    Newton loop around it is a ``while_loop``."""
+    def cond(v):
+        return (v[1] < max_iter) & cond_fun(v[0])
+
+    def body(v):
+        return body_fun(v[0]), v[1] + 1
+
+    return jax.lax.while_loop(cond, body, (init_val, jnp.asarray(0, jnp.int32)))[0]
+
+
+def _early_exit_line_search() -> None:
+    """Make MJX's line search exit early under ``vmap`` (:func:`_while_loop_early`; idempotent)."""
+    from mujoco.mjx._src import solver
+
+    if solver._while_loop_scan is not _while_loop_early:
+        solver._while_loop_scan = _while_loop_early
+
+
+def make_mjx_model(sc: Scenario, settle: float = 0.3, solver: MjxSolver | None = None) -> MjxModel:
+    """Build the MJX model of a scenario's scene (outside jit).  ``settle`` (s) as in MujocoPlant;
+    ``solver``: :class:`MjxSolver` overrides of the scene's solver settings (None: the C plant's).
 
     The contact model (friction cone, impratio, solimp) is the scenario's; MJX supports
     both cones.  Also makes the solver's ``sqrt`` forward-differentiable at 0 (module doc)."""
     from mujoco import mjx
 
     _safe_solver_sqrt()
+    _early_exit_line_search()
     mm = build_model(sc)
+    if solver is not None:
+        solver.apply(mm)
     m = mjx.put_model(mm, impl="jax")
     return MjxModel(m=m, substeps=sc.substeps, settle_steps=int(round(settle / sc.physics_dt)),
                     table_gid=mm.geom("table").id, block_gid=mm.geom("block").id, block_bid=mm.body("block").id)
