@@ -88,6 +88,34 @@ def test_config_validation_and_sampling():
     assert phi.max() > np.radians(40) and phi.max() <= cfg.bend  # bending beyond 40°
     assert np.abs(X[:, 5]).max() <= cfg.torsion and np.abs(X[:, :2]).max() <= cfg.shear
     assert SLIP_THRESHOLDS.shape == (6,)
+    with pytest.raises(ValueError, match="core_fraction"):
+        CollectConfig(core_fraction=1.5)
+    # the core mixture: about core_fraction of the samples inside the core box, the rest still wide
+    cfg = CollectConfig(core_fraction=0.6, core_shear=0.001, core_bend=np.radians(10.0))
+    X = sample_deformations(cfg, 20000, np.random.default_rng(1))
+    inside = (np.abs(X[:, :2]).max(1) <= cfg.core_shear) & (np.linalg.norm(X[:, 3:5], axis=1) <= cfg.core_bend)
+    # wide samples land in the core box with probability (1/3)² · (10/45) ≈ 0.025
+    assert abs(inside.mean() - (0.6 + 0.4 * (1 / 9) * (10 / 45))) < 0.015
+    assert np.abs(X[:, :2]).max() > 0.0029 and np.linalg.norm(X[:, 3:5], axis=1).max() > np.radians(44)
+    assert X[:, 2].min() >= cfg.z_range[0] and X[:, 2].max() <= cfg.z_range[1]
+
+
+def test_parallel_collection_is_the_serial_runs_concatenated():
+    from cupjax.sim.collect import collect_dataset, collect_parallel, worker_seeds
+
+    seeds = worker_seeds(3, 2)
+    assert seeds == worker_seeds(3, 2) and len(set(seeds)) == 2 and worker_seeds(3, 1) == [3]
+    with pytest.raises(ValueError, match="workers"):
+        worker_seeds(3, 0)
+    cfg = CollectConfig(samples=3, seed=3, core_fraction=0.5)
+    ds, rep = collect_parallel(cfg, 2, progress=False)
+    assert ds.X.shape == (3, 6) and rep["accepted"] == 3 and rep["workers"] == 2
+    assert ds.meta["worker_seeds"] == seeds and ds.meta["worker_samples"] == [2, 1]
+    import dataclasses
+
+    first, _ = collect_dataset(dataclasses.replace(cfg, samples=2, seed=seeds[0]), progress=False)
+    np.testing.assert_array_equal(np.asarray(ds.X)[:2], np.asarray(first.X))
+    np.testing.assert_array_equal(np.asarray(ds.W)[:2], np.asarray(first.W))
 
 
 def test_shipped_dataset():

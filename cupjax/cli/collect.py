@@ -24,6 +24,10 @@ def main(
     shear_mm: Annotated[float, tyro.conf.arg(help="|x|, |y| bound of the sampled translation (mm)")] = 3.0,
     bend_deg: Annotated[float, tyro.conf.arg(help="maximum bending angle |(θx, θy)| (degrees)")] = 45.0,
     torsion_deg: Annotated[float, tyro.conf.arg(help="|θz| bound (degrees)")] = 2.0,
+    core_fraction: Annotated[float, tyro.conf.arg(help="share of samples drawn from the core box (|x|, |y| ≤ --core-shear-mm, bending ≤ --core-bend-deg; same z and torsion) instead of the wide one (fraction, 0–1)")] = 0.0,
+    core_shear_mm: Annotated[float, tyro.conf.arg(help="|x|, |y| bound of the core box (mm)")] = 2.0,
+    core_bend_deg: Annotated[float, tyro.conf.arg(help="maximum bending angle of the core box (degrees)")] = 15.0,
+    workers: Annotated[int, tyro.conf.arg(help="parallel collection processes, each its own plant and seed (count; 1 = serial)")] = 1,
     cup_stiffness_scale: Annotated[float, tyro.conf.arg(help="true cup stiffness scale of the plant (dimensionless)")] = 1.0,
     overwrite: Annotated[bool, tyro.conf.arg(help="replace an existing checkpoint at --out")] = False,
     json: Annotated[bool, tyro.conf.arg(help="print a JSON report instead of text (no progress bar)")] = False,
@@ -32,7 +36,7 @@ def main(
     record the sensed wrench, detect slips from the neutral-pose wrench before/after each
     sample (0.35, 0.35, 1.0 N; 0.035, 0.035, 0.02 N·m), re-engage after a slip, discard
     slipped samples, and save a CupDataset checkpoint (written only when complete)."""
-    from cupjax.sim.collect import CollectConfig, collect_dataset
+    from cupjax.sim.collect import CollectConfig, collect_parallel
     from cupjax.sim.scene import Scenario
 
     outp = Path(out)
@@ -45,12 +49,16 @@ def main(
         sc = (Scenario.wood if block == "wood" else Scenario.metal)(cup_stiffness_scale=cup_stiffness_scale)
         cfg = CollectConfig(samples=samples, seed=seed, neutral_z=neutral_z_mm / 1e3,
                             z_range=(z_min_mm / 1e3, z_max_mm / 1e3), shear=shear_mm / 1e3,
-                            bend=float(np.radians(bend_deg)), torsion=float(np.radians(torsion_deg)), scenario=sc)
+                            bend=float(np.radians(bend_deg)), torsion=float(np.radians(torsion_deg)),
+                            core_fraction=core_fraction, core_shear=core_shear_mm / 1e3,
+                            core_bend=float(np.radians(core_bend_deg)), scenario=sc)
+        if int(workers) < 1 or int(workers) > int(samples):
+            raise ValueError(f"--workers must lie in [1, --samples], got {workers}")
     except ValueError as e:
         print(f"cupjax collect: {e}", file=sys.stderr)
         return 2
     try:
-        ds, rep = collect_dataset(cfg, progress=not json)
+        ds, rep = collect_parallel(cfg, int(workers), progress=not json)
     except KeyboardInterrupt:
         print(f"cupjax collect: interrupted; nothing written to {outp}", file=sys.stderr)
         return 130

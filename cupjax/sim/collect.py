@@ -31,7 +31,8 @@ from cupjax import spatial
 from cupjax.sim.plant import MujocoPlant
 from cupjax.sim.scene import Scenario
 
-__all__ = ["CollectConfig", "collect_dataset", "sample_deformations", "SLIP_THRESHOLDS"]
+__all__ = ["CollectConfig", "collect_dataset", "collect_parallel", "worker_seeds", "sample_deformations",
+           "SLIP_THRESHOLDS"]
 
 #: slip thresholds on the neutral-pose wrench change (N, N, N, N·m, N·m, N·m)
 SLIP_THRESHOLDS = np.array([0.35, 0.35, 1.0, 0.035, 0.035, 0.02])
@@ -44,7 +45,10 @@ class CollectConfig:
     samples: accepted (non-slipped) samples wanted; seed: sampling and sensor-noise seed.
     neutral_z (m): compression of the neutral pose; z_range (m): compression interval;
     shear (m): |p_x|, |p_y| bound; bend (rad): max bending angle |(θ_x, θ_y)|;
-    torsion (rad): |θ_z| bound; average (s): wrench averaging window;
+    torsion (rad): |θ_z| bound; core_fraction: share of the samples drawn from the *core*
+    box instead (same z and torsion ranges, |p_x|, |p_y| ≤ core_shear (m), bending ≤
+    core_bend (rad)): a denser cover of the small shears and bends a tilt visits, the
+    rest still spans the wide box; average (s): wrench averaging window;
     arrive (s): wait after the last streamed target; speed (m/s), rate (rad/s): the
     streamed path's translation and rotation speed limits; max_attempts: give-up bound;
     scenario: the plant (a ``Scenario``; its block is replaced by the fixture).
@@ -57,6 +61,9 @@ class CollectConfig:
     shear: float = 0.003
     bend: float = float(np.radians(45.0))
     torsion: float = float(np.radians(2.0))
+    core_fraction: float = 0.0
+    core_shear: float = 0.002
+    core_bend: float = float(np.radians(15.0))
     average: float = 0.02
     arrive: float = 0.06
     speed: float = 0.1
@@ -70,23 +77,35 @@ class CollectConfig:
         lo, hi = self.z_range
         if not lo < hi < 0:
             raise ValueError(f"z_range must be an interval of compressions (m, < 0), got {self.z_range}")
-        for name in ("shear", "bend", "torsion", "average", "arrive", "speed", "rate"):
+        for name in ("shear", "bend", "torsion", "core_shear", "core_bend", "average", "arrive", "speed", "rate"):
             v = float(getattr(self, name))
             if not np.isfinite(v) or v < 0:
                 raise ValueError(f"{name} must be finite and ≥ 0, got {v}")
         if float(self.speed) <= 0 or float(self.rate) <= 0:
             raise ValueError(f"speed and rate must be positive, got {self.speed}, {self.rate}")
-        if float(self.bend) >= np.pi / 2:
+        if not 0.0 <= float(self.core_fraction) <= 1.0:
+            raise ValueError(f"core_fraction must lie in [0, 1], got {self.core_fraction}")
+        if float(self.bend) >= np.pi / 2 or float(self.core_bend) >= np.pi / 2:
             raise ValueError(f"bend must be < 90° (rad), got {self.bend}")
         if not self.z_range[0] <= self.neutral_z <= self.z_range[1]:
             raise ValueError(f"neutral_z={self.neutral_z} must lie in z_range {self.z_range}")
 
 
 def sample_deformations(cfg: CollectConfig, n: int, rng: np.random.Generator) -> np.ndarray:
-    """n commanded deformations (m, rad): uniform box in (p, θ_z), bending uniform in angle and direction."""
-    z = rng.uniform(cfg.z_range[0], cfg.z_range[1], n)
-    xy = rng.uniform(-cfg.shear, cfg.shear, (n, 2))
-    phi = rng.uniform(0.0, cfg.bend, n)
+    """n commanded deformations (m, rad): uniform box in (p, θ_z), bending uniform in angle and
+    direction; with ``core_fraction`` > 0 each sample comes from the core box (``core_shear``,
+    ``core_bend``) with that probability (``core_fraction`` = 0 draws exactly as before)."""
+    if cfg.core_fraction > 0:
+        core = rng.uniform(size=n) < cfg.core_fraction
+        shear = np.where(core, float(cfg.core_shear), float(cfg.shear))
+        bend = np.where(core, float(cfg.core_bend), float(cfg.bend))
+        z = rng.uniform(cfg.z_range[0], cfg.z_range[1], n)
+        xy = rng.uniform(-1.0, 1.0, (n, 2)) * shear[:, None]
+        phi = rng.uniform(0.0, 1.0, n) * bend
+    else:
+        z = rng.uniform(cfg.z_range[0], cfg.z_range[1], n)
+        xy = rng.uniform(-cfg.shear, cfg.shear, (n, 2))
+        phi = rng.uniform(0.0, cfg.bend, n)
     ang = rng.uniform(0.0, 2 * np.pi, n)
     tz = rng.uniform(-cfg.torsion, cfg.torsion, n)
     return np.column_stack([xy, z, phi * np.cos(ang), phi * np.sin(ang), tz])
@@ -232,3 +251,69 @@ def _scenario_meta(sc: Scenario) -> dict:
             v = [float(x) for x in v]
         d[f.name] = v
     return d
+
+
+def worker_seeds(seed: int, workers: int) -> list[int]:
+    """Independent integer seeds of ``workers`` collection processes (``numpy.random.SeedSequence``
+    spawned from ``seed``; one worker keeps ``seed`` itself, so ``workers=1`` is a serial run)."""
+    if int(workers) < 1:
+        raise ValueError(f"workers must be ≥ 1, got {workers}")
+    if int(workers) == 1:
+        return [int(seed)]
+    return [int(c.generate_state(1)[0]) for c in np.random.SeedSequence(int(seed)).spawn(int(workers))]
+
+
+def _collect_worker(args):
+    cfg, = args
+    ds, rep = collect_dataset(cfg, progress=False)
+    return np.asarray(ds.X), np.asarray(ds.W), rep
+
+
+def collect_parallel(cfg: CollectConfig, workers: int, progress: bool = True):
+    """:func:`collect_dataset` split over ``workers`` processes (each its own plant, seed from
+    :func:`worker_seeds`, ``samples`` shared out as evenly as possible); returns
+    ``(CupDataset, report)`` with the samples concatenated in worker order and the reports
+    summed (``wall_s`` is the elapsed time).  Deterministic for a given (seed, workers)."""
+    from concurrent.futures import ProcessPoolExecutor
+    import multiprocessing as mp
+
+    from cupjax.cup import CupDataset
+
+    seeds = worker_seeds(cfg.seed, workers)
+    if len(seeds) == 1:
+        return collect_dataset(cfg, progress=progress)
+    n = int(cfg.samples)
+    if n < len(seeds):
+        raise ValueError(f"samples={n} is fewer than workers={len(seeds)}")
+    counts = [n // len(seeds) + (i < n % len(seeds)) for i in range(len(seeds))]
+    cfgs = [dataclasses.replace(cfg, samples=c, seed=s) for c, s in zip(counts, seeds)]
+    t0 = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(cfgs), desc=f"collect ({n} samples)", unit="worker")
+    results = [None] * len(cfgs)
+    with ProcessPoolExecutor(len(cfgs), mp_context=mp.get_context("spawn")) as ex:
+        futs = {ex.submit(_collect_worker, (c,)): i for i, c in enumerate(cfgs)}
+        from concurrent.futures import as_completed
+
+        for f in as_completed(futs):
+            results[futs[f]] = f.result()
+            if bar is not None:
+                bar.update(1)
+    if bar is not None:
+        bar.close()
+    keys = ("accepted", "attempts", "slipped", "true_breaks", "missed", "false_alarms", "sim_time_s")
+    report = {k: sum(r[2][k] for r in results) for k in keys}
+    report["sim_time_s"] = round(report["sim_time_s"], 3)
+    report["wall_s"] = round(time.perf_counter() - t0, 2)
+    report["workers"] = len(cfgs)
+    sc = dataclasses.replace(cfg.scenario, sensor_seed=int(cfg.seed))
+    meta = dict(source="cupjax simulated plant, self-supervised collection (cupjax.sim.collect)",
+                seed=int(cfg.seed), worker_seeds=seeds, worker_samples=counts,
+                config={f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name != "scenario"},
+                scenario=_scenario_meta(sc), report=report)
+    X = np.concatenate([r[0] for r in results])
+    W = np.concatenate([r[1] for r in results])
+    return CupDataset(X, W, meta), report
