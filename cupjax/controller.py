@@ -106,6 +106,8 @@ class ControllerParams:
     preload_X: jnp.ndarray
     preload_gain: jnp.ndarray
     max_preload: jnp.ndarray
+    height_prior: jnp.ndarray
+    height_noise: jnp.ndarray
     estimator: str = field(default="energy", metadata=dict(static=True))
     finger: str = field(default="cup", metadata=dict(static=True))
     est_backend: Any = field(default=None, metadata=dict(static=True))
@@ -121,7 +123,7 @@ class ControllerParams:
              ctl_weights: _control.ControlWeights | None = None, max_hold: int = 5, backoff: float = 0.02,
              wrench_limit=(40.0, 40.0, 120.0, 2.0, 2.0, 2.0), preload_gain: float = 0.5,
              max_preload: int = 60, preload_margin: float = 0.8,
-             init_height: str = "off") -> "ControllerParams":
+             init_height: str = "off", height_prior=(3e-3, 3e-3), height_noise: float = 5e-4) -> "ControllerParams":
         """Build params (outside jit).  ``backend``: "boxosqp" (default, jaxopt BoxOSQP),
         "interior" (dense interior point, stops at convergence, implicit derivatives in both
         modes; "interior-fast" is the same), "interior-scan" (fixed 25 iterations, derivatives
@@ -136,6 +138,10 @@ class ControllerParams:
             raise TypeError(f"cup model {type(cup).__name__} has no local_fit(W) -> (K, X)")
         if init_height not in INIT_HEIGHT_MODES:
             raise ValueError(f"init_height must be one of {INIT_HEIGHT_MODES}, got {init_height!r}")
+        hp = jnp.asarray(height_prior, float)
+        if hp.shape != (2,) or not bool(jnp.all(hp > 0)) or not float(height_noise) > 0:
+            raise ValueError(f"height_prior must be two positive std devs (m) and height_noise > 0 (m); got "
+                             f"{height_prior}, {height_noise}")
         if int(max_hold) < 0:
             raise ValueError(f"max_hold must be ≥ 0, got {max_hold}")
         if not (0.0 < float(preload_gain) <= 1.0) or int(max_preload) < 0 or not (0 < preload_margin <= 1):
@@ -159,6 +165,7 @@ class ControllerParams:
             wrench_limit=jnp.asarray(wrench_limit, float),
             preload_lambda=lam_pre, preload_X=jnp.asarray(X_pre, float), preload_gain=jnp.asarray(float(preload_gain)),
             max_preload=jnp.asarray(int(max_preload) if finger == "cup" else 0),
+            height_prior=hp, height_noise=jnp.asarray(float(height_noise)),
             estimator=estimator, finger=finger,
             est_backend=_backend(est_backend if est_backend is not None else backend),
             ctl_backend=_backend(ctl_backend if ctl_backend is not None else backend),
@@ -170,7 +177,7 @@ class ControllerParams:
 jax.tree_util.register_dataclass(
     ControllerParams,
     data_fields=["task", "cup", "plan", "est_weights", "ctl_weights", "max_hold", "backoff", "wrench_limit",
-                 "preload_lambda", "preload_X", "preload_gain", "max_preload"],
+                 "preload_lambda", "preload_X", "preload_gain", "max_preload", "height_prior", "height_noise"],
     meta_fields=["estimator", "finger", "est_backend", "ctl_backend", "est_rank", "ctl_rank", "init_height"],
 )
 
@@ -228,6 +235,9 @@ class State(NamedTuple):
     anchors: jnp.ndarray  # (nc, 3) where the sticking contacts are (world)
     table_z: jnp.ndarray  # table height (m, world): task.table_z (+ Δz with init_height="table")
     oc_p: jnp.ndarray  # (3,) C' in the object frame (m): task.oc_p (+ Δz up with init_height="pad")
+    height: jnp.ndarray  # (2,) init_height="observe": (δ table height, ε contact offset along the face normal) (m)
+    height_info: jnp.ndarray  # (2, 2) their accumulated information (1/m²), prior excluded
+    height_eta: jnp.ndarray  # (2,) accumulated information vector (1/m)
     est_warm: _qp.WarmStart
     ctl_warm: _qp.WarmStart
 
@@ -259,6 +269,7 @@ class Info(NamedTuple):
     seal_margin_meas: jnp.ndarray  # margin of the measured λ_c = T_c W (N)
     hold: jnp.ndarray
     preload: jnp.ndarray  # True when this step was a preload step (plan not started)
+    height: jnp.ndarray  # (2,) the height observer's (δ, ε) after this step (m; zeros unless "observe")
 
 
 def _initial_forces(task: Task, g_o: Pose, X, W):
@@ -269,7 +280,7 @@ def _initial_forces(task: Task, g_o: Pose, X, W):
     return jnp.concatenate([f, lam_c])
 
 
-INIT_HEIGHT_MODES = ("off", "table", "pad")
+INIT_HEIGHT_MODES = ("off", "table", "pad", "observe")
 MAX_INIT_HEIGHT = 0.01  # m: larger measured height corrections are clipped (a wrong wrench, not a table)
 
 
@@ -284,6 +295,62 @@ def initial_height(params: ControllerParams, g_o: Pose, g_h: Pose, W) -> jnp.nda
     return jnp.clip(jnp.where(jnp.isfinite(dz), dz, 0.0), -MAX_INIT_HEIGHT, MAX_INIT_HEIGHT)
 
 
+def _face_normal(task: Task) -> jnp.ndarray:
+    """Outward normal of the face the cup sits on, object frame: −z of C' (C' z points into the object)."""
+    return -task.oc_R[:, 2]
+
+
+def height_rows(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_knn, anchors=None):
+    """One measurement of the height observer (``init_height="observe"``): ``(A (3, 2), r (3,))``.
+
+    r = p(C' measured) − p(C' estimated) (m, world): the contact point the hand pose and the
+    cup model's deformation at the measured wrench place, ``C · X_knn(W)``, minus the one of
+    the estimated object pose.  Errors in the table height δ (world z) and in the contact
+    point's offset ε along the face's outward normal n (a pad, a compression error of the
+    cup model) move the measured point by ``δ e_z + ε R_o n``; the estimator absorbs whatever
+    the object's free motion can explain (the null space of the contact rows: rotation
+    about the pivot edge), so both the residual and the two directions are projected onto
+    its complement P⊥: ``P⊥ r ≈ A (β − β̂)``, ``A = P⊥ [e_z, R_o n]``.  At θ = 0 both
+    columns are alike (only δ + ε is seen); as the object tilts they part, and δ and ε
+    separate."""
+    c_meas = sp.pose_compose(S.cup_frame(task, g_h), sp.deformation_pose(X_knn)).p
+    r = c_meas - S.contact_frame(task, g_o).p
+    A_eq = _estimate.env_velocity_rows(task, g_o, anchors)[0]
+    k = 6 - (A_eq.shape[0] if params.est_rank is None else params.est_rank)
+    cols = jnp.stack([jnp.array([0.0, 0.0, 1.0]), g_o.R @ _face_normal(task)], 1)
+    if k > 0:
+        _, V = jnp.linalg.eigh(A_eq.T @ A_eq)
+        Jc = jnp.concatenate([jnp.eye(3), -sp.hat(g_o.R @ task.oc_p)], 1)  # C' displacement per v_o
+        B = Jc @ V[:, :k]
+        P = jnp.eye(3) - B @ jnp.linalg.solve(B.T @ B + 1e-12 * jnp.eye(k), B.T)
+    else:
+        P = jnp.eye(3)
+    return P @ cols, P @ r
+
+
+def height_update(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_knn, anchors, beta, info, eta):
+    """Recursive least squares of β = (δ, ε) (m) over the steps so far (prior N(0,
+    diag(height_prior²)), per-step noise ``height_noise`` per axis): returns
+    ``(β̂, info, eta)``, β̂ clipped to ±``MAX_INIT_HEIGHT``."""
+    A, r = height_rows(params, task, g_o, g_h, X_knn, anchors)
+    w = 1.0 / params.height_noise**2
+    info = info + w * A.T @ A
+    eta = eta + w * A.T @ (r + A @ beta)
+    beta_n = jnp.linalg.solve(jnp.diag(1.0 / params.height_prior**2) + info, eta)
+    ok = jnp.all(jnp.isfinite(beta_n))
+    beta_n = jnp.clip(jnp.where(ok, beta_n, beta), -MAX_INIT_HEIGHT, MAX_INIT_HEIGHT)
+    return beta_n, info, eta
+
+
+def _apply_height(params: ControllerParams, beta_old, beta, g_o: Pose, anchors):
+    """Table height, C' on the object, the object pose and the anchors for a new β̂: the
+    object and its sticking points move with the table (δ); C' moves on the object (ε)."""
+    task = params.task
+    up = jnp.array([0.0, 0.0, 1.0]) * (beta[0] - beta_old[0])
+    return (jnp.asarray(task.table_z + beta[0]), task.oc_p + beta[1] * _face_normal(task),
+            Pose(g_o.R, g_o.p + up), anchors + up)
+
+
 def init(params: ControllerParams, obs0: Observation, g_o0: Pose | None = None) -> State:
     """Initial state: the object at ``g_o0`` (default: at rest on the table; see
     ``ControllerParams.init_height`` for the height correction), the hand at obs0."""
@@ -295,7 +362,7 @@ def init(params: ControllerParams, obs0: Observation, g_o0: Pose | None = None) 
     W = jnp.where(w_ok, W, jnp.zeros(6))
     dz = jnp.zeros((), g_o.p.dtype)
     oc_p = task.oc_p
-    if params.init_height != "off" and g_o0 is None:
+    if params.init_height in ("table", "pad") and g_o0 is None:
         dz = jnp.where(w_ok, initial_height(params, g_o, g_h, W), 0.0)
         up = jnp.array([0.0, 0.0, 1.0]) * dz
         if params.init_height == "table":
@@ -304,17 +371,26 @@ def init(params: ControllerParams, obs0: Observation, g_o0: Pose | None = None) 
             oc_p = oc_p + g_o.R.T @ up
             dz = jnp.zeros_like(dz)
             task = _qp.replace(task, oc_p=oc_p)
+    f = obs0.p.dtype
+    beta, h_info, h_eta = jnp.zeros(2, f), jnp.zeros((2, 2), f), jnp.zeros(2, f)
+    anchors = S.env_points_world(task, g_o)
+    if params.init_height == "observe" and g_o0 is None:
+        X_knn = params.cup.local_fit(W)[1]
+        b1, i1, e1 = height_update(params, task, g_o, g_h, X_knn, anchors, beta, h_info, h_eta)
+        beta, h_info, h_eta = _sel(w_ok, (b1, i1, e1), (beta, h_info, h_eta))
+        tz, oc_p, g_o, anchors = _apply_height(params, jnp.zeros(2, f), beta, g_o, anchors)
+        dz = tz - task.table_z
+        task = _qp.replace(task, oc_p=oc_p)
     X = S.deformation(task, g_o, g_h)
     lam = _initial_forces(task, g_o, X, W)
     n = _control.n_variables(task)
-    f = obs0.p.dtype
     m_est = 6 + 8 + sum(m == "sliding" for m in task.env_modes)
     return _strong(State(
         g_o=g_o, g_h_prev=g_h, W_prev=W, lam_prev=lam,
         safe_p=obs0.p, safe_q=obs0.q, backoff_p=obs0.p, backoff_q=obs0.q,
         hold=jnp.asarray(0), t=jnp.asarray(0), preload=jnp.asarray(0), mode=jnp.asarray(RUN), R_h0=g_h.R,
-        anchors=S.env_points_world(task, g_o), table_z=jnp.asarray(task.table_z + dz, g_o.p.dtype),
-        oc_p=jnp.asarray(oc_p, g_o.p.dtype),
+        anchors=anchors, table_z=jnp.asarray(task.table_z + dz, g_o.p.dtype),
+        oc_p=jnp.asarray(oc_p, g_o.p.dtype), height=beta, height_info=h_info, height_eta=h_eta,
         est_warm=_qp.WarmStart(jnp.zeros(6, f), jnp.zeros(m_est, f)),
         ctl_warm=_qp.WarmStart(jnp.zeros(n, f), jnp.zeros(_n_ctl_ineq(params), f)),
     ))
@@ -481,8 +557,17 @@ def step(params: ControllerParams, state: State, obs: Observation) -> tuple[Stat
     out_q = jnp.where(run, cmd_q, jnp.where(mode == BACKOFF, backoff_q, state.safe_q))
     command = Command(out_p, out_q, mode != STOP, mode.astype(jnp.int32))
 
+    table_z, oc_p, g_o_next, anchors = state.table_z, state.oc_p, g_o, state.anchors
+    beta, h_info, h_eta = state.height, state.height_info, state.height_eta
+    if params.init_height == "observe" and params.finger == "cup":
+        # the observer learns only from good, sealed steps (its update is skipped otherwise)
+        learn = good & obs.sealed & ~latched
+        b1, i1, e1 = height_update(params, task, g_o, g_h, X_knn, state.anchors, beta, h_info, h_eta)
+        tz1, oc1, go1, an1 = _apply_height(params, beta, b1, g_o, state.anchors)
+        (beta, h_info, h_eta, table_z, oc_p, g_o_next, anchors) = _sel(
+            learn, (b1, i1, e1, tz1, oc1, go1, an1), (beta, h_info, h_eta, table_z, oc_p, g_o_next, anchors))
     new_state = _strong(State(
-        g_o=g_o,
+        g_o=g_o_next,
         g_h_prev=_sel(est_good, g_h, state.g_h_prev),
         W_prev=W,
         lam_prev=jnp.where(run, jnp.where(preloading, params.preload_lambda, ctl.lam), state.lam_prev),
@@ -490,7 +575,8 @@ def step(params: ControllerParams, state: State, obs: Observation) -> tuple[Stat
         backoff_p=backoff_p, backoff_q=backoff_q,
         hold=hold, t=jnp.where(run & ~preloading, state.t + 1, state.t),
         preload=state.preload + (run & preloading).astype(state.preload.dtype), mode=mode.astype(state.mode.dtype),
-        R_h0=state.R_h0, anchors=state.anchors, table_z=state.table_z, oc_p=state.oc_p,
+        R_h0=state.R_h0, anchors=anchors, table_z=table_z, oc_p=oc_p,
+        height=beta, height_info=h_info, height_eta=h_eta,
         est_warm=_sel(est.ok, est.solution.warm(), state.est_warm),
         ctl_warm=_sel(ctl.ok, ctl.solution.warm(), state.ctl_warm),
     ))
@@ -508,6 +594,6 @@ def step(params: ControllerParams, state: State, obs: Observation) -> tuple[Stat
         env_forces=ctl.lam[:nf].reshape(task.n_contacts, 3), cup_wrench=lam_c,
         seal_margin=_seal.margin(task.seal, lam_c) if params.finger == "cup" else jnp.asarray(jnp.inf),
         seal_margin_meas=_seal.margin(task.seal, S.cup_wrench_map(X_est) @ W),
-        hold=hold, preload=preloading,
+        hold=hold, preload=preloading, height=beta,
     )
     return new_state, command, info

@@ -238,6 +238,7 @@ class TiltResult:
     loop: dict
     wall_s: float
     warnings: dict = field(default_factory=dict)
+    height: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (T, 2) observer's (δ, ε) (m)
 
     def summary(self) -> dict:
         deg = np.degrees
@@ -345,6 +346,7 @@ def run_tilt(cfg: TiltConfig, progress: bool = False, cup=None) -> TiltResult:
         loop=res.summary(),
         wall_s=time.perf_counter() - t_wall,
         warnings=plant.warnings(),
+        height=get("height") if n else np.zeros((0, 2)),
     )
 
 

@@ -27,7 +27,7 @@ class ScenarioArgs:
     dataset: Annotated[Path | None, tyro.conf.arg(help="cup dataset checkpoint (SI); default: the shipped data/cup_dataset")] = None
     k: Annotated[int, tyro.conf.arg(help="neighbours of the local cup model")] = 20
     ft_lowpass_hz: Annotated[float, tyro.conf.arg(help="wrist sensor's on-board low-pass filter cut-off (Hz; 0 = raw 1 kHz samples)")] = 10.0
-    init_height: Annotated[Literal["off", "table", "pad"], tyro.conf.arg(help="use the height error (mm) the first wrench implies through the cup model: off (the paper's method); table = the table is that much higher (raise block and table); pad = the cup sits that much above the top face (raise the cup's contact point on the block)")] = "off"
+    init_height: Annotated[Literal["off", "table", "pad", "observe"], tyro.conf.arg(help="use the height error (m, printed in mm) between where the cup model puts the contact point and where the estimate has it: off (the paper's method); table = the first wrench's error is a table height error (raise block and table); pad = it is a pad on the top face (raise the contact point on the block); observe = estimate both online, table height (m) and contact offset along the face normal (m), by recursive least squares while the block tilts")] = "off"
     seal: Annotated[Literal["auto", "box", "ring"], tyro.conf.arg(help="controller's seal limits: box = the paper's bounds (N, N·m), ring = Dex-Net ring with this cup's identified μ, V (N), r (m), κ (N); auto = box for wood, ring for metal")] = "auto"
 
     def config(self, **extra):
