@@ -231,6 +231,21 @@ def _row_normalise(A, *rhs):
     return (A / nrm[:, None],) + tuple(r / nrm for r in rhs) + (nrm,)
 
 
+@jax.custom_jvp
+def _inv_lower(M):
+    """``M⁻¹`` for an ``M`` that is lower triangular at its value (``A_r V_r = R₁₁ᵀ`` of the
+    pivoted QR, up to round-off in its upper part), by one triangular solve instead of an LU;
+    the derivative is the general ``−M⁻¹ dM M⁻¹`` (the tangent ``dM`` is not triangular)."""
+    return jax.lax.linalg.triangular_solve(M, jnp.eye(M.shape[-1], dtype=M.dtype), left_side=True, lower=True)
+
+
+@_inv_lower.defjvp
+def _inv_lower_jvp(primals, tangents):
+    (M,), (dM,) = primals, tangents
+    Mi = _inv_lower(M)
+    return Mi, -Mi @ dM @ Mi
+
+
 def _reduce(qp: QP) -> _Reduced:
     n = qp.n
     D = qp.x_scale
@@ -265,8 +280,8 @@ def _reduce(qp: QP) -> _Reduced:
         V0 = Qf[:, rank:]  # (n, n - rank) null space
         Ar = Ur.T @ At  # (rank, n), full row rank
         br = Ur.T @ bt
-        M = Ar @ Vr  # (rank, rank), invertible
-        Minv = jnp.linalg.inv(M)  # one LU for x0, B and the equality multipliers
+        M = Ar @ Vr  # (rank, rank), invertible; = R₁₁ᵀ (lower triangular) at these data
+        Minv = _inv_lower(M)  # one triangular solve for x0, B and the equality multipliers
         x0 = Vr @ (Minv @ br)
         B = V0 - Vr @ (Minv @ (Ar @ V0))  # Ar B = 0 exactly; B = V0 at these data
         eq_res = jnp.max(jnp.abs(At @ x0 - bt))

@@ -281,10 +281,10 @@ def test_blocked_knn_matches_top_k():
     from cupjax.cup import smallest_k
 
     rng = np.random.default_rng(12)
-    for n in (50, 3000, 10_000):  # below and above the tournament threshold (3000: a padded last chunk)
-        d = jnp.asarray(rng.exponential(size=n))
+    for n, chunk in ((50, None), (3000, None), (3000, 64), (10_000, None)):  # below / above the tournament
+        d = jnp.asarray(rng.exponential(size=n))                           # threshold; 64: a padded last chunk
         ref = np.sort(np.asarray(jax.lax.top_k(-d, 20)[1]))
-        got = np.asarray(jax.jit(lambda x: smallest_k(x, 20))(d))
+        got = np.asarray(jax.jit(lambda x: smallest_k(x, 20, chunk))(d))
         np.testing.assert_array_equal(np.sort(got), ref)
         assert np.all(np.diff(np.asarray(d)[got]) >= 0)  # ascending
     # ties and several of the k smallest in one chunk: the values are the k smallest, no index twice
