@@ -50,7 +50,9 @@ class CollectConfig:
     core_bend (rad)): a denser cover of the small shears and bends a tilt visits, the
     rest still spans the wide box; average (s): wrench averaging window;
     arrive (s): wait after the last streamed target; speed (m/s), rate (rad/s): the
-    streamed path's translation and rotation speed limits; max_attempts: give-up bound;
+    streamed path's translation and rotation speed limits; hand_tau (s): the collection
+    robot's tracking lag (replaces the scenario's; ``arrive`` must be ≥ 5 hand_tau so the
+    hand has settled when the wrench is averaged); max_attempts: give-up bound;
     scenario: the plant (a ``Scenario``; its block is replaced by the fixture).
     """
 
@@ -64,6 +66,7 @@ class CollectConfig:
     core_fraction: float = 0.0
     core_shear: float = 0.002
     core_bend: float = float(np.radians(15.0))
+    hand_tau: float = 0.01
     average: float = 0.02
     arrive: float = 0.06
     speed: float = 0.1
@@ -83,6 +86,9 @@ class CollectConfig:
                 raise ValueError(f"{name} must be finite and ≥ 0, got {v}")
         if float(self.speed) <= 0 or float(self.rate) <= 0:
             raise ValueError(f"speed and rate must be positive, got {self.speed}, {self.rate}")
+        if not 0.0 < float(self.hand_tau) <= float(self.arrive) / 5.0:
+            raise ValueError(f"hand_tau must be > 0 and ≤ arrive/5 = {float(self.arrive) / 5.0} s "
+                             f"(the hand must settle before the wrench is averaged), got {self.hand_tau}")
         if not 0.0 <= float(self.core_fraction) <= 1.0:
             raise ValueError(f"core_fraction must lie in [0, 1], got {self.core_fraction}")
         if float(self.bend) >= np.pi / 2 or float(self.core_bend) >= np.pi / 2:
@@ -185,7 +191,7 @@ def collect_dataset(cfg: CollectConfig, progress: bool = True, on_sample=None):
     from cupjax.cup import CupDataset
 
     t0 = time.perf_counter()
-    sc = dataclasses.replace(cfg.scenario, sensor_seed=int(cfg.seed))
+    sc = dataclasses.replace(cfg.scenario, sensor_seed=int(cfg.seed), hand_tau=float(cfg.hand_tau))
     cfg = dataclasses.replace(cfg, scenario=sc)
     rng = np.random.default_rng(int(cfg.seed))
     rig = _Rig(cfg)
@@ -309,7 +315,7 @@ def collect_parallel(cfg: CollectConfig, workers: int, progress: bool = True):
     report["sim_time_s"] = round(report["sim_time_s"], 3)
     report["wall_s"] = round(time.perf_counter() - t0, 2)
     report["workers"] = len(cfgs)
-    sc = dataclasses.replace(cfg.scenario, sensor_seed=int(cfg.seed))
+    sc = dataclasses.replace(cfg.scenario, sensor_seed=int(cfg.seed), hand_tau=float(cfg.hand_tau))
     meta = dict(source="cupjax simulated plant, self-supervised collection (cupjax.sim.collect)",
                 seed=int(cfg.seed), worker_seeds=seeds, worker_samples=counts,
                 config={f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name != "scenario"},

@@ -71,7 +71,10 @@ class Scenario:
     Sensor: ft_lowpass_hz (Hz): the F/T's on-board first-order low-pass filter (the Net F/T
       firmware offers one); 0 = off (raw samples).
     Rates (s): physics_dt, control_dt (the controller's period), sensor_dt (F/T rate),
-      robot_dt (robot feedback rate).  Hand: hand_tau (s) first-order lag,
+      robot_dt (robot feedback rate).  Hand: hand_tau (s) first-order lag (40 ms: a robot
+      fed one target per 0.1 s control period moves there smoothly; with 10 ms the hand
+      jumped each step's 3 mm in ≈ 30 ms and the cup's damping (10 N·s/m) put 1–4 N
+      transients on a 108 g block, enough to slide its pivot),
       hand_max_speed (m/s), hand_max_rate (rad/s).
     Contact model (MuJoCo soft contacts): contact_cone "pyramidal" | "elliptic",
       contact_impratio (–, ≥ 1: larger makes friction harder, less creep), contact_solimp
@@ -101,7 +104,7 @@ class Scenario:
     control_dt: float = 0.1
     sensor_dt: float = 0.001
     robot_dt: float = 0.004
-    hand_tau: float = 0.01
+    hand_tau: float = 0.04
     hand_max_speed: float = 0.5
     hand_max_rate: float = 4.0
     contact_cone: str = "pyramidal"
