@@ -81,11 +81,14 @@ class ControllerParams:
     task: :class:`cupjax.task.Task`.  cup: a cup model with ``local_fit(W) -> (K, X)``
     (``cupjax.cup.LocalLinearCup`` or ``system.LinearCup``).  plan: :class:`TiltPlan`.
     est_weights / ctl_weights: QP weights.  max_hold: cycles to hold before STOP.
-    backoff: retreat distance on vacuum loss (m).  init_height: what :func:`init` does with
-    the height error Δz the first wrench implies (:func:`initial_height`; cup finger only;
-    static): "off" (nothing: the paper's method), "table" (the table is Δz higher: raise
-    the object's resting pose and the table) or "pad" (the cup sits Δz above the nominal
-    top face, e.g. on a foam pad: raise C' on the object).  preload_lambda: (3 nc + 6,) the static
+    backoff: retreat distance on vacuum loss (m).  init_height: what the step does with
+    height errors (cup finger only; static): "observe" (default: the height observer,
+    :func:`height_update`, estimates the table height δ and the contact point's offset ε
+    along the face normal online, prior std ``height_prior`` (2, 4) mm, per-step noise
+    ``height_noise`` 0.5 mm), "off" (nothing: the paper's method), or a one-off correction
+    from the first wrench's height error Δz (:func:`initial_height`): "table" (the table is
+    Δz higher: raise the object's resting pose and the table) or "pad" (the cup sits Δz
+    above the nominal top face, e.g. on a foam pad: raise C' on the object).  preload_lambda: (3 nc + 6,) the static
     pivot equilibrium the preload servoes to (N, N·m; env forces in contact frames, λ_c at
     C').  preload_X: (6,) the cup model's deformation at that wrench (m, rad).
     preload_gain: fraction of the deformation error corrected per step (–).  max_preload:
@@ -114,7 +117,7 @@ class ControllerParams:
     ctl_backend: Any = field(default=None, metadata=dict(static=True))
     est_rank: int | None = field(default=None, metadata=dict(static=True))
     ctl_rank: int | None = field(default=None, metadata=dict(static=True))
-    init_height: str = field(default="off", metadata=dict(static=True))
+    init_height: str = field(default="observe", metadata=dict(static=True))
 
     @staticmethod
     def make(task: Task, cup: Any, plan: TiltPlan | None = None, *, estimator: str = "energy",
@@ -123,7 +126,7 @@ class ControllerParams:
              ctl_weights: _control.ControlWeights | None = None, max_hold: int = 5, backoff: float = 0.02,
              wrench_limit=(40.0, 40.0, 120.0, 2.0, 2.0, 2.0), preload_gain: float = 0.5,
              max_preload: int = 60, preload_margin: float = 0.8,
-             init_height: str = "off", height_prior=(3e-3, 3e-3), height_noise: float = 5e-4) -> "ControllerParams":
+             init_height: str = "observe", height_prior=(2e-3, 4e-3), height_noise: float = 5e-4) -> "ControllerParams":
         """Build params (outside jit).  ``backend``: "boxosqp" (default, jaxopt BoxOSQP),
         "interior" (dense interior point, stops at convergence, implicit derivatives in both
         modes; "interior-fast" is the same), "interior-scan" (fixed 25 iterations, derivatives

@@ -46,9 +46,10 @@ class TiltConfig:
         (Dex-Net ring model with the plant cup's identified parameters) or "auto" (box for the
         wooden cube; ring for the metal block, which only the ring's push-for-shear allowance
         can tilt: see docs/results.md §Metal block).
-    init_height: what the controller does with the height error the first wrench implies
-        (``controller.initial_height``): "off" (the paper's method), "table" (a table-height
-        calibration) or "pad" (the cup sits that much above the top face).
+    init_height: what the controller does with height errors: "observe" (default: the
+        online height observer, ``controller.height_update``), "off" (the paper's method),
+        or the first wrench's height error (``controller.initial_height``) taken as "table"
+        (a table-height calibration) or "pad" (the cup sits that much above the top face).
     plant_contact: the plant's block–table contact model: "sticky" (elliptic friction cones,
         impratio 10, stiff solimp: the pivot edge creeps 0.2 mm over a 60° tilt) or "soft"
         (MuJoCo's pyramidal default of the original plant: 4.7 mm of creep).
@@ -74,7 +75,7 @@ class TiltConfig:
     cup_coords: str = "physical"
     plant_contact: str = "sticky"
     seal: str = "auto"
-    init_height: str = "off"
+    init_height: str = "observe"
 
 
 def make_scenario(cfg: TiltConfig):

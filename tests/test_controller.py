@@ -373,3 +373,70 @@ def test_initial_height_recovers_a_raised_table():
     # a wildly wrong wrench is clipped, not believed
     W_bad = CUP.wrench(S.deformation(TASK, sp.Pose(g0.R, g0.p + jnp.array([0, 0, 0.05])), g_h))
     assert abs(float(C.initial_height(params, g0, g_h, W_bad))) == pytest.approx(C.MAX_INIT_HEIGHT)
+
+
+
+def test_height_observer_least_squares_against_the_geometry():
+    """height_update on exact measurements: the contact point of a truth whose table is δ higher
+    and whose C' sits ε further out along the face normal, seen at tilts 0…60° about the
+    pivot edge; the estimate at each tilt is the nominal pose at the true angle.  The
+    recursive least squares converges to (δ, ε); at θ = 0 alone only δ + ε is observable."""
+    params = C.ControllerParams.make(TASK, CUP, TiltPlan.make(20.0), backend="interior", init_height="observe",
+                                     height_noise=1e-5)
+    delta, eps = 0.0015, -0.0025
+    n_out = -TASK.oc_R[:, 2]
+    truth = dataclasses.replace(TASK, oc_p=TASK.oc_p + eps * n_out)
+    upd = jax.jit(C.height_update)
+    beta, info, eta = jnp.zeros(2), jnp.zeros((2, 2)), jnp.zeros(2)
+    for k, th in enumerate(np.radians(np.linspace(0.0, 60.0, 31))):
+        g_o = tilted_pose(TASK, th)
+        g_true = sp.Pose(g_o.R, g_o.p + jnp.array([0.0, 0.0, delta]))
+        c_true = S.contact_frame(truth, g_true)
+        # any hand pose: X_knn is what places the measured contact point at the true one
+        g_h = sp.pose_compose(sp.Pose(c_true.R, c_true.p - c_true.R @ jnp.array([0, 0, 0.14])), sp.Pose(jnp.eye(3), jnp.zeros(3)))
+        X_knn = sp.deformation(S.cup_frame(TASK, g_h), c_true)
+        task_k = dataclasses.replace(TASK, table_z=TASK.table_z + beta[0], oc_p=TASK.oc_p + beta[1] * n_out)
+        g_est = sp.Pose(g_o.R, g_o.p + jnp.array([0.0, 0.0, 1.0]) * beta[0])
+        beta, info, eta = upd(params, task_k, g_est, g_h, X_knn, None, beta, info, eta)
+        if k == 0:
+            np.testing.assert_allclose(float(beta[0] + beta[1]), delta + eps, atol=1e-7)  # the sum only
+            assert abs(float(beta[0]) - delta) > 1e-4
+    np.testing.assert_allclose(np.asarray(beta), [delta, eps], atol=2e-5)
+
+
+def _run_truth(params, truth, n):
+    """Closed loop where the plant's task (``truth``) differs from the controller's."""
+    g_h = start_hand(truth)
+    phi, W = plant(g_h, 0.0, truth)
+    state = C.init(params, observe(g_h, W))
+    for _ in range(n):
+        state, cmd, info = JSTEP(params, state, observe(g_h, W))
+        g_h = sp.pose_from_quat(cmd.p, cmd.q)
+        phi, W = plant(g_h, phi, truth)
+    return float(phi), state, info
+
+
+@pytest.mark.parametrize("delta, eps", [(0.002, 0.0), (0.0, 0.004)])
+def test_height_observer_closed_loop(delta, eps):
+    """init_height="observe" in the closed loop, a table 2 mm higher or the cup's contact point
+    4 mm further out along the top face's normal (a pad), unknown to the controller: the
+    first wrench's height error δ + ε is taken up at once (exact cup model), the tilt runs on
+    plan with the estimate within 0.5°."""
+    truth = dataclasses.replace(TASK, table_z=jnp.asarray(delta), oc_p=TASK.oc_p + jnp.array([0.0, 0.0, eps]))
+    plan = TiltPlan.make(20.0, rate_deg=2.0, ramp_steps=2)
+    out = {}
+    for mode in ("off", "observe"):
+        params = C.ControllerParams.make(TASK, CUP, plan, backend="interior", init_height=mode)
+        g_h = start_hand(truth)
+        state0 = C.init(params, observe(g_h, plant(g_h, 0.0, truth)[1]))
+        out[mode] = (state0,) + _run_truth(params, truth, plan.n_steps + 2)
+    state0, phi, state, info = out["observe"]
+    np.testing.assert_allclose(float(jnp.sum(state0.height)), delta + eps, atol=2e-4)  # m
+    assert abs(np.degrees(phi) - 20.0) < 0.5
+    err_obs = abs(np.degrees(float(info.tilt) - phi))
+    err_off = abs(np.degrees(float(out["off"][3].tilt) - out["off"][1]))
+    assert err_obs < 0.5 and err_off < 1.0
+    # (a pad is told apart from a table only as the block turns away from upright, ~40–60°;
+    # at 20° the observer still holds the prior's split of δ + ε: the geometry test above
+    # checks the separation; docs/results.md §Height observer the full 60° tilts)
+    np.testing.assert_array_equal(np.asarray(out["off"][2].height), 0.0)
