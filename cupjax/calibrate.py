@@ -39,7 +39,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["CalibrationLog", "CalibrationResult", "calibrate_scenario", "simulate_log", "save_calibration",
+__all__ = ["CalibrationLog", "CalibrationResult", "calibrate_scenario", "simulate_log", "simulate_log_c",
+           "save_calibration",
            "load_calibration", "CupFitResult", "fit_cup_model", "cup_rmse", "CAL_PARAMS"]
 
 #: parameters calibrate_scenario can fit → unit scale (fitted value = scale × internal variable)
@@ -66,6 +67,38 @@ def simulate_log(episode, truth, p, R, seed: int = 0, noise: bool = True) -> Cal
     if noise:
         W = W + jnp.asarray(reading_noise_std(episode.base)) * jax.random.normal(jax.random.PRNGKey(seed), W.shape)
     return CalibrationLog(jnp.asarray(p), jnp.asarray(R), W)
+
+
+def simulate_log_c(base, p, q, table_offset: float = 0.0, stiffness_scale: float = 1.0, seed: int = 0,
+                   noise: bool = True, settle: float = 0.3) -> CalibrationLog:
+    """A log with known truth from the **C-engine** plant (``sim.plant.MujocoPlant``, an
+    engine independent of the MJX replay the fit uses): the nominal ``base`` Scenario
+    with the true ``table_offset`` (m) and ``stiffness_scale`` (–); at each control step
+    the wrist sensor's tared reading (its own model: MA(1) noise of ``sensor_seed`` = seed,
+    the on-board low-pass, the 200-sample tare at rest; ``noise=False``: noise-free, tared
+    at the bias) is logged, then the step's target (p (T, 3) m, q (T, 4) w-first) is
+    commanded and held for one control period.  ``settle`` (s) as ``make_episode``."""
+    from cupjax import spatial
+    from cupjax.sim.plant import MujocoPlant
+    from cupjax.sim.sensor import FTSensorModel
+
+    p, q = np.asarray(p, float), np.asarray(q, float)
+    if p.ndim != 2 or p.shape[1] != 3 or q.shape != (len(p), 4):
+        raise ValueError(f"simulate_log_c: need p (T, 3) and q (T, 4), got {p.shape} and {q.shape}")
+    plant = MujocoPlant(base.replace(table_offset=float(table_offset), cup_stiffness_scale=float(stiffness_scale),
+                                     sensor_seed=int(seed)), settle=settle)
+    if not noise:
+        plant._sensor = FTSensorModel(seed=0, std=np.zeros(6))
+        plant._sensor.tare(plant._sensor.bias)
+        plant._ft_lp = None
+        plant._emit_ft()  # restart the filter on a noise-free sample
+    W = []
+    for k in range(len(p)):
+        W.append(plant.ft.read().wrench)
+        if not plant.robot.command(p[k], q[k]):
+            raise ValueError(f"simulate_log_c: the robot refused target {k} (outside its limits)")
+        plant.advance(base.control_dt)
+    return CalibrationLog(jnp.asarray(p), spatial.quat_to_matrix(jnp.asarray(q)), jnp.asarray(np.asarray(W)))
 
 
 @dataclass(frozen=True)

@@ -9,12 +9,19 @@ w.r.t. the scenario parameters ``rollout.SWEPT`` (table offset (m), pad (m), mas
 scale, stiffness scale, friction) at ``x0``, through the whole closed loop (MJX plant
 and controller QPs), by ``jax.jacfwd`` (the MJX solver's ``while_loop`` allows forward
 mode only), and checks each column against central finite differences of the same
-rollout.  Noise is off (a smooth function of the parameters).
+rollout at two scales of steps.  Noise is off.
 
-Where the derivative and the difference disagree the outcome is not smooth there:
-a seal break (a latched 0/1 switch), a contact appearing or vanishing, a QP active-set
-change or a plan step taken or held (HOLD) — ``agree`` flags each entry
-(relative difference ≤ ``rtol`` or both below ``atol``).
+* ``FD_STEPS`` (10 µm, 5 µm, 0.1 %, 0.1 %, 0.2 %): local differences — they check the
+  derivative itself (on the main job's plant they agree with ``jacfwd`` to ~1e-6
+  relative, docs/sweeps.md).
+* ``COARSE_STEPS`` (0.1 mm, 0.5 mm, 1 %, 1 %, 2 %): differences over the scale of the
+  swept errors — where these disagree with the derivative the closed loop is not smooth
+  at that scale: a seal break (a latched 0/1 switch), a contact appearing or vanishing,
+  a QP active-set change or a plan step taken or held (HOLD) lies within the step, so
+  the local derivative does not predict the outcome there.
+
+``agree`` / ``agree_coarse`` flag each entry (relative difference ≤ ``rtol`` or both
+below ``atol``).
 
 The controller's QP backend must be forward-differentiable: the dense interior point
 (``backend="interior"``, fixed iteration count) is; jaxopt's BoxOSQP uses implicit
@@ -27,11 +34,13 @@ import numpy as np
 
 from cupjax.rollout import SWEPT
 
-__all__ = ["outcomes", "sensitivities", "OUTCOMES", "FD_STEPS"]
+__all__ = ["outcomes", "sensitivities", "OUTCOMES", "FD_STEPS", "COARSE_STEPS"]
 
 OUTCOMES = ("final_tilt", "peak_cup_force", "peak_table_normal")
-#: central-difference steps per parameter (SI): 0.1 mm, 0.5 mm, 1 %, 1 %, 2 %
-FD_STEPS = dict(table_offset=1e-4, pad=5e-4, mass_scale=0.01, stiffness_scale=0.01, friction=0.02)
+#: local central-difference steps per parameter (SI): 10 µm, 5 µm, 0.1 %, 0.1 %, 0.2 %
+FD_STEPS = dict(table_offset=1e-5, pad=5e-6, mass_scale=1e-3, stiffness_scale=1e-3, friction=2e-3)
+#: coarse steps (SI), the scale of the swept errors: 0.1 mm, 0.5 mm, 1 %, 1 %, 2 %
+COARSE_STEPS = dict(table_offset=1e-4, pad=5e-4, mass_scale=0.01, stiffness_scale=0.01, friction=0.02)
 
 
 def outcomes(params, episode, x, seed: int = 0):
@@ -46,11 +55,16 @@ def outcomes(params, episode, x, seed: int = 0):
     return jnp.stack([tr.tilt[-1], jnp.max(tr.peak_cup_force), jnp.max(tr.table_normal)])
 
 
-def sensitivities(params, episode, x0=None, rtol: float = 0.05, atol=(1e-2, 1e-1, 1e-1), steps=None) -> dict:
-    """Forward-mode Jacobian (3 outcomes × 5 parameters, SI) vs central differences.
+def sensitivities(params, episode, x0=None, rtol: float = 0.05, atol=(1e-2, 1e-1, 1e-1), steps=None,
+                  coarse_steps=None) -> dict:
+    """Forward-mode Jacobian (3 outcomes × 5 parameters, SI) vs central differences at the
+    local ``steps`` (default :data:`FD_STEPS`) and the ``coarse_steps`` (default
+    :data:`COARSE_STEPS`; ``False``: skip them).
 
-    Returns ``dict(x0, jacobian, finite_difference, rel_diff, agree, values, seal_lost,
-    seconds_jacobian, seconds_fd)``; ``atol`` per outcome (rad/unit, N/unit)."""
+    Returns ``dict(x0, jacobian, finite_difference, rel_diff, agree, values,
+    seconds_jacobian, seconds_fd)`` plus ``steps`` and, unless skipped,
+    ``finite_difference_coarse``, ``rel_diff_coarse``, ``agree_coarse``, ``coarse_steps``;
+    ``atol`` per outcome (rad/unit, N/unit)."""
     import time
 
     import jax
@@ -65,19 +79,33 @@ def sensitivities(params, episode, x0=None, rtol: float = 0.05, atol=(1e-2, 1e-1
     tj = time.perf_counter() - t0
     t0 = time.perf_counter()
     v0 = np.asarray(f(jnp.asarray(x0)))
-    fd = np.zeros_like(J)
-    for i, k in enumerate(SWEPT):
-        h = steps[k]
-        e = np.zeros(len(SWEPT))
-        e[i] = h
-        lo = x0 - e
-        if k == "pad" and lo[i] < 0:  # pad ≥ 0: one-sided at the boundary
-            fd[:, i] = (np.asarray(f(jnp.asarray(x0 + e))) - v0) / h
-        else:
-            fd[:, i] = (np.asarray(f(jnp.asarray(x0 + e))) - np.asarray(f(jnp.asarray(lo)))) / (2 * h)
-    tf = time.perf_counter() - t0
+
+    def central(st):
+        fd = np.zeros_like(J)
+        for i, k in enumerate(SWEPT):
+            h = st[k]
+            e = np.zeros(len(SWEPT))
+            e[i] = h
+            lo = x0 - e
+            if k == "pad" and lo[i] < 0:  # pad ≥ 0: one-sided at the boundary
+                fd[:, i] = (np.asarray(f(jnp.asarray(x0 + e))) - v0) / h
+            else:
+                fd[:, i] = (np.asarray(f(jnp.asarray(x0 + e))) - np.asarray(f(jnp.asarray(lo)))) / (2 * h)
+        return fd
+
     at = np.asarray(atol, float)[:, None]
-    rel = np.abs(J - fd) / np.maximum(np.abs(fd), 1e-300)
-    agree = (rel <= rtol) | ((np.abs(J) <= at) & (np.abs(fd) <= at))
-    return dict(x0=x0, jacobian=J, finite_difference=fd, rel_diff=rel, agree=agree, values=v0,
-                seconds_jacobian=tj, seconds_fd=tf)
+
+    def compare(fd):
+        rel = np.abs(J - fd) / np.maximum(np.abs(fd), 1e-300)
+        return rel, (rel <= rtol) | ((np.abs(J) <= at) & (np.abs(fd) <= at))
+
+    fd = central(steps)
+    rel, agree = compare(fd)
+    out = dict(x0=x0, jacobian=J, finite_difference=fd, rel_diff=rel, agree=agree, values=v0, steps=steps)
+    if coarse_steps is not False:
+        cs = {**COARSE_STEPS, **(coarse_steps or {})}
+        fdc = central(cs)
+        relc, agreec = compare(fdc)
+        out.update(finite_difference_coarse=fdc, rel_diff_coarse=relc, agree_coarse=agreec, coarse_steps=cs)
+    out.update(seconds_jacobian=tj, seconds_fd=time.perf_counter() - t0)
+    return out

@@ -72,24 +72,17 @@ def test_fit_cup_model_lowers_held_out_error():
 
 def test_replay_reads_what_the_c_plant_sensor_reads(log_and_episode):
     """The MJX replay's noise-free readings — sticky contact, the sensor's 10 Hz low-pass —
-    equal the C-engine plant's sensor (its noise switched off) under the same targets."""
-    from cupjax.sim.plant import MujocoPlant
-    from cupjax.sim.sensor import FTSensorModel
-
+    equal the C-engine plant's sensor (its noise switched off) under the same targets
+    (``calibrate.simulate_log_c``, the C-engine log)."""
     ep, clean, _, truth = log_and_episode
-    plant = MujocoPlant(SC.replace(table_offset=truth["table_offset"], cup_stiffness_scale=truth["stiffness_scale"]),
-                        settle=0.04)
-    plant._sensor = FTSensorModel(seed=0, std=np.zeros(6))
-    plant._sensor.tare(plant._sensor.bias)
-    plant._ft_lp = None
-    plant._emit_ft()  # restart the filter on a noise-free sample
     q = np.asarray(spatial.matrix_to_quat(clean.R))
-    W = []
-    for k in range(clean.W.shape[0]):
-        W.append(plant.ft.read().wrench)
-        assert plant.robot.command(np.asarray(clean.p[k]), q[k])
-        plant.advance(SC.control_dt)
-    W = np.asarray(W)
+    W = np.asarray(CAL.simulate_log_c(SC, np.asarray(clean.p), q, noise=False, settle=0.04, **truth).W)
     err = np.abs(W - np.asarray(clean.W))
     assert np.ptp(W[:, 4]) > 0.01  # the readings change along the tilt (N·m) …
     assert np.all(err <= np.r_[[2e-3] * 3, [1e-4] * 3]), err.max(0)  # … identically in both engines
+    # with its sensor model on, the C log differs from the clean one by about one reading's noise
+    Wn = np.asarray(CAL.simulate_log_c(SC, np.asarray(clean.p), q, seed=3, settle=0.04, **truth).W)
+    r = (Wn - W) / R.reading_noise_std(SC)
+    assert 0.3 < float(np.std(r[1:])) < 3.0
+    with pytest.raises(ValueError, match="simulate_log_c"):
+        CAL.simulate_log_c(SC, np.asarray(clean.p)[:, :2], q)

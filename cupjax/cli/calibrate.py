@@ -18,6 +18,9 @@ def main(
     true_stiffness_scale: Annotated[float, tyro.conf.arg(help="truth of the simulated log (–)")] = 1.15,
     tilt_deg: Annotated[float, tyro.conf.arg(help="simulated log: scripted tilt about the nominal pivot (deg)")] = 20.0,
     steps: Annotated[int, tyro.conf.arg(help="simulated log: control steps (count)")] = 20,
+    log_engine: Annotated[Literal["mjx", "c"], tyro.conf.arg(
+        help="simulated log from: mjx = the MJX plant the fit replays (noise of one reading added), c = the C-engine "
+             "plant with its own sensor model (noise, filter, tare; independent of the fit's engine)")] = "mjx",
     block: Literal["wood", "metal"] = "wood",
     plant_contact: Annotated[Literal["sticky", "soft"], tyro.conf.arg(
         help="plant's block–table contact: sticky = the main job's (elliptic cones, impratio 10), soft = MuJoCo's pyramidal default")] = "sticky",
@@ -39,7 +42,7 @@ def main(
     import numpy as np
 
     from cupjax import spatial
-    from cupjax.calibrate import CalibrationLog, calibrate_scenario, save_calibration, simulate_log
+    from cupjax.calibrate import CalibrationLog, calibrate_scenario, save_calibration, simulate_log, simulate_log_c
     from cupjax.rollout import episode_scenario, main_job_scenario, make_episode
     from cupjax.sim.scene import pivot_tilt_commands
 
@@ -49,7 +52,11 @@ def main(
         p, q = pivot_tilt_commands(base, np.radians(tilt_deg), steps)
         ep = make_episode(base, n_steps=len(p))
         truth = dict(table_offset=true_table_offset_mm * 1e-3, stiffness_scale=true_stiffness_scale)
-        data = simulate_log(ep, episode_scenario(**truth), jnp.asarray(p), spatial.quat_to_matrix(jnp.asarray(q)), seed=seed)
+        if log_engine == "c":
+            data = simulate_log_c(base, p, q, seed=seed, **truth)
+        else:
+            data = simulate_log(ep, episode_scenario(**truth), jnp.asarray(p), spatial.quat_to_matrix(jnp.asarray(q)),
+                                seed=seed)
     else:
         z = np.load(log)
         for key in ("p", "q", "W"):
@@ -66,6 +73,7 @@ def main(
              seconds=time.perf_counter() - t0, steps=int(len(p)))
     if truth is not None:
         s["truth"] = dict(table_offset_mm=true_table_offset_mm, stiffness_scale=true_stiffness_scale)
+        s["log_engine"] = log_engine
         s["error"] = dict(table_offset_mm=s["recovered"]["table_offset_mm"] - true_table_offset_mm,
                           stiffness_scale_rel=s["recovered"]["stiffness_scale"] / true_stiffness_scale - 1.0)
     if out is not None:

@@ -26,7 +26,9 @@ def main(
     rtol: Annotated[float, tyro.conf.arg(help="relative agreement tolerance vs finite differences (–)")] = 0.05,
     json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the result as JSON")] = False,
 ) -> int:
-    """Jacobian of the final tilt (rad) and peak cup / table forces (N) w.r.t. the scenario (SI units)."""
+    """Jacobian of the final tilt (rad) and peak cup / table forces (N) w.r.t. the scenario (SI units), vs
+    central differences at local steps (10 µm, 5 µm, 0.1 %, 0.1 %, 0.2 %: the derivative's check) and at
+    coarse ones (0.1 mm, 0.5 mm, 1 %, 1 %, 2 %: is the closed loop smooth at the scale of the errors)."""
     import contextlib
     import sys
 
@@ -51,7 +53,10 @@ def main(
                outcome_units=dict(final_tilt="rad", peak_cup_force="N", peak_table_normal="N"),
                x0=r["x0"].tolist(), values=r["values"].tolist(),
                jacobian=r["jacobian"].tolist(), finite_difference=r["finite_difference"].tolist(),
-               rel_diff=r["rel_diff"].tolist(), agree=r["agree"].tolist(),
+               rel_diff=r["rel_diff"].tolist(), agree=r["agree"].tolist(), steps=r["steps"],
+               finite_difference_coarse=r["finite_difference_coarse"].tolist(),
+               rel_diff_coarse=r["rel_diff_coarse"].tolist(), agree_coarse=r["agree_coarse"].tolist(),
+               coarse_steps=r["coarse_steps"],
                seconds_jacobian=r["seconds_jacobian"], seconds_fd=r["seconds_fd"])
     if json_out:
         print(json.dumps(out, indent=2))
@@ -62,6 +67,8 @@ def main(
         print(f"  d {o}:")
         for j, p in enumerate(SWEPT):
             print(f"    /d {p:16s} jacfwd {r['jacobian'][i, j]: .5g}  FD {r['finite_difference'][i, j]: .5g}  "
-                  f"{'agree' if r['agree'][i, j] else 'DIFFER'} (rel {r['rel_diff'][i, j]:.2g})")
+                  f"{'agree' if r['agree'][i, j] else 'DIFFER'} (rel {r['rel_diff'][i, j]:.2g})  "
+                  f"coarse FD {r['finite_difference_coarse'][i, j]: .5g} "
+                  f"{'smooth' if r['agree_coarse'][i, j] else 'NOT SMOOTH at this scale'}")
     print(f"  jacfwd {r['seconds_jacobian']:.1f} s (incl. compile), FD {r['seconds_fd']:.1f} s")
     return 0

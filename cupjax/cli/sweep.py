@@ -29,6 +29,10 @@ def main(
     physics_dt_ms: Annotated[float, tyro.conf.arg(help="physics step (ms; ≤ 2; the control period stays 100 ms)")] = 1.0,
     estimator: Annotated[Literal["energy", "paper", "fit"], tyro.conf.arg(help="state-estimation QP formulation")] = "energy",
     backend: Annotated[Literal["boxosqp", "interior"], tyro.conf.arg(help="QP backend")] = "boxosqp",
+    init_height: Annotated[Literal["off", "table", "pad", "observe"], tyro.conf.arg(
+        help="controller's height correction (controller.ControllerParams.init_height; heights in m): off (the "
+             "paper's method), table / pad (the first wrench's height error), observe (table height and contact "
+             "offset estimated online)")] = "off",
     dataset: Annotated[Path | None, tyro.conf.arg(help="cup dataset checkpoint; default: shipped data/cup_dataset, "
                                                        "else a synthetic one from the nominal cup law")] = None,
     plant_contact: Annotated[Literal["sticky", "soft"], tyro.conf.arg(
@@ -72,7 +76,8 @@ def main(
                              physics_dt=dt, sensor_dt=dt, robot_dt=dt * max(1, round(0.004 / dt)))
     cup = default_cup_model(dataset)
     plan = TiltPlan.make(goal_deg=goal_deg, rate_deg=rate_deg)
-    params = ControllerParams.make(make_task(base), cup, plan, estimator=estimator, backend=backend)
+    params = ControllerParams.make(make_task(base), cup, plan, estimator=estimator, backend=backend,
+                                    init_height=init_height)
     from cupjax.sim.mjx_plant import MjxSolver
 
     solver = MjxSolver(mjx_iterations, mjx_ls_iterations, mjx_tolerance)
@@ -88,7 +93,7 @@ def main(
                    seal_loss_fraction=float(np.mean(res["seal_lost"])),
                    median_abs_error_deg=float(np.median(err)), max_abs_error_deg=float(np.max(err)),
                    median_abs_est_error_deg=float(np.median(np.degrees(np.abs(res["est_error"])))),
-                   goal_deg=goal_deg, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz,
+                   goal_deg=goal_deg, init_height=init_height, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz,
                    mjx_solver=dict(iterations=int(episode.model.m.opt.iterations),
                                    ls_iterations=int(episode.model.m.opt.ls_iterations),
                                    tolerance=float(episode.model.m.opt.tolerance)),

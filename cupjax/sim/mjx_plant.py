@@ -29,6 +29,16 @@ that are idle (the block's box–plane contacts not touching): the forward deriv
 ``sqrt`` there is ∞ · 0 = NaN and poisons every tangent.  :func:`make_mjx_model` therefore
 gives MJX's solver module a ``sqrt`` whose derivative is 0 at 0 (values unchanged; the
 tangent it multiplies is 0 there anyway) — ``_safe_solver_sqrt``.
+
+Speed under ``vmap``: MJX runs its line search as a ``scan`` of ``ls_iterations`` steps
+whose early exit is a ``lax.cond``; batched, the cond becomes a select and every scenario
+pays all 20 iterations on every Newton iteration, although on this scene 99 % of the line
+searches need none (measured on scripted 60° tilts; Newton needs 1 iteration on 97–99 %
+of the steps, at most 5).  :func:`make_mjx_model` replaces that loop by a ``while_loop``
+with the same cap (``_while_loop_early``): identical values (C vs MJX unchanged to 1e-12°),
+and a batch stops once all its members are done.  The caps themselves stay the C plant's:
+on this stiff sticky contact some line searches need 12–20 iterations, and a cap of 8
+made the scripted tilt diverge.  :class:`MjxSolver` overrides them explicitly.
 """
 
 from __future__ import annotations
