@@ -553,11 +553,10 @@ def _ip_while(H, g, G, h, z, iters: int, tol: float):
         w = y / s
         M = H + (G.T * w[None, :]) @ G
         L = jax.lax.linalg.cholesky(0.5 * (M + M.T) + eye, symmetrize_input=False)
-        Li = jax.lax.linalg.triangular_solve(L, eye_n, left_side=True, lower=True)
-        Minv = Li.T @ Li  # both Newton solves are then one product each
+        Li = jax.lax.linalg.triangular_solve(L, eye_n, left_side=True, lower=True)  # L⁻¹, applied twice per solve
 
         def newton(rc):
-            dz = Minv @ (G.T @ ((rc - y * rp) / s) - rd)
+            dz = Li.T @ (Li @ (G.T @ ((rc - y * rp) / s) - rd))
             ds = -rp - G @ dz
             return dz, ds, -(rc + y * ds) / s
 
