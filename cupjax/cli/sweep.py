@@ -29,10 +29,10 @@ def main(
     physics_dt_ms: Annotated[float, tyro.conf.arg(help="physics step (ms; ≤ 2; the control period stays 100 ms)")] = 1.0,
     estimator: Annotated[Literal["energy", "paper", "fit"], tyro.conf.arg(help="state-estimation QP formulation")] = "energy",
     backend: Annotated[Literal["boxosqp", "interior"], tyro.conf.arg(help="QP backend")] = "boxosqp",
-    init_height: Annotated[Literal["off", "table", "pad", "observe"], tyro.conf.arg(
+    init_height: Annotated[Literal["off", "table", "pad", "observe"] | None, tyro.conf.arg(
         help="controller's height correction (controller.ControllerParams.init_height; heights in m): off (the "
              "paper's method), table / pad (the first wrench's height error), observe (table height and contact "
-             "offset estimated online)")] = "off",
+             "offset estimated online); default: the main job's (experiment.TiltConfig)")] = None,
     dataset: Annotated[Path | None, tyro.conf.arg(help="cup dataset checkpoint; default: shipped data/cup_dataset, "
                                                        "else a synthetic one from the nominal cup law")] = None,
     plant_contact: Annotated[Literal["sticky", "soft"], tyro.conf.arg(
@@ -57,7 +57,7 @@ def main(
 
     from cupjax import sweep as SW
     from cupjax.controller import ControllerParams
-    from cupjax.experiment import make_task
+    from cupjax.experiment import TiltConfig, make_task
     from cupjax.plan import TiltPlan
     from cupjax.rollout import default_cup_model, main_job_scenario, make_episode
 
@@ -75,6 +75,7 @@ def main(
     base = main_job_scenario(block, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz,
                              physics_dt=dt, sensor_dt=dt, robot_dt=dt * max(1, round(0.004 / dt)))
     cup = default_cup_model(dataset)
+    init_height = TiltConfig().init_height if init_height is None else init_height
     plan = TiltPlan.make(goal_deg=goal_deg, rate_deg=rate_deg)
     params = ControllerParams.make(make_task(base), cup, plan, estimator=estimator, backend=backend,
                                     init_height=init_height)
