@@ -68,6 +68,9 @@ class ControlWeights:
     Q_vc: (12,) velocity regularisation (J/m², J/rad²).
     Q_l_env, Q_l_cup: force regularisation (J/N²; (6,) for the cup).
     v_bound: (6,) |v_h| bound per step (m, rad).  f_min: minimum normal force (N).
+    seal_margin: distance (N, in the seal's scaled space) the planned cup wrench keeps
+    from every seal face (the model's wrench and the true one differ; at 0 the metal
+    block's plan rides the seal limit and the true wrench breaks it).
     mu_finger: point-finger friction coefficient.
     """
 
@@ -80,13 +83,14 @@ class ControlWeights:
     Q_l_cup: jnp.ndarray = field(default_factory=lambda: jnp.array([1e-5, 1e-5, 1e-5, 0.025, 0.025, 0.025]))
     v_bound: jnp.ndarray = field(default_factory=lambda: jnp.array([3e-3, 3e-3, 3e-3, 0.05, 0.05, 0.05]))
     f_min: jnp.ndarray = field(default_factory=lambda: jnp.asarray(0.05))
+    seal_margin: jnp.ndarray = field(default_factory=lambda: jnp.asarray(1.0))
     mu_finger: jnp.ndarray = field(default_factory=lambda: jnp.asarray(0.5))
 
 
 jax.tree_util.register_dataclass(
     ControlWeights,
     data_fields=["Q_w", "rot_gain", "Q_dl_env", "Q_dl_cup", "Q_vc", "Q_l_env", "Q_l_cup", "v_bound", "f_min",
-                 "mu_finger"],
+                 "mu_finger", "seal_margin"],
     meta_fields=[],
 )
 
@@ -204,7 +208,7 @@ def control_qp(task: Task, K, W, g_o: Pose, g_h: Pose, R_h0, S_v, v_goal, lam_pr
         ineq(place(1, (12 + 3 * i, nrm[None])), weights.f_min, jnp.inf)
     if finger == "cup":
         A_s, b_s = _seal.constraints(task.seal)
-        ineq(place(A_s.shape[0], (12 + nf, A_s)), -jnp.inf, b_s)
+        ineq(place(A_s.shape[0], (12 + nf, A_s)), -jnp.inf, b_s - weights.seal_margin)
     else:
         ineq(place(8, (12 + nf, _contacts.friction_octagon(weights.mu_finger))), -jnp.inf, 0.0)
         ineq(place(1, (12 + nf, nrm[None])), 0.0, jnp.inf)

@@ -453,7 +453,7 @@ class ReferenceController:
         ew, cw = params.est_weights, params.ctl_weights
         self.ew = {k: _a(getattr(ew, k)) for k in ("Q_v", "Q_fit", "W_fit", "v_bound")}
         self.cw = {k: _a(getattr(cw, k)) for k in ("Q_w", "rot_gain", "Q_dl_env", "Q_dl_cup", "Q_vc", "Q_l_env",
-                                                     "Q_l_cup", "v_bound", "f_min", "mu_finger")}
+                                                     "Q_l_cup", "v_bound", "f_min", "mu_finger", "seal_margin")}
         self.angles = _a(params.plan.angles)
         self.max_step = float(params.plan.max_step)
         self.max_hold = int(params.max_hold)
@@ -554,7 +554,7 @@ class ReferenceController:
             ineq(Cr, float(w["f_min"]), np.inf)
         Cr = np.zeros((geo.seal_A.shape[0], n))
         Cr[:, 12 + nf:] = geo.seal_A
-        ineq(Cr, -np.inf, geo.seal_b)
+        ineq(Cr, -np.inf, geo.seal_b - float(w["seal_margin"]))
         Cr = np.zeros((6, n))
         Cr[:, 6:12] = np.eye(6)
         ineq(Cr, -w["v_bound"], w["v_bound"])
@@ -569,6 +569,8 @@ class ReferenceController:
         tick = time.perf_counter
         t_all = tick()
         geo = self.geo
+        # the table height and C' on the object travel in the state (the height observer)
+        geo.table_z, geo.oc_p = float(state.table_z), _a(state.oc_p)
         g_o_R, g_o_p = _a(state.g_o.R), _a(state.g_o.p)
         hp_R, hp_p = _a(state.g_h_prev.R), _a(state.g_h_prev.p)
         anchors = _a(state.anchors)
