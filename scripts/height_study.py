@@ -1,0 +1,78 @@
+"""The height observer against the paper's method under the calibration errors (docs/results.md).
+
+Runs the main job (`cupjax.experiment.run_tilt`, wooden cube, 60° goal) for every condition
+(table offsets ±1–3 mm, foam pads 4–10 mm, cup stiffness 0.7/1.3, no error), several
+sensor seeds, with ``init_height="observe"`` (the default) and ``"off"`` (the paper's
+method), and prints a markdown table: final angle per seed (truth), max |estimation error|,
+seal loss.  ``--json PATH`` keeps every run.  About 5–10 s per run on one core.
+
+    python scripts/height_study.py --seeds 0 1 2 --json /tmp/height_study.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+CONDITIONS = [
+    ("no error", {}),
+    ("table −3 mm", dict(table_offset_mm=-3.0)), ("table −2 mm", dict(table_offset_mm=-2.0)),
+    ("table −1 mm", dict(table_offset_mm=-1.0)), ("table +1 mm", dict(table_offset_mm=1.0)),
+    ("table +2 mm", dict(table_offset_mm=2.0)), ("table +3 mm", dict(table_offset_mm=3.0)),
+    ("4 mm pad", dict(pad_mm=4.0)), ("8 mm pad", dict(pad_mm=8.0)), ("10 mm pad", dict(pad_mm=10.0)),
+    ("stiffness ×0.7", dict(stiffness_scale=0.7)), ("stiffness ×1.3", dict(stiffness_scale=1.3)),
+]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="sensor-noise seeds")
+    ap.add_argument("--modes", nargs="+", default=["off", "observe"], help="init_height modes to compare")
+    ap.add_argument("--json", default=None, help="write every run's numbers here (JSON)")
+    a = ap.parse_args(argv)
+    from tqdm import tqdm
+
+    from cupjax.experiment import TiltConfig, run_tilt
+
+    rows = []
+    bar = tqdm(total=len(CONDITIONS) * len(a.seeds) * len(a.modes), unit="run")
+    cup = None
+    for name, kw in CONDITIONS:
+        for mode in a.modes:
+            for seed in a.seeds:
+                bar.set_postfix_str(f"{name} {mode} seed {seed}")
+                r = run_tilt(TiltConfig(init_height=mode, seed=seed, **kw), cup=cup)
+                t, e = np.degrees(r.true_tilt), np.degrees(r.est_tilt)
+                rows.append(dict(condition=name, mode=mode, seed=seed, final_deg=float(t[-1]),
+                                 max_est_err_deg=float(np.nanmax(np.abs(e - t))), seal_lost=bool(not r.sealed.all()),
+                                 height_mm=(r.height[-1] * 1e3).tolist() if len(r.height) else None))
+                bar.update(1)
+    bar.close()
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    print(f"\ncommit {commit}, seeds {a.seeds}; final angle per seed (max |est. error|), ! = seal lost\n")
+    print("| condition | " + " | ".join(f"`{m}`" for m in a.modes) + " |")
+    print("|---|" + "---|" * len(a.modes))
+    for name, _ in CONDITIONS:
+        cells = []
+        for mode in a.modes:
+            rs = [r for r in rows if r["condition"] == name and r["mode"] == mode]
+            f = " / ".join(f"{r['final_deg']:.2f}" + ("!" if r["seal_lost"] else "") for r in rs)
+            ok = all(abs(r["final_deg"] - 60) <= 1 and not r["seal_lost"] for r in rs)
+            cells.append(f"{'**' if ok else ''}{f}{'**' if ok else ''} ({max(r['max_est_err_deg'] for r in rs):.2f}°)")
+        print(f"| {name} | " + " | ".join(cells) + " |")
+    for mode in a.modes:
+        rs = [r for r in rows if r["mode"] == mode]
+        n_ok = sum(abs(r["final_deg"] - 60) <= 1 and not r["seal_lost"] for r in rs)
+        print(f"\n`{mode}`: {n_ok}/{len(rs)} runs within 1° without seal loss")
+    if a.json:
+        with open(a.json, "w") as fh:
+            json.dump(dict(commit=commit, rows=rows), fh, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
