@@ -322,10 +322,17 @@ def height_rows(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_kn
     k = 6 - (A_eq.shape[0] if params.est_rank is None else params.est_rank)
     cols = jnp.stack([jnp.array([0.0, 0.0, 1.0]), g_o.R @ _face_normal(task)], 1)
     if k > 0:
-        _, V = jnp.linalg.eigh(A_eq.T @ A_eq)
+        # projectors by regularised inverses, not eigh/SVD: smooth, so forward- and reverse-mode
+        # derivatives stay finite where eigenvalues coincide.  N = ε(AᵀA + εI)⁻¹ ≈ the projector
+        # onto the null space of the contact rows (eigenvalues 1 there, ε/λ ≈ 1e-9 elsewhere)
+        AtA = A_eq.T @ A_eq
+        e1 = 1e-9 * jnp.trace(AtA)
+        N = e1 * jnp.linalg.inv(AtA + e1 * jnp.eye(6))
         Jc = jnp.concatenate([jnp.eye(3), -sp.hat(g_o.R @ task.oc_p)], 1)  # C' displacement per v_o
-        B = Jc @ V[:, :k]
-        P = jnp.eye(3) - B @ jnp.linalg.solve(B.T @ B + 1e-12 * jnp.eye(k), B.T)
+        B = Jc @ N
+        BBt = B @ B.T
+        e2 = 1e-9 * jnp.trace(BBt) + 1e-30
+        P = e2 * jnp.linalg.inv(BBt + e2 * jnp.eye(3))  # ≈ I − projector onto B's columns
     else:
         P = jnp.eye(3)
     return P @ cols, P @ r
