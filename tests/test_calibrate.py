@@ -79,7 +79,9 @@ def test_replay_reads_what_the_c_plant_sensor_reads(log_and_episode):
     W = np.asarray(CAL.simulate_log_c(SC, np.asarray(clean.p), q, noise=False, settle=0.04, **truth).W)
     err = np.abs(W - np.asarray(clean.W))
     assert np.ptp(W[:, 4]) > 0.01  # the readings change along the tilt (N·m) …
-    assert np.all(err <= np.r_[[2e-3] * 3, [1e-4] * 3]), err.max(0)  # … identically in both engines
+    # … identically in both engines (measured with the 40 ms hand lag of f58385e: ≤ 1.1 mN, 0.11 mN·m
+    # on readings of ~0.25 N·m; the engines' elliptic solvers differ in detail)
+    assert np.all(err <= np.r_[[2e-3] * 3, [2e-4] * 3]), err.max(0)
     # with its sensor model on, the C log differs from the clean one by about one reading's noise
     Wn = np.asarray(CAL.simulate_log_c(SC, np.asarray(clean.p), q, seed=3, settle=0.04, **truth).W)
     r = (Wn - W) / R.reading_noise_std(SC)
