@@ -96,14 +96,19 @@ def _task_from(d: dict):
 
 
 def make_params(inputs: dict, backend: Any = "boxosqp"):
-    """ControllerParams from an inputs dict (task numbers, plan, dataset, k) and a backend."""
+    """ControllerParams from an inputs dict (task numbers, plan, dataset, k) and a backend.
+
+    The controller's height correction is ``inputs["init_height"]`` (default ``"off"``: the
+    numpy + CVXOPT reference is the paper's controller, without the height observer, so the
+    command check compares like with like only then)."""
     from cupjax.controller import ControllerParams
     from cupjax.cup import CupDataset, LocalLinearCup
     from cupjax.plan import TiltPlan
 
     cup = LocalLinearCup.fit(CupDataset(inputs["ds_X"], inputs["ds_W"]), k=int(inputs["k"]))
     plan = TiltPlan.make(goal_deg=float(inputs["goal_deg"]), rate_deg=float(inputs["rate_deg"]))
-    return ControllerParams.make(_task_from(inputs), cup, plan, backend=backend)
+    return ControllerParams.make(_task_from(inputs), cup, plan, backend=backend,
+                                 init_height=str(inputs.get("init_height", "off")))
 
 
 def record_inputs(n_steps: int, n_samples: int, k: int, jitter: float = 0.02, progress: bool = True) -> dict:
@@ -667,6 +672,7 @@ def main(
     save_inputs_to: Annotated[Path | None, tyro.conf.arg(name="save-inputs", help="write the recorded inputs (npz) here")] = None,
     pin_core: Annotated[int, tyro.conf.arg(help="pin the process to this CPU core (−1: no pinning)")] = -1,
     cold_compile: Annotated[bool, tyro.conf.arg(help="disable the persistent compilation cache so compile times are cold")] = True,
+    init_height: Annotated[str, tyro.conf.arg(help="the controller's height correction: off | table | pad | observe (the numpy+CVXOPT reference implements off only, so the 1e-4 command check needs off)")] = "off",
     out: Annotated[Path | None, tyro.conf.arg(help="also write the JSON result to this file")] = None,
     json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the result as JSON")] = False,
 ) -> int:
@@ -681,11 +687,13 @@ def main(
         inp = load_inputs(inputs)
     else:
         inp = record_inputs(tilt_steps, n_samples, k, jitter, progress=not json_out)
+    inp["init_height"] = init_height
     if save_inputs_to is not None:
         save_inputs(inp, save_inputs_to)
     res = run_bench(inp, n_steps=steps, backends=backend, levers=lever, batches=batch, skip_reference=skip_reference,
                     components=not skip_components, progress=not json_out, ref_steps=ref_steps,
                     batch_backends=batch_backend)
+    res["init_height"] = init_height
     res["command"] = "cupjax bench " + " ".join(os.sys.argv[2:]) if len(os.sys.argv) > 1 else "cupjax bench"
     text = json.dumps(res, indent=2)
     if out is not None:
