@@ -98,9 +98,10 @@ def _task_from(d: dict):
 def make_params(inputs: dict, backend: Any = "boxosqp"):
     """ControllerParams from an inputs dict (task numbers, plan, dataset, k) and a backend.
 
-    The controller's height correction is ``inputs["init_height"]`` (default ``"off"``: the
-    numpy + CVXOPT reference is the paper's controller, without the height observer, so the
-    command check compares like with like only then)."""
+    The controller's height correction is ``inputs["init_height"]`` (default ``"observe"``, the
+    controller's default: the height observer only updates the *next* state, and the numpy +
+    CVXOPT reference reads the table height and C' it has set from the replayed state, so the
+    commands compare like with like in every mode)."""
     from cupjax.controller import ControllerParams
     from cupjax.cup import CupDataset, LocalLinearCup
     from cupjax.plan import TiltPlan
@@ -108,7 +109,7 @@ def make_params(inputs: dict, backend: Any = "boxosqp"):
     cup = LocalLinearCup.fit(CupDataset(inputs["ds_X"], inputs["ds_W"]), k=int(inputs["k"]))
     plan = TiltPlan.make(goal_deg=float(inputs["goal_deg"]), rate_deg=float(inputs["rate_deg"]))
     return ControllerParams.make(_task_from(inputs), cup, plan, backend=backend,
-                                 init_height=str(inputs.get("init_height", "off")))
+                                 init_height=str(inputs.get("init_height", "observe")))
 
 
 def record_inputs(n_steps: int, n_samples: int, k: int, jitter: float = 0.02, progress: bool = True) -> dict:
@@ -672,7 +673,7 @@ def main(
     save_inputs_to: Annotated[Path | None, tyro.conf.arg(name="save-inputs", help="write the recorded inputs (npz) here")] = None,
     pin_core: Annotated[int, tyro.conf.arg(help="pin the process to this CPU core (−1: no pinning)")] = -1,
     cold_compile: Annotated[bool, tyro.conf.arg(help="disable the persistent compilation cache so compile times are cold")] = True,
-    init_height: Annotated[str, tyro.conf.arg(help="the controller's height correction: off | table | pad | observe (the numpy+CVXOPT reference implements off only, so the 1e-4 command check needs off)")] = "off",
+    init_height: Annotated[str, tyro.conf.arg(help="the controller's height correction: observe (default, as the controller) | off | table | pad; the numpy+CVXOPT reference reads the table height (m) and contact point (m) from the replayed state, so the 1e-4 command check holds in every mode")] = "observe",
     out: Annotated[Path | None, tyro.conf.arg(help="also write the JSON result to this file")] = None,
     json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the result as JSON")] = False,
 ) -> int:
