@@ -31,6 +31,10 @@ finite, both QPs are SOLVED and validated, and the command is finite.
   still, scaled onto ``v_bound``.  The object rests on its whole bottom face meanwhile
   (the estimator's table rows keep it from sinking).  The plan starts at the first
   feasible control QP; more than ``max_preload`` preload steps count as bad steps.
+* height observer (``init_height="observe"``, the default): after each good, sealed step
+  :func:`height_update` refines the table height δ̂ and the contact point's offset ε̂ along
+  the face normal from where the cup model puts the contact point; the next step's
+  estimator and control QP use them (``docs/estimation_control.md`` §7).
 * vacuum lost (``obs.sealed`` false) → BACKOFF (latched): stop tilting and retreat
   ``backoff`` (m) along the cup axis, away from the object, from the hand pose at
   the moment of the loss.
@@ -236,8 +240,8 @@ class State(NamedTuple):
     mode: jnp.ndarray  # last mode (STOP / BACKOFF latch)
     R_h0: jnp.ndarray  # initial hand orientation
     anchors: jnp.ndarray  # (nc, 3) where the sticking contacts are (world)
-    table_z: jnp.ndarray  # table height (m, world): task.table_z (+ Δz with init_height="table")
-    oc_p: jnp.ndarray  # (3,) C' in the object frame (m): task.oc_p (+ Δz up with init_height="pad")
+    table_z: jnp.ndarray  # table height (m, world): task.table_z (+ Δz with "table", + δ̂ with "observe")
+    oc_p: jnp.ndarray  # (3,) C' in the object frame (m): task.oc_p (+ Δz up with "pad", + ε̂ n with "observe")
     height: jnp.ndarray  # (2,) init_height="observe": (δ table height, ε contact offset along the face normal) (m)
     height_info: jnp.ndarray  # (2, 2) their accumulated information (1/m²), prior excluded
     height_eta: jnp.ndarray  # (2,) accumulated information vector (1/m)
