@@ -178,10 +178,15 @@ def test_quasi_static_and_no_warnings(tilt_runs):
     # speed of the block at the end of each control period: settled (the sticky pivot
     # creeps 0.2 mm over the whole tilt, against ≈ 4 mm/period of commanded motion)
     assert np.max(tilt_runs["speeds"]) < 3e-3
-    # holding the last command for another period changes the tilt by < 0.05°
+    # holding the last command for another period: the block only follows what is left of
+    # the hand's first-order lag, e^(−T/τ) of the last step (40 ms lag, 0.1 s period: 8 %),
+    # to within 0.03° — it does not run on by itself
+    sc = tilt_runs["sc"]
     before = plant.truth().tilt
-    plant.advance(tilt_runs["sc"].control_dt)
-    assert abs(np.degrees(plant.truth().tilt - before)) < 0.05
+    last_step = np.degrees(tilt_runs["c_tilt"][-1] - tilt_runs["c_tilt"][-2])
+    plant.advance(sc.control_dt)
+    residual = np.exp(-sc.control_dt / sc.hand_tau) * abs(last_step)
+    assert abs(np.degrees(plant.truth().tilt - before)) < residual + 0.03
 
 
 @pytest.mark.slow
