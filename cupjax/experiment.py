@@ -263,6 +263,8 @@ class TiltResult:
             "stop_reason": self.loop.get("stop_reason"),
             "wall_s": float(self.wall_s),
             "mujoco_warnings": int(sum(self.warnings.values())),
+            # the height observer's last (table height δ, contact offset ε along the face normal)
+            "height_estimate_mm": [float(x) * 1e3 for x in self.height[-1]] if len(self.height) else None,
             "scenario": dataclasses.asdict(self.config),
         }
 

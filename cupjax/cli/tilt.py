@@ -42,6 +42,9 @@ def main(
     print(f"  peak table normal force     {s['peak_env_normal_force_N']:7.2f} N")
     print(f"  peak cup force              {s['peak_cup_force_N']:7.2f} N")
     print(f"  QP failures                 {s['qp_failures']}   final mode {s['final_mode']}")
+    if s.get("height_estimate_mm") is not None and cfg.init_height == "observe":
+        d, e = s["height_estimate_mm"]
+        print(f"  height observer             table {d:+.2f} mm, contact offset {e:+.2f} mm (estimated)")
     print(f"  step time median / p99      {s['step_ms_median']:.3f} / {s['step_ms_p99']:.3f} ms   (compile {s['compile_s']:.1f} s)")
     if plot is not None:
         print(f"  plot: {s['plot']}")
