@@ -1,5 +1,6 @@
 """Self-supervised collection: stored pairs, slip detection, interruption safety, CLI, shipped dataset."""
 
+import dataclasses
 import json
 
 import jax
@@ -98,6 +99,18 @@ def test_config_validation_and_sampling():
     assert abs(inside.mean() - (0.6 + 0.4 * (1 / 9) * (10 / 45))) < 0.015
     assert np.abs(X[:, :2]).max() > 0.0029 and np.linalg.norm(X[:, 3:5], axis=1).max() > np.radians(44)
     assert X[:, 2].min() >= cfg.z_range[0] and X[:, 2].max() <= cfg.z_range[1]
+    # outer_fraction = 0 draws exactly the two-box mixture; the three-box one has the outer share
+    X0 = sample_deformations(dataclasses.replace(cfg, outer_fraction=0.0), 20000, np.random.default_rng(1))
+    np.testing.assert_array_equal(X0, X)
+    with pytest.raises(ValueError, match="outer_fraction"):
+        CollectConfig(core_fraction=0.6, outer_fraction=0.5)
+    cfg3 = CollectConfig(core_fraction=0.5, outer_fraction=0.2, outer_shear=0.009, outer_bend=np.radians(30.0))
+    X3 = sample_deformations(cfg3, 20000, np.random.default_rng(2))
+    beyond = np.abs(X3[:, :2]).max(1) > cfg3.shear  # only outer samples shear beyond the wide box
+    # an outer sample shears beyond 3 mm in x or y with probability 1 − (3/9)² = 8/9
+    assert abs(beyond.mean() - 0.2 * 8 / 9) < 0.015
+    assert np.abs(X3[:, :2]).max() > 0.0089 and np.abs(X3[:, :2]).max() <= cfg3.outer_shear
+    assert np.linalg.norm(X3[beyond, 3:5], axis=1).max() <= cfg3.outer_bend
 
 
 def test_parallel_collection_is_the_serial_runs_concatenated():

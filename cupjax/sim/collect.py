@@ -48,7 +48,11 @@ class CollectConfig:
     torsion (rad): |θ_z| bound; core_fraction: share of the samples drawn from the *core*
     box instead (same z and torsion ranges, |p_x|, |p_y| ≤ core_shear (m), bending ≤
     core_bend (rad)): a denser cover of the small shears and bends a tilt visits, the
-    rest still spans the wide box; average (s): wrench averaging window;
+    rest still spans the wide box; outer_fraction: share drawn from the *outer* box (same z
+    and torsion ranges, |p_x|, |p_y| ≤ outer_shear (m), bending ≤ outer_bend (rad)): the
+    large shears a heavy object's tilt reaches (the metal block's cup shears ≈ 9 mm before
+    it tips), which the kNN model would otherwise extrapolate to; core + outer ≤ 1, the
+    rest from the wide box; average (s): wrench averaging window;
     arrive (s): wait after the last streamed target; speed (m/s), rate (rad/s): the
     streamed path's translation and rotation speed limits; hand_tau (s): the collection
     robot's tracking lag (replaces the scenario's; ``arrive`` must be ≥ 5 hand_tau so the
@@ -66,6 +70,9 @@ class CollectConfig:
     core_fraction: float = 0.0
     core_shear: float = 0.002
     core_bend: float = float(np.radians(15.0))
+    outer_fraction: float = 0.0
+    outer_shear: float = 0.010
+    outer_bend: float = float(np.radians(30.0))
     hand_tau: float = 0.01
     average: float = 0.02
     arrive: float = 0.06
@@ -80,7 +87,7 @@ class CollectConfig:
         lo, hi = self.z_range
         if not lo < hi < 0:
             raise ValueError(f"z_range must be an interval of compressions (m, < 0), got {self.z_range}")
-        for name in ("shear", "bend", "torsion", "core_shear", "core_bend", "average", "arrive", "speed", "rate"):
+        for name in ("shear", "bend", "torsion", "core_shear", "core_bend", "outer_shear", "outer_bend", "average", "arrive", "speed", "rate"):
             v = float(getattr(self, name))
             if not np.isfinite(v) or v < 0:
                 raise ValueError(f"{name} must be finite and ≥ 0, got {v}")
@@ -91,20 +98,28 @@ class CollectConfig:
                              f"(the hand must settle before the wrench is averaged), got {self.hand_tau}")
         if not 0.0 <= float(self.core_fraction) <= 1.0:
             raise ValueError(f"core_fraction must lie in [0, 1], got {self.core_fraction}")
-        if float(self.bend) >= np.pi / 2 or float(self.core_bend) >= np.pi / 2:
-            raise ValueError(f"bend must be < 90° (rad), got {self.bend}")
+        if not 0.0 <= float(self.outer_fraction) <= 1.0 - float(self.core_fraction):
+            raise ValueError(f"outer_fraction must lie in [0, 1 − core_fraction] = [0, {1.0 - float(self.core_fraction)}], "
+                             f"got {self.outer_fraction}")
+        for name in ("bend", "core_bend", "outer_bend"):
+            if float(getattr(self, name)) >= np.pi / 2:
+                raise ValueError(f"{name} must be < 90° (rad), got {getattr(self, name)}")
         if not self.z_range[0] <= self.neutral_z <= self.z_range[1]:
             raise ValueError(f"neutral_z={self.neutral_z} must lie in z_range {self.z_range}")
 
 
 def sample_deformations(cfg: CollectConfig, n: int, rng: np.random.Generator) -> np.ndarray:
     """n commanded deformations (m, rad): uniform box in (p, θ_z), bending uniform in angle and
-    direction; with ``core_fraction`` > 0 each sample comes from the core box (``core_shear``,
-    ``core_bend``) with that probability (``core_fraction`` = 0 draws exactly as before)."""
-    if cfg.core_fraction > 0:
-        core = rng.uniform(size=n) < cfg.core_fraction
-        shear = np.where(core, float(cfg.core_shear), float(cfg.shear))
-        bend = np.where(core, float(cfg.core_bend), float(cfg.bend))
+    direction; with ``core_fraction`` / ``outer_fraction`` > 0 each sample comes from the core
+    box (``core_shear``, ``core_bend``) or the outer box (``outer_shear``, ``outer_bend``) with
+    those probabilities, else from the wide box (one uniform draw per sample picks the box, so
+    ``outer_fraction`` = 0 draws exactly as before, and both 0 exactly as before that)."""
+    if cfg.core_fraction > 0 or cfg.outer_fraction > 0:
+        u = rng.uniform(size=n)
+        core = u < cfg.core_fraction
+        outer = ~core & (u < cfg.core_fraction + cfg.outer_fraction)
+        shear = np.where(core, float(cfg.core_shear), np.where(outer, float(cfg.outer_shear), float(cfg.shear)))
+        bend = np.where(core, float(cfg.core_bend), np.where(outer, float(cfg.outer_bend), float(cfg.bend)))
         z = rng.uniform(cfg.z_range[0], cfg.z_range[1], n)
         xy = rng.uniform(-1.0, 1.0, (n, 2)) * shear[:, None]
         phi = rng.uniform(0.0, 1.0, n) * bend
