@@ -111,6 +111,14 @@ def test_config_validation_and_sampling():
     assert abs(beyond.mean() - 0.2 * 8 / 9) < 0.015
     assert np.abs(X3[:, :2]).max() > 0.0089 and np.abs(X3[:, :2]).max() <= cfg3.outer_shear
     assert np.linalg.norm(X3[beyond, 3:5], axis=1).max() <= cfg3.outer_bend
+    # an outer box of its own depth: the outer samples' z in it, the same draws otherwise
+    cfg4 = dataclasses.replace(cfg3, outer_z_range=(-0.024, -0.016))
+    X4 = sample_deformations(cfg4, 20000, np.random.default_rng(2))
+    np.testing.assert_array_equal(X4[:, [0, 1, 3, 4, 5]], X3[:, [0, 1, 3, 4, 5]])
+    moved = X4[:, 2] != X3[:, 2]
+    assert abs(moved.mean() - 0.2) < 0.015 and X4[moved, 2].min() >= -0.024 and X4[moved, 2].max() <= -0.016
+    with pytest.raises(ValueError, match="outer_z_range"):
+        CollectConfig(outer_z_range=(-0.01, -0.02))
 
 
 def test_parallel_collection_is_the_serial_runs_concatenated():

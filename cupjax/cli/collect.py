@@ -27,9 +27,11 @@ def main(
     core_fraction: Annotated[float, tyro.conf.arg(help="share of samples drawn from the core box (|x|, |y| ≤ --core-shear-mm, bending ≤ --core-bend-deg; same z and torsion) instead of the wide one (fraction, 0–1)")] = 0.0,
     core_shear_mm: Annotated[float, tyro.conf.arg(help="|x|, |y| bound of the core box (mm)")] = 2.0,
     core_bend_deg: Annotated[float, tyro.conf.arg(help="maximum bending angle of the core box (degrees)")] = 15.0,
-    outer_fraction: Annotated[float, tyro.conf.arg(help="share of samples drawn from the outer box (|x|, |y| ≤ --outer-shear-mm, bending ≤ --outer-bend-deg; same z and torsion): the large shears of heavy objects (fraction, 0 to 1 − --core-fraction)")] = 0.0,
-    outer_shear_mm: Annotated[float, tyro.conf.arg(help="|x|, |y| bound of the outer box (mm)")] = 10.0,
-    outer_bend_deg: Annotated[float, tyro.conf.arg(help="maximum bending angle of the outer box (degrees)")] = 30.0,
+    outer_fraction: Annotated[float, tyro.conf.arg(help="share of samples drawn from the outer box (|x|, |y| ≤ --outer-shear-mm, bending ≤ --outer-bend-deg, z from --outer-z-min-mm/--outer-z-max-mm, same torsion): the deep, strongly bent deformations a heavy object needs (fraction, 0 to 1 − --core-fraction)")] = 0.0,
+    outer_shear_mm: Annotated[float, tyro.conf.arg(help="|x|, |y| bound of the outer box (mm)")] = 4.0,
+    outer_bend_deg: Annotated[float, tyro.conf.arg(help="maximum bending angle of the outer box (degrees)")] = 40.0,
+    outer_z_min_mm: Annotated[float | None, tyro.conf.arg(help="most compressed sample of the outer box (mm, negative; default --z-min-mm)")] = None,
+    outer_z_max_mm: Annotated[float | None, tyro.conf.arg(help="least compressed sample of the outer box (mm, negative; default --z-max-mm)")] = None,
     workers: Annotated[int, tyro.conf.arg(help="parallel collection processes, each its own plant and seed (count; 1 = serial)")] = 1,
     cup_stiffness_scale: Annotated[float, tyro.conf.arg(help="true cup stiffness scale of the plant (dimensionless)")] = 1.0,
     overwrite: Annotated[bool, tyro.conf.arg(help="replace an existing checkpoint at --out")] = False,
@@ -56,6 +58,9 @@ def main(
                             core_fraction=core_fraction, core_shear=core_shear_mm / 1e3,
                             core_bend=float(np.radians(core_bend_deg)), outer_fraction=outer_fraction,
                             outer_shear=outer_shear_mm / 1e3, outer_bend=float(np.radians(outer_bend_deg)),
+                            outer_z_range=(None if outer_z_min_mm is None and outer_z_max_mm is None else
+                                           ((z_min_mm if outer_z_min_mm is None else outer_z_min_mm) / 1e3,
+                                            (z_max_mm if outer_z_max_mm is None else outer_z_max_mm) / 1e3)),
                             scenario=sc)
         if int(workers) < 1 or int(workers) > int(samples):
             raise ValueError(f"--workers must lie in [1, --samples], got {workers}")

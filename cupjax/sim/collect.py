@@ -49,10 +49,10 @@ class CollectConfig:
     box instead (same z and torsion ranges, |p_x|, |p_y| ≤ core_shear (m), bending ≤
     core_bend (rad)): a denser cover of the small shears and bends a tilt visits, the
     rest still spans the wide box; outer_fraction: share drawn from the *outer* box (same z
-    and torsion ranges, |p_x|, |p_y| ≤ outer_shear (m), bending ≤ outer_bend (rad)): the
-    large shears a heavy object's tilt reaches (the metal block's cup shears ≈ 9 mm before
-    it tips), which the kNN model would otherwise extrapolate to; core + outer ≤ 1, the
-    rest from the wide box; average (s): wrench averaging window;
+    torsion ranges unless ``outer_z_range`` (m) is given, |p_x|, |p_y| ≤ outer_shear (m),
+    bending ≤ outer_bend (rad)): the deep, strongly bent deformations a heavy object needs
+    (the metal block tips only at ≈ 20 mm compression and 15–40° of bending, where the wide
+    box has a few dozen of its samples); core + outer ≤ 1, the rest from the wide box; average (s): wrench averaging window;
     arrive (s): wait after the last streamed target; speed (m/s), rate (rad/s): the
     streamed path's translation and rotation speed limits; hand_tau (s): the collection
     robot's tracking lag (replaces the scenario's; ``arrive`` must be ≥ 5 hand_tau so the
@@ -71,8 +71,9 @@ class CollectConfig:
     core_shear: float = 0.002
     core_bend: float = float(np.radians(15.0))
     outer_fraction: float = 0.0
-    outer_shear: float = 0.010
-    outer_bend: float = float(np.radians(30.0))
+    outer_shear: float = 0.004
+    outer_bend: float = float(np.radians(40.0))
+    outer_z_range: tuple[float, float] | None = None
     hand_tau: float = 0.01
     average: float = 0.02
     arrive: float = 0.06
@@ -104,6 +105,8 @@ class CollectConfig:
         for name in ("bend", "core_bend", "outer_bend"):
             if float(getattr(self, name)) >= np.pi / 2:
                 raise ValueError(f"{name} must be < 90° (rad), got {getattr(self, name)}")
+        if self.outer_z_range is not None and not self.outer_z_range[0] < self.outer_z_range[1] < 0:
+            raise ValueError(f"outer_z_range must be an interval of compressions (m, < 0), got {self.outer_z_range}")
         if not self.z_range[0] <= self.neutral_z <= self.z_range[1]:
             raise ValueError(f"neutral_z={self.neutral_z} must lie in z_range {self.z_range}")
 
@@ -121,6 +124,10 @@ def sample_deformations(cfg: CollectConfig, n: int, rng: np.random.Generator) ->
         shear = np.where(core, float(cfg.core_shear), np.where(outer, float(cfg.outer_shear), float(cfg.shear)))
         bend = np.where(core, float(cfg.core_bend), np.where(outer, float(cfg.outer_bend), float(cfg.bend)))
         z = rng.uniform(cfg.z_range[0], cfg.z_range[1], n)
+        if cfg.outer_z_range is not None:  # rescale the outer samples' z into their own range
+            lo, hi = cfg.z_range
+            olo, ohi = cfg.outer_z_range
+            z = np.where(outer, olo + (z - lo) * (ohi - olo) / (hi - lo), z)
         xy = rng.uniform(-1.0, 1.0, (n, 2)) * shear[:, None]
         phi = rng.uniform(0.0, 1.0, n) * bend
     else:
