@@ -24,7 +24,6 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax.numpy as jnp
-import jaxlie
 
 __all__ = [
     "Pose",
@@ -111,15 +110,70 @@ def so3_exp(w: jnp.ndarray) -> jnp.ndarray:
     return eye + a[..., None, None] * W + b[..., None, None] * (W @ W)
 
 
-def so3_log(R: jnp.ndarray) -> jnp.ndarray:
-    """Rotation vector (rad, norm ≤ π) of a rotation matrix; robust near 0 and π."""
-    R = jnp.asarray(R)
-    batch = R.shape[:-2]
-    flat = R.reshape((-1, 3, 3))
-    import jax
+def _quat_candidate(R: jnp.ndarray):
+    """Unnormalised quaternion ``Q = 2√t (w, x, y, z)`` of ``R`` and its ``t ≥ 1``.
 
-    logs = jax.vmap(lambda m: jaxlie.SO3.from_matrix(m).log())(flat)
-    return logs.reshape(batch + (3,))
+    Mike Day's "Converting a rotation matrix to a quaternion" (the construction jaxlie's
+    ``SO3.from_matrix`` uses): of the four candidates ``Q = 4 q_i q`` (entries are sums
+    and differences of ``R``'s entries) with ``t = 4 q_i²`` a signed sum of the diagonal,
+    the one with the largest ``|q_i|`` is chosen from the signs of the diagonal, so
+    ``t ≥ 1`` and ``q = Q / (2√t)`` is accurate everywhere, also at θ = π (``w = 0``).
+    Returns ``((Q_w, Q_x, Q_y, Q_z), t)``, arrays of the batch shape; cheap ops only
+    (adds and selects), which XLA recomputes inside each consumer kernel.
+    """
+    m00, m01, m02 = R[..., 0, 0], R[..., 0, 1], R[..., 0, 2]
+    m10, m11, m12 = R[..., 1, 0], R[..., 1, 1], R[..., 1, 2]
+    m20, m21, m22 = R[..., 2, 0], R[..., 2, 1], R[..., 2, 2]
+    s10, d10 = m10 + m01, m10 - m01
+    s02, d02 = m02 + m20, m02 - m20
+    s21, d21 = m21 + m12, m21 - m12
+    tx = 1.0 + m00 - m11 - m22
+    ty = 1.0 - m00 + m11 - m22
+    tz = 1.0 - m00 - m11 + m22
+    tw = 1.0 + m00 + m11 + m22
+    c0 = m22 < 0
+    c1 = m00 > m11
+    c2 = m00 < -m11
+
+    def pick(x, y, z, w):  # the candidate of the largest |x|, |y|, |z| or |w|
+        return jnp.where(c0, jnp.where(c1, x, y), jnp.where(c2, z, w))
+
+    Q = (pick(d21, d02, d10, tw), pick(tx, s10, s02, d21), pick(s10, ty, s21, d02), pick(s02, s21, tz, d10))
+    return Q, pick(tx, ty, tz, tw)
+
+
+def so3_log(R: jnp.ndarray) -> jnp.ndarray:
+    """Rotation vector (rad, norm ≤ π) of a rotation matrix; robust near 0 and π.
+
+    From the quaternion ``Q = (Q_w, Q_v)`` of :func:`_quat_candidate` (any positive
+    multiple of the unit quaternion), sign-flipped so that ``Q_w ≥ 0``:
+    ``θ = 2 atan2(|Q_v|, Q_w)`` and ``log R = (θ / |Q_v|) Q_v`` — both invariant to the
+    scale of ``Q``, so no normalisation is needed.  For ``|Q_v|² < 10⁻¹⁰ Q_w²`` the
+    Taylor form ``θ / |Q_v| = 2/Q_w − (2/3)|Q_v|²/Q_w³`` (error O(θ⁴)) keeps values and
+    derivatives finite at the identity; near π, ``Q_w → 0`` and ``atan2`` is well
+    conditioned.  The same function of the 3×3 entries as jaxlie's
+    ``SO3.from_matrix(R).log()`` (same quaternion, whose log is scale invariant), hence
+    the same values and derivatives, but elementwise only: the costly operations
+    (``sqrt``, ``atan2``, divisions) run per output component, after the broadcast, so
+    XLA fuses the whole map into one kernel (jaxlie's route: ≈ 15 kernels per call).
+    """
+    R = jnp.asarray(R)
+    (qw, qx, qy, qz), _ = _quat_candidate(R)
+    flip = qw < 0
+    qw, qx, qy, qz = (jnp.where(flip, -c, c) for c in (qw, qx, qy, qz))
+    v = jnp.stack([qx, qy, qz], -1)
+    # per-component copies of |Q_v|² and Q_w; "+ 0·v" keeps XLA from hoisting the costly
+    # ops below back onto the scalars (its simplifier sinks broadcasts of a scalar past
+    # elementwise ops, and a scalar sqrt / atan2 read by three components is not fused)
+    zero = 0.0 * R[..., 0, :]
+    n2 = (qx * qx + qy * qy + qz * qz)[..., None] + zero
+    qw = qw[..., None] + zero
+    small = n2 < 1e-10 * qw * qw
+    n = jnp.sqrt(jnp.where(small, 1.0, n2))
+    w_safe = jnp.where(small, qw, 1.0)
+    factor = jnp.where(small, 2.0 / w_safe - (2.0 / 3.0) * n2 / (w_safe * w_safe * w_safe),
+                       2.0 * jnp.arctan2(n, qw) / n)
+    return factor * v
 
 
 def so3_left_jacobian(w: jnp.ndarray) -> jnp.ndarray:
@@ -171,14 +225,11 @@ def quat_to_matrix(q: jnp.ndarray) -> jnp.ndarray:
 
 
 def matrix_to_quat(R: jnp.ndarray) -> jnp.ndarray:
-    """w-first unit quaternion of a rotation matrix, with ``w ≥ 0``."""
-    import jax
-
-    R = jnp.asarray(R)
-    batch = R.shape[:-2]
-    q = jax.vmap(lambda m: jaxlie.SO3.from_matrix(m).wxyz)(R.reshape((-1, 3, 3)))
-    q = jnp.where(q[..., :1] < 0, -q, q)
-    return q.reshape(batch + (4,))
+    """w-first unit quaternion of a rotation matrix, with ``w ≥ 0`` (:func:`_quat_candidate`)."""
+    Q, t = _quat_candidate(jnp.asarray(R))
+    Q = jnp.stack(Q, -1)
+    scale = 0.5 / jnp.sqrt(jnp.broadcast_to(t[..., None], Q.shape))
+    return jnp.where(Q[..., :1] < 0, -scale, scale) * Q
 
 
 def pose_identity(dtype=jnp.float64) -> Pose:
