@@ -291,13 +291,18 @@ INIT_HEIGHT_MODES = ("off", "table", "pad", "observe")
 MAX_INIT_HEIGHT = 0.01  # m: larger measured height corrections are clipped (a wrong wrench, not a table)
 
 
+def measured_contact_point(task: Task, g_h: Pose, X) -> jnp.ndarray:
+    """Where the hand pose and a cup deformation ``X`` (m, rad) put the contact frame's
+    origin: ``p(C · X)`` (m, world), C the undeformed cup frame at the hand ``g_h``."""
+    return sp.pose_compose(S.cup_frame(task, g_h), sp.deformation_pose(X)).p
+
+
 def initial_height(params: ControllerParams, g_o: Pose, g_h: Pose, W) -> jnp.ndarray:
     """Height correction (m) of the object's resting pose from the first wrench: the cup
     model's deformation at W places the contact frame C' = C · X_knn(W) in the world; its
     height minus the nominal C' height is how far the table (or a pad on the top face)
     sits above nominal.  Clipped to ±``MAX_INIT_HEIGHT``."""
-    X = params.cup.local_fit(W)[1]
-    c_meas = sp.pose_compose(S.cup_frame(params.task, g_h), sp.deformation_pose(X)).p
+    c_meas = measured_contact_point(params.task, g_h, params.cup.local_fit(W)[1])
     dz = c_meas[2] - S.contact_frame(params.task, g_o).p[2]
     return jnp.clip(jnp.where(jnp.isfinite(dz), dz, 0.0), -MAX_INIT_HEIGHT, MAX_INIT_HEIGHT)
 
@@ -320,8 +325,7 @@ def height_rows(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_kn
     its complement P⊥: ``P⊥ r ≈ A (β − β̂)``, ``A = P⊥ [e_z, R_o n]``.  At θ = 0 both
     columns are alike (only δ + ε is seen); as the object tilts they part, and δ and ε
     separate."""
-    c_meas = sp.pose_compose(S.cup_frame(task, g_h), sp.deformation_pose(X_knn)).p
-    r = c_meas - S.contact_frame(task, g_o).p
+    r = measured_contact_point(task, g_h, X_knn) - S.contact_frame(task, g_o).p
     A_eq = _estimate.env_velocity_rows(task, g_o, anchors)[0]
     k = 6 - (A_eq.shape[0] if params.est_rank is None else params.est_rank)
     cols = jnp.stack([jnp.array([0.0, 0.0, 1.0]), g_o.R @ _face_normal(task)], 1)
