@@ -519,20 +519,34 @@ def _ip_while(H, g, G, h, z, iters: int, tol: float):
     The iterate travels packed as one vector ``v = (z, s, y)`` and its residuals as one
     ``r = (r_d, r_p) = K v + (g, −h)`` with the constant ``K = [[H, 0, Gᵀ], [G, I, 0]]``
     (one matrix–vector product); they are computed once at the end of each iteration,
-    where they also serve as the finiteness test of the step, so the loop predicate is a
-    carried flag and the body needs no ``lax.cond``.  The residual norm and each
-    step-length ratio test (over ``s`` and ``y`` together) are one reduction each.
+    where they also serve as the finiteness test of the step.  The whole loop state
+    ``(v, r, μ, iterations, converged, finite)`` is one vector, so the end of an
+    iteration is one select (and the predicate reads its last entries).  The residual
+    norm and each step-length ratio test (over ``s`` and ``y`` together) are one
+    reduction each.
+
+    Newton system: with ``M = H + Gᵀ diag(y/s) G = L Lᵀ``, formed by ONE product
+    ``[Gᵀ diag(y/s) | H] [G; I]``, and ``X = L⁻¹ [Gᵀ | I]`` (one triangular solve per
+    iteration), the step for a right-hand side ``u = (r_c − y∘r_p)/s`` is
+    ``t = X (u, −r_d) = L⁻¹(Gᵀu − r_d)`` and ``Xᵀ t = (G dz, dz)`` with
+    ``dz = M⁻¹(Gᵀu − r_d)``: two matrix–vector products per solve, and ``G dz``
+    comes with ``dz``.
     Returns (z, s, y, converged, iterations, max primal residual)."""
     m, nz = G.shape
     dt = H.dtype
     s = jnp.maximum(h - G @ z, 1.0)
     y = jnp.ones((m,), dt)
     eye_n = jnp.eye(nz, dtype=dt)
-    eye = 1e-14 * eye_n
+    Hr = H + 1e-14 * eye_n
+    GI = jnp.concatenate([G, eye_n], 0)          # (m + nz, nz)
+    GtI = jnp.concatenate([G.T, eye_n], 1)       # (nz, m + nz)
     K = jnp.concatenate([jnp.concatenate([H, jnp.zeros((nz, m), dt), G.T], 1),
                          jnp.concatenate([G, jnp.eye(m, dtype=dt), jnp.zeros((m, m), dt)], 1)], 0)
     k0 = jnp.concatenate([g, -h])
     floor = jnp.concatenate([jnp.full((nz,), -jnp.inf, dt), jnp.full((2 * m,), 1e-300, dt)])
+    nv, nr = nz + 2 * m, nz + m
+    idx = jnp.arange(nv + nr + 4)
+    tail, at_it = idx >= nv + nr + 2, idx == nv + nr + 1  # the flags; the iteration count
 
     def res(v):  # r, μ = sᵀy / m and max |r|: one variadic reduction for both norms
         r = K @ v + k0
@@ -543,30 +557,37 @@ def _ip_while(H, g, G, h, z, iters: int, tol: float):
     def ratio(v, dv):  # v + a dv ≥ 0 for a ≤ this (inf where dv ≥ 0)
         return jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
 
-    def cond(c):
-        return (~c[3]) & c[5] & (c[4] < iters)
+    def pack(v, r, mu, it, conv, ok):
+        return jnp.concatenate([v, r, jnp.stack([mu, it, conv, ok]).astype(dt)])
+
+    def cond(c):  # not converged, last step finite, fewer than iters iterations
+        return (c[-2] < 0.5) & (c[-1] > 0.5) & (c[-3] < iters)
 
     def body(c):
-        v, r, mu, _, it, _ = c
+        v, r, mu = c[:nv], c[nv:nv + nr], c[nv + nr]
         s, y = v[nz:nz + m], v[nz + m:]
         rd, rp = r[:nz], r[nz:]
-        w = y / s
-        M = H + (G.T * w[None, :]) @ G
-        L = jax.lax.linalg.cholesky(0.5 * (M + M.T) + eye, symmetrize_input=False)
-        Li = jax.lax.linalg.triangular_solve(L, eye_n, left_side=True, lower=True)  # L⁻¹, applied twice per solve
+        M = jnp.concatenate([G.T * y[None, :] / s[None, :], Hr], 1) @ GI
+        if nz == 1:  # one reduced variable (e.g. the estimation QP): L = √M, elementwise
+            X = GtI / jnp.sqrt(M)
+        else:
+            L = jax.lax.linalg.cholesky(M, symmetrize_input=False)  # reads the lower triangle
+            X = jax.lax.linalg.triangular_solve(L, GtI, left_side=True, lower=True)
 
         def newton(rc):
-            dz = Li.T @ (Li @ (G.T @ ((rc - y * rp) / s) - rd))
-            ds = -rp - G @ dz
+            t = X @ jnp.concatenate([(rc - y * rp) / s, -rd])
+            o = t @ X                                  # (G dz, dz)
+            dz, ds = o[m:], -rp - o[:m]
             return dz, ds, -(rc + y * ds) / s
 
-        # predictor; its step length and μ_aff = (s + a ds)ᵀ(y + a dy) / m from one reduction
+        # predictor; its step length and μ_aff = (s + a ds)ᵀ(y + a dy) / m = (1 − a) μ + a² dsᵀdy / m
+        # (the predictor's y∘ds + s∘dy = −s∘y) from one reduction
         dz_a, ds_a, dy_a = newton(s * y)
-        a_s, a_y, c1, c2 = jax.lax.reduce(
-            (ratio(s, ds_a), ratio(y, dy_a), s * dy_a + ds_a * y, ds_a * dy_a), (jnp.inf, jnp.inf, 0.0, 0.0),
-            lambda p, q: (jnp.minimum(p[0], q[0]), jnp.minimum(p[1], q[1]), p[2] + q[2], p[3] + q[3]), (0,))
+        a_s, a_y, c2 = jax.lax.reduce(
+            (ratio(s, ds_a), ratio(y, dy_a), ds_a * dy_a), (jnp.inf, jnp.inf, 0.0),
+            lambda p, q: (jnp.minimum(p[0], q[0]), jnp.minimum(p[1], q[1]), p[2] + q[2]), (0,))
         a_aff = jnp.minimum(1.0, jnp.minimum(a_s, a_y))
-        mu_aff = mu + a_aff * (c1 + a_aff * c2) / m
+        mu_aff = (1.0 - a_aff) * mu + a_aff * a_aff * c2 / m
         sigma = jnp.clip((mu_aff / jnp.maximum(mu, 1e-300)) ** 3, 0.0, 1.0)
         dz, ds, dy = newton(s * y + ds_a * dy_a - sigma * mu)
         a_s, a_y = jax.lax.reduce((ratio(s, ds), ratio(y, dy)), (jnp.inf, jnp.inf),
@@ -575,14 +596,17 @@ def _ip_while(H, g, G, h, z, iters: int, tol: float):
         v2 = jnp.maximum(v + a * jnp.concatenate([dz, ds, dy]), floor)
         r2, mu2, rmax2 = res(v2)
         ok = jnp.isfinite(rmax2 + mu2)  # a non-finite step leaves the point unchanged and stops
-        v2, r2, mu2 = jnp.where(ok, v2, v), jnp.where(ok, r2, r), jnp.where(ok, mu2, mu)
         conv = ok & (rmax2 < tol) & (mu2 < tol)
-        return v2, r2, mu2, conv, it + ok.astype(it.dtype), ok
+        # a failed step keeps c but clears its converged / finite flags; c is read only
+        # elementwise (the count as c + 1 at its own index), so the state updates in place
+        new = pack(v2, r2, mu2, 0.0, conv, ok) + jnp.where(at_it, c + 1.0, 0.0)
+        return jnp.where(ok, new, jnp.where(tail, 0.0, c))
 
     v = jnp.concatenate([z, s, y])
     r, mu, rmax = res(v)
-    c0 = (v, r, mu, (rmax < tol) & (mu < tol), jnp.asarray(0), jnp.asarray(True))
-    v, r, mu, conv, it, _ = jax.lax.while_loop(cond, body, c0)
+    c = jax.lax.while_loop(cond, body, pack(v, r, mu, 0.0, (rmax < tol) & (mu < tol), True))
+    v, r = c[:nv], c[nv:nv + nr]
+    conv, it = c[-2] > 0.5, c[-3].astype(jnp.int32)
     return v[:nz], v[nz:nz + m], v[nz + m:], conv, it, jnp.max(jnp.abs(r[nz:]))
 
 

@@ -85,13 +85,12 @@ def vee(S: jnp.ndarray) -> jnp.ndarray:
     )
 
 
-def _theta2(w):
-    return jnp.sum(w * w, axis=-1)
+def _theta2(w):  # |w|² without a reduction (a 3-term sum fuses into its consumer)
+    return w[..., 0] * w[..., 0] + w[..., 1] * w[..., 1] + w[..., 2] * w[..., 2]
 
 
-def _safe_coeffs(w):
-    """(a, b, c) with a = sin θ/θ, b = (1−cos θ)/θ², c = (θ − sin θ)/θ³, Taylor-safe."""
-    t2 = _theta2(w)
+def _coeffs_of(t2):
+    """(a, b, c) with a = sin θ/θ, b = (1−cos θ)/θ², c = (θ − sin θ)/θ³ of θ², Taylor-safe."""
     small = t2 < 1e-8
     t2s = jnp.where(small, 1.0, t2)
     t = jnp.sqrt(t2s)
@@ -101,13 +100,27 @@ def _safe_coeffs(w):
     return a, b, c
 
 
-def so3_exp(w: jnp.ndarray) -> jnp.ndarray:
-    """Rotation matrix of the rotation vector ``w`` (rad), Rodrigues' formula."""
+def _poly3(w, coeff):
+    """``I + α W + β W²`` with ``W = [w]×`` and ``(α, β) = coeff(θ²)``, entry by entry.
+
+    ``W² = w wᵀ − θ² I`` in closed form (no matrix product), and θ² and the
+    coefficients are evaluated per entry of the 3×3 result: ``θ²`` is the scalar plus
+    ``0·w wᵀ`` (a data-dependent zero), which keeps XLA's simplifier from hoisting the
+    costly ``sqrt``/``sin``/``cos``/divisions back onto the scalar (a scalar result read
+    by nine entries is not fused): the whole map is one kernel.
+    """
     w = jnp.asarray(w)
-    a, b, _ = _safe_coeffs(w)
-    W = hat(w)
-    eye = jnp.eye(3, dtype=W.dtype)
-    return eye + a[..., None, None] * W + b[..., None, None] * (W @ W)
+    ww = w[..., :, None] * w[..., None, :]
+    t2 = _theta2(w)[..., None, None] + 0.0 * ww
+    alpha, beta = coeff(t2)
+    eye = jnp.eye(3, dtype=ww.dtype)
+    return eye + alpha * hat(w) + beta * (ww - t2 * eye)
+
+
+def so3_exp(w: jnp.ndarray) -> jnp.ndarray:
+    """Rotation matrix of the rotation vector ``w`` (rad), Rodrigues' formula
+    ``I + (sin θ/θ) W + ((1 − cos θ)/θ²) W²``."""
+    return _poly3(w, lambda t2: _coeffs_of(t2)[:2])
 
 
 def _quat_candidate(R: jnp.ndarray):
@@ -177,26 +190,25 @@ def so3_log(R: jnp.ndarray) -> jnp.ndarray:
 
 
 def so3_left_jacobian(w: jnp.ndarray) -> jnp.ndarray:
-    """Left Jacobian ``J_l(w)``: ``exp(w + δ) ≈ exp(J_l δ) exp(w)``."""
-    _, b, c = _safe_coeffs(w)
-    W = hat(w)
-    eye = jnp.eye(3, dtype=W.dtype)
-    return eye + b[..., None, None] * W + c[..., None, None] * (W @ W)
+    """Left Jacobian ``J_l(w)``: ``exp(w + δ) ≈ exp(J_l δ) exp(w)``;
+    ``J_l = I + ((1 − cos θ)/θ²) W + ((θ − sin θ)/θ³) W²``."""
+    return _poly3(w, lambda t2: _coeffs_of(t2)[1:])
 
 
-def so3_left_jacobian_inv(w: jnp.ndarray) -> jnp.ndarray:
-    """Inverse left Jacobian: ``δ = J_l(w)^{-1} ω`` for ``exp(ω) exp(w) = exp(w + δ)``."""
-    w = jnp.asarray(w)
-    t2 = _theta2(w)
+def _jl_inv_coeffs(t2):
+    # coefficient of W²: 1/θ² − (1 + cos θ) / (2 θ sin θ)
     small = t2 < 1e-6
     t2s = jnp.where(small, 1.0, t2)
     t = jnp.sqrt(t2s)
-    # coefficient of W²: 1/θ² − (1 + cos θ) / (2 θ sin θ)
     d_big = 1.0 / t2s - (1.0 + jnp.cos(t)) / (2.0 * t * jnp.sin(t))
     d = jnp.where(small, 1.0 / 12.0 + t2 / 720.0 + t2 * t2 / 30240.0, d_big)
-    W = hat(w)
-    eye = jnp.eye(3, dtype=W.dtype)
-    return eye - 0.5 * W + d[..., None, None] * (W @ W)
+    return -0.5 + 0.0 * t2, d
+
+
+def so3_left_jacobian_inv(w: jnp.ndarray) -> jnp.ndarray:
+    """Inverse left Jacobian: ``δ = J_l(w)^{-1} ω`` for ``exp(ω) exp(w) = exp(w + δ)``;
+    ``J_l⁻¹ = I − W/2 + (1/θ² − (1 + cos θ)/(2θ sin θ)) W²``."""
+    return _poly3(w, _jl_inv_coeffs)
 
 
 def so3_right_jacobian(w: jnp.ndarray) -> jnp.ndarray:
