@@ -397,6 +397,41 @@ class InteriorPointBackend:
         return _interior_point(red, init, self.iters, self.tol, self.early_exit)
 
 
+def _runs(idx):
+    """The static index list as contiguous ``(start, stop)`` runs; None if more than 8."""
+    runs = []
+    for i in idx:
+        if runs and runs[-1][1] == i:
+            runs[-1][1] = i + 1
+        else:
+            runs.append([i, i + 1])
+    return runs if len(runs) <= 8 else None
+
+
+def _take_rows(A, idx):
+    """``A[idx]`` for a static index list, as slices of its contiguous runs (which XLA
+    fuses into the consumer) instead of a gather kernel."""
+    runs = _runs(idx)
+    if runs is None:
+        return A[jnp.asarray(idx, int)]
+    if not runs:
+        return A[:0]
+    return jnp.concatenate([A[a:b] for a, b in runs], 0)
+
+
+def _put_rows(x, idx, n):
+    """The length-``n`` vector with ``x`` at the static rows ``idx`` (unique) and zeros
+    elsewhere: pads of its contiguous runs instead of a scatter kernel."""
+    runs = _runs(idx)
+    if runs is None:
+        return jnp.zeros((n,), x.dtype).at[jnp.asarray(idx, int)].add(x)
+    out, k = jnp.zeros((n,), x.dtype), 0
+    for a, b in runs:
+        out = out + jnp.pad(x[k:k + b - a], (a, n - b))
+        k += b - a
+    return out
+
+
 def _two_sided(red: _Reduced):
     """One-sided form ``G₁z ≤ h₁`` and the signed map back to the duals of ``l ≤ Gz ≤ u``.
 
@@ -408,9 +443,8 @@ def _two_sided(red: _Reduced):
     sides = "b" * mi if red.sides is None else red.sides
     up = [i for i, c in enumerate(sides) if c in "ub"]
     lo = [i for i, c in enumerate(sides) if c in "lb"]
-    ui, li = jnp.asarray(up, int), jnp.asarray(lo, int)
-    Gu, Gl = red.G[ui], red.G[li]
-    hu, hl = red.ur[ui], red.lr[li]
+    Gu, Gl = _take_rows(red.G, up), _take_rows(red.G, lo)
+    hu, hl = _take_rows(red.ur, up), _take_rows(red.lr, lo)
     bu = jnp.asarray([sides[i] == "b" for i in up], bool)
     bl = jnp.asarray([sides[i] == "b" for i in lo], bool)
     fu = ~bu | (jnp.abs(hu) < _BIG)  # declared one-sided rows are finite by construction
@@ -663,11 +697,7 @@ def _interior_point(red: _Reduced, init: WarmStart | None, iters: int, tol: floa
     status = jnp.where(conv, SOLVED, jnp.where(rp_bad, PRIMAL_INFEASIBLE, UNSOLVED))
     # OSQP sign: + upper active, − lower active
     nu_ = len(up)
-    y2 = jnp.zeros((mi,), y.dtype)
-    if up:
-        y2 = y2.at[jnp.asarray(up, int)].add(y[:nu_])
-    if lo:
-        y2 = y2.at[jnp.asarray(lo, int)].add(-y[nu_:])
+    y2 = _put_rows(y[:nu_], up, mi) - _put_rows(y[nu_:], lo, mi)
     return z, y2, status, it
 
 
@@ -704,13 +734,18 @@ def solve(qp: QP, backend: Any = None, init: WarmStart | None = None, check_tol:
         z, y, bstatus, iters = backend.run(red, init)
     xt = red.x0 + red.B @ z
     x = red.D * xt
-    # independent validation, in normalised units
-    eq_viol = jnp.max(jnp.abs(red.At @ xt - red.bt), initial=0.0)
+    # independent validation, in normalised units: the primal and dual residual norms and
+    # the finiteness of (x, y) by ONE variadic max-reduction (zero-padded to one length)
     cx = red.Ct @ xt
-    in_viol = jnp.max(jnp.maximum(jnp.maximum(red.lt - cx, cx - red.ut), 0.0), initial=0.0)
-    primal_res = jnp.maximum(eq_viol, in_viol)
-    dual_res = jnp.max(jnp.abs(red.H @ z + red.g + red.G.T @ y), initial=0.0)
-    finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y)) & jnp.isfinite(dual_res)
+    viol = jnp.concatenate([jnp.abs(red.At @ xt - red.bt), jnp.maximum(jnp.maximum(red.lt - cx, cx - red.ut), 0.0)])
+    dres = jnp.abs(red.H @ z + red.g + red.G.T @ y)
+    bad = jnp.where(jnp.isfinite(jnp.concatenate([x, y])), 0.0, 1.0)
+    npad = max(viol.shape[0], dres.shape[0], bad.shape[0])
+    pad = lambda a: jnp.pad(jax.lax.stop_gradient(a), (0, npad - a.shape[0]))  # diagnostics: no derivative
+    primal_res, dual_res, nbad = jax.lax.reduce(
+        (pad(viol), pad(dres), pad(bad)), (0.0, 0.0, 0.0),
+        lambda p, q: (jnp.maximum(p[0], q[0]), jnp.maximum(p[1], q[1]), jnp.maximum(p[2], q[2])), (0,))
+    finite = (nbad == 0.0) & jnp.isfinite(dual_res)
     valid = finite & (primal_res <= check_tol)
     bstatus = jnp.asarray(bstatus)
     status = jnp.where(

@@ -307,6 +307,43 @@ def time_calls(fn, args_list: list, n: int, warmup: int = 20, desc: str | None =
     return out
 
 
+def count_kernels(fn, args_list: list, reps: int = 20) -> dict:
+    """XLA CPU kernels ("thunks") executed per call of the jitted ``fn``, from a profiler
+    trace of ``reps`` calls (leaf thunk events; while/cond wrappers, dispatch and waits are
+    not counted), plus the numbers of argument and result buffers.  The count does not
+    depend on the load (unlike the times); loops count their iterations.  CPU only: on
+    other backends, or without the profiler's trace, returns the buffer counts alone."""
+    import glob
+    import gzip
+    import tempfile
+
+    import jax
+
+    a0 = args_list[0]
+    out = {"argument_buffers": len(jax.tree_util.tree_leaves(a0)),
+           "result_buffers": len(jax.tree_util.tree_leaves(jax.eval_shape(fn, *a0)))}
+    if jax.default_backend() != "cpu":
+        return out
+    skip = ("ThunkExecutor", "PjitFunction", "CommonPjRt", "$", "Handle", "Parse", "Allocate", "end:", "Wait",
+            "while", "cond", "ThreadpoolListener", "PythonRefManager", "DevicePut")
+    try:
+        for i in range(5):
+            jax.block_until_ready(fn(*args_list[i % len(args_list)]))
+        with tempfile.TemporaryDirectory() as d:
+            jax.profiler.start_trace(d, create_perfetto_trace=True)
+            try:
+                for i in range(reps):
+                    jax.block_until_ready(fn(*args_list[i % len(args_list)]))
+            finally:
+                jax.profiler.stop_trace()
+            f = glob.glob(d + "/**/*.trace.json.gz", recursive=True)[0]
+            ev = [e for e in json.load(gzip.open(f))["traceEvents"] if e.get("ph") == "X"]
+        out["kernels_per_call"] = sum(not e["name"].startswith(skip) for e in ev) / reps
+    except Exception as e:  # no profiler plugin / trace format changed
+        out["kernel_count_error"] = f"{type(e).__name__}: {e}"
+    return out
+
+
 class _CompileCounter:
     """Counts XLA backend compilations (jax.monitoring duration events) while enabled."""
 
@@ -499,8 +536,10 @@ def _cost(compiled) -> dict:
 def run_bench(inputs: dict, *, n_steps: int = 1000, backends=("interior", "boxosqp"), levers=(),
               batches=(1, 64, 1024), skip_reference: bool = False, components: bool = True,
               progress: bool = True, ref_steps: int | None = None, cmd_tol: float = 1e-4,
-              batch_backends=None) -> dict:
-    """All measurements on one set of inputs; returns the JSON-able result dict."""
+              batch_backends=None, kernels: bool = True) -> dict:
+    """All measurements on one set of inputs; returns the JSON-able result dict.
+
+    kernels: also count the XLA CPU kernels per step (:func:`count_kernels`)."""
     import jax
 
     from cupjax import controller as C
@@ -540,6 +579,8 @@ def run_bench(inputs: dict, *, n_steps: int = 1000, backends=("interior", "boxos
             "all_good": bool(all(bool(i.good) for i in info)),
             "modes": sorted({int(o[1].mode) for o in outs}), **_cost(compiled),
         }
+        if kernels:
+            per_backend[name].update(count_kernels(step, args))
     params, states, obss = base
     first = backends[0]
     fb = per_backend[first]
@@ -674,6 +715,7 @@ def main(
     pin_core: Annotated[int, tyro.conf.arg(help="pin the process to this CPU core (−1: no pinning)")] = -1,
     cold_compile: Annotated[bool, tyro.conf.arg(help="disable the persistent compilation cache so compile times are cold")] = True,
     init_height: Annotated[str, tyro.conf.arg(help="the controller's height correction: observe (default, as the controller) | off | table | pad; the numpy+CVXOPT reference reads the table height (m) and contact point (m) from the replayed state, so the 1e-4 command check holds in every mode")] = "observe",
+    count_kernels_: Annotated[bool, tyro.conf.arg(name="count-kernels", help="count the XLA CPU kernels (thunks) per step from a profiler trace of 20 steps, and the step's argument / result buffers (counts, not times)")] = True,
     out: Annotated[Path | None, tyro.conf.arg(help="also write the JSON result to this file")] = None,
     json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the result as JSON")] = False,
 ) -> int:
@@ -693,7 +735,7 @@ def main(
         save_inputs(inp, save_inputs_to)
     res = run_bench(inp, n_steps=steps, backends=backend, levers=lever, batches=batch, skip_reference=skip_reference,
                     components=not skip_components, progress=not json_out, ref_steps=ref_steps,
-                    batch_backends=batch_backend)
+                    batch_backends=batch_backend, kernels=count_kernels_)
     res["init_height"] = init_height
     res["command"] = "cupjax bench " + " ".join(os.sys.argv[2:]) if len(os.sys.argv) > 1 else "cupjax bench"
     text = json.dumps(res, indent=2)
