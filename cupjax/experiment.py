@@ -41,7 +41,12 @@ class TiltConfig:
     finger: "cup" or "point". dataset: cup dataset checkpoint (default: the shipped one).
     k: neighbours of the local cup model. settle_steps: extra control steps after the plan.
     ft_lowpass_hz: the wrist sensor's on-board low-pass filter (Hz; 0 = raw samples).
-    cup_coords: wrench coordinates of the cup model's SPD fit ("physical" or "conjugate").
+    cup_coords: wrench coordinates of the cup model's SPD fit: "conjugate" (default: each
+        sample's W mapped to the force conjugate to X, whose Jacobian is the symmetric strain-
+        energy Hessian, so the SPD fit has no symmetry bias; on the simulated datasets it is
+        2–3× more accurate held out, and it is what tilts the metal block within 1°,
+        docs/results.md) or "physical" (the paper's fit on the measured W; better on the
+        paper's hardware calibration data, docs/cup_model.md).
     seal: the controller's seal constraints: "box" (the paper's published bounds), "ring"
         (Dex-Net ring model with the plant cup's identified parameters) or "auto" (box for the
         wooden cube; ring for the metal block, which only the ring's push-for-shear allowance
@@ -72,7 +77,7 @@ class TiltConfig:
     k: int = 20
     settle_steps: int = 10
     ft_lowpass_hz: float = 10.0
-    cup_coords: str = "physical"
+    cup_coords: str = "conjugate"
     plant_contact: str = "sticky"
     seal: str = "auto"
     init_height: str = "observe"

@@ -18,7 +18,7 @@ def main(
     estimator: Annotated[Literal["energy", "paper", "fit"], tyro.conf.arg(help="state-estimation QP formulation")] = "energy",
     backend: Annotated[Literal["boxosqp", "interior"], tyro.conf.arg(help="QP backend (jaxopt BoxOSQP or the dense interior point)")] = "boxosqp",
     finger: Annotated[Literal["cup", "point"], tyro.conf.arg(help="finger model in the control QP")] = "cup",
-    cup_coords: Annotated[Literal["physical", "conjugate"], tyro.conf.arg(help="wrench coordinates of the cup model's SPD fit (docs/cup_model.md)")] = "physical",
+    cup_coords: Annotated[Literal["physical", "conjugate"], tyro.conf.arg(help="wrench coordinates of the cup model's SPD fit: conjugate (strain-energy Hessian; default, more accurate on simulated data) or physical (the paper's fit on the measured wrench; docs/cup_model.md)")] = "conjugate",
     plot: Annotated[Path | None, tyro.conf.arg(help="write a PNG: tilt true/estimated/planned per step and the cup wrench per axis")] = None,
     json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the summary as JSON")] = False,
 ) -> int:
