@@ -392,30 +392,50 @@ def _chunk_for(n: int, target: int = 64) -> int:
     return min(divs, key=lambda c: (abs(c - target), c)) if divs else target
 
 
+def _two_smallest(row: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """``(min, first index of the min, min of the rest)`` of ``row`` (m,) in ONE variadic
+    reduction (the rest: ``row`` without that one entry, so a tied value counts).  The
+    combiner merges two ``(v₁, i₁, v₂)`` summaries by the key ``(v, i)``; it is associative
+    and commutative, so any reduction tree gives the same result."""
+    m = row.shape[-1]
+
+    def merge(a, b):
+        a1, ai, a2 = a
+        b1, bi, b2 = b
+        af = (a1 < b1) | ((a1 == b1) & (ai < bi))
+        return (jnp.where(af, a1, b1), jnp.where(af, ai, bi),
+                jnp.where(af, jnp.minimum(a2, b1), jnp.minimum(b2, a1)))
+
+    inf = jnp.asarray(jnp.inf, row.dtype)
+    return jax.lax.reduce((row, jnp.arange(m, dtype=jnp.int32), jnp.full_like(row, jnp.inf)),
+                          (inf, jnp.int32(m), inf), merge, (0,))
+
+
 def smallest_k(d: jnp.ndarray, k: int, chunk: int | None = None) -> jnp.ndarray:
     """Exact indices of the k smallest entries of ``d`` (n,), ascending (ties: lowest index first).
 
     A tournament over blocks: split ``d`` into chunks of ``chunk`` and keep each chunk's
     minimum; each of the k rounds takes the chunk with the smallest minimum (one argmin
-    over n/chunk values), its smallest entry (one argmin over ``chunk``), removes that
-    entry and refreshes that chunk's minimum (``chunk`` None: :func:`_chunk_for`).  k rounds of a few small kernels instead of
-    the 2k full passes of a selection scan (XLA's CPU ``top_k``/sort is ~15× slower
-    still at n = 10⁴).  Same set as ``jax.lax.top_k(-d, k)`` (up to ties).
+    over n/chunk values), its smallest entry and the smallest of its other entries (one
+    variadic reduction over ``chunk``, :func:`_two_smallest`), removes that entry (one
+    element written) and sets that chunk's minimum to the second value (``chunk`` None:
+    :func:`_chunk_for`).  k rounds of a few small kernels instead of the 2k full passes of a
+    selection scan (XLA's CPU ``top_k``/sort is ~15× slower still at n = 10⁴).  Same set as
+    ``jax.lax.top_k(-d, k)`` (up to ties).
     """
     n = d.shape[-1]
     chunk = _chunk_for(n) if chunk is None else int(chunk)
     if n <= 4 * chunk:
         return _smallest_k_scan(d, k)
     blocks = jnp.pad(d, (0, (-n) % chunk), constant_values=jnp.inf).reshape(-1, chunk)
+    hole = jnp.full((1, 1), jnp.inf, blocks.dtype)
 
     def body(i, carry):
         blocks, cmin, idx = carry
-        c = jnp.argmin(cmin)
-        row = jax.lax.dynamic_index_in_dim(blocks, c, 0, keepdims=False)
-        j = jnp.argmin(row)
-        row = jnp.where(jnp.arange(chunk) == j, jnp.inf, row)
-        return (jax.lax.dynamic_update_index_in_dim(blocks, row, c, 0), cmin.at[c].set(jnp.min(row)),
-                idx.at[i].set((c * chunk + j).astype(idx.dtype)))
+        c = jnp.argmin(cmin).astype(jnp.int32)
+        _, j, rest = _two_smallest(jax.lax.dynamic_index_in_dim(blocks, c, 0, keepdims=False))
+        return (jax.lax.dynamic_update_slice(blocks, hole, (c, j)), cmin.at[c].set(rest),
+                idx.at[i].set(c * chunk + j))
 
     carry = (blocks, jnp.min(blocks, axis=-1), jnp.zeros(k, jnp.int32))
     return jax.lax.fori_loop(0, k, body, carry)[2]

@@ -302,6 +302,26 @@ def test_blocked_knn_matches_top_k():
     np.testing.assert_allclose(a.X, b.X, rtol=1e-9, atol=1e-14)
 
 
+def test_blocked_knn_order_equals_a_stable_argsort_with_ties():
+    """Exact order, not just the set: the first k of a stable argsort (ties by lowest index),
+    on random data with and without ties, +inf entries, padded last chunks, and under vmap."""
+    from cupjax.cup import smallest_k
+
+    rng = np.random.default_rng(7)
+    for trial in range(12):
+        n = (10_000, 3001, 3000)[trial % 3]
+        d = (rng.random(n) if trial % 4 == 0 else
+             rng.integers(0, (2, 5, 40, 1000)[trial % 4], n).astype(float))
+        if trial % 5 == 0:
+            d[rng.integers(0, n, 40)] = np.inf
+        for chunk in (None, 64):
+            got = np.asarray(jax.jit(lambda x: smallest_k(x, 20, chunk))(jnp.asarray(d)))
+            np.testing.assert_array_equal(got, np.argsort(d, kind="stable")[:20])
+    D = np.round(rng.exponential(size=(3, 3000)), 1)
+    got = np.asarray(jax.jit(jax.vmap(lambda x: smallest_k(x, 20)))(jnp.asarray(D)))
+    np.testing.assert_array_equal(got, np.argsort(D, -1, kind="stable")[:, :20])
+
+
 def test_conjugate_coordinates_recover_the_energy_hessian():
     """Data from a quadratic strain energy E = ½ XᵀHX, sampled as the *physical* wrench
     W = Γ(X)⁻¹ ∂E/∂X: the conjugate-coordinate fit returns H and X' (the physical one
