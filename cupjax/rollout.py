@@ -506,17 +506,22 @@ def synthetic_cup_dataset(n: int = 3000, seed: int = 0, noise: bool = True, cup=
                                       seed=str(seed)))
 
 
-def default_cup_model(dataset=None, k: int = 20):
+def default_cup_model(dataset=None, k: int = 20, coords: str | None = None):
     """The controller's cup model: the shipped/given dataset if present, else a
-    :class:`LocalLinearCup` on :func:`synthetic_cup_dataset` (3000 samples)."""
+    :class:`LocalLinearCup` on :func:`synthetic_cup_dataset` (3000 samples).  ``coords``:
+    the SPD fit's wrench coordinates ("conjugate" or "physical"; default: the main job's,
+    ``TiltConfig().cup_coords``)."""
     from cupjax.cup import CupDataset, LocalLinearCup
+    from cupjax.experiment import TiltConfig
     from cupjax.sim import default_dataset_path
+
+    coords = TiltConfig().cup_coords if coords is None else coords
 
     path = default_dataset_path() if dataset is None else dataset
     from pathlib import Path
 
     if Path(path).exists():
-        return LocalLinearCup.fit(CupDataset.load(path), k=int(k))
+        return LocalLinearCup.fit(CupDataset.load(path), k=int(k), coords=coords)
     if dataset is not None:
         raise FileNotFoundError(f"cup dataset {path} not found")
-    return LocalLinearCup.fit(synthetic_cup_dataset(), k=int(k))
+    return LocalLinearCup.fit(synthetic_cup_dataset(), k=int(k), coords=coords)

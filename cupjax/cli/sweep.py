@@ -35,6 +35,9 @@ def main(
              "offset estimated online); default: the main job's (experiment.TiltConfig)")] = None,
     dataset: Annotated[Path | None, tyro.conf.arg(help="cup dataset checkpoint; default: shipped data/cup_dataset, "
                                                        "else a synthetic one from the nominal cup law")] = None,
+    cup_coords: Annotated[Literal["conjugate", "physical"] | None, tyro.conf.arg(
+        help="wrench coordinates of the cup model's SPD fit (docs/cup_model.md); default: the main job's "
+             "(experiment.TiltConfig: conjugate)")] = None,
     plant_contact: Annotated[Literal["sticky", "soft"], tyro.conf.arg(
         help="plant's block–table contact: sticky = the main job's (elliptic cones, impratio 10, "
              "solimp 0.99/0.9999/1 mm; pivot creep 0.2 mm over 60°), soft = MuJoCo's pyramidal default (4.7 mm)")] = "sticky",
@@ -74,7 +77,7 @@ def main(
     # the episode reads sensor and robot once per control period; keep their rates multiples of dt
     base = main_job_scenario(block, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz,
                              physics_dt=dt, sensor_dt=dt, robot_dt=dt * max(1, round(0.004 / dt)))
-    cup = default_cup_model(dataset)
+    cup = default_cup_model(dataset, coords=cup_coords)
     init_height = TiltConfig().init_height if init_height is None else init_height
     plan = TiltPlan.make(goal_deg=goal_deg, rate_deg=rate_deg)
     params = ControllerParams.make(make_task(base), cup, plan, estimator=estimator, backend=backend,
@@ -94,7 +97,7 @@ def main(
                    seal_loss_fraction=float(np.mean(res["seal_lost"])),
                    median_abs_error_deg=float(np.median(err)), max_abs_error_deg=float(np.max(err)),
                    median_abs_est_error_deg=float(np.median(np.degrees(np.abs(res["est_error"])))),
-                   goal_deg=goal_deg, init_height=init_height, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz,
+                   goal_deg=goal_deg, init_height=init_height, cup_coords=cup.coords, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz,
                    mjx_solver=dict(iterations=int(episode.model.m.opt.iterations),
                                    ls_iterations=int(episode.model.m.opt.ls_iterations),
                                    tolerance=float(episode.model.m.opt.tolerance)),
