@@ -227,3 +227,18 @@ def test_mjx_solver_settings():
     for bad in (dict(iterations=0), dict(ls_iterations=-1), dict(tolerance=0.0)):
         with pytest.raises(ValueError, match="MjxSolver"):
             M.MjxSolver(**bad).apply(mm)
+
+
+def test_default_cup_model_follows_the_main_jobs_coordinates(tmp_path):
+    from cupjax.cup import CupDataset
+    from cupjax.experiment import TiltConfig
+
+    ds = R.synthetic_cup_dataset(n=200, seed=1)
+    path = tmp_path / "ds"
+    ds.save(path)
+    assert R.default_cup_model(path).coords == TiltConfig().cup_coords == "conjugate"
+    m = R.default_cup_model(path, coords="physical")
+    assert m.coords == "physical" and m.Wfit is None
+    assert CupDataset.load(path).n == 200
+    with pytest.raises(ValueError, match="coords"):
+        R.default_cup_model(path, coords="body")
