@@ -48,11 +48,12 @@ class CollectConfig:
     torsion (rad): |θ_z| bound; core_fraction: share of the samples drawn from the *core*
     box instead (same z and torsion ranges, |p_x|, |p_y| ≤ core_shear (m), bending ≤
     core_bend (rad)): a denser cover of the small shears and bends a tilt visits, the
-    rest still spans the wide box; outer_fraction: share drawn from the *outer* box (same z
-    torsion ranges unless ``outer_z_range`` (m) is given, |p_x|, |p_y| ≤ outer_shear (m),
-    bending ≤ outer_bend (rad)): the deep, strongly bent deformations a heavy object needs
-    (the metal block tips only at ≈ 20 mm compression and 15–40° of bending, where the wide
-    box has a few dozen of its samples); core + outer ≤ 1, the rest from the wide box; average (s): wrench averaging window;
+    rest still spans the wide box; outer_fraction: share drawn from the *outer* box (the
+    same torsion range, the same z range unless ``outer_z_range`` (m) is given, |p_x|,
+    |p_y| ≤ outer_shear (m), bending ≤ outer_bend (rad)): the deep, strongly bent
+    deformations a heavy object needs (the metal block tips only at ≈ 17–24 mm of
+    compression and 15–40° of bending, where 19 of the shipped dataset's 10⁴ samples lie);
+    core + outer ≤ 1, the rest from the wide box; average (s): wrench averaging window;
     arrive (s): wait after the last streamed target; speed (m/s), rate (rad/s): the
     streamed path's translation and rotation speed limits; hand_tau (s): the collection
     robot's tracking lag (replaces the scenario's; ``arrive`` must be ≥ 5 hand_tau so the
