@@ -88,3 +88,16 @@ def test_metal_preload_target_is_a_recorded_sample_that_tips_the_block():
     lam_b, X_b = C.preload_target(make_task(sc, "box"), cup, ControlWeights())
     assert np.min(np.linalg.norm(np.asarray(cup.X) - np.asarray(X_b), axis=1)) > 0
     assert np.all(np.isfinite(np.asarray(lam_b)))
+
+
+def test_metal_block_tips_inside_the_seal_and_reaches_a_short_goal():
+    """The heavy block (0.978 kg) needs the cup near its limits: a preload of several steps,
+    then a tip-off.  With the default (conjugate) cup fit it reaches an 8° goal sealed
+    (measured at 0eeb74f: 7.99° true, 1.17° max estimation error); with the physical fit the
+    same run lost the seal at step 11 (docs/results.md §Metal block)."""
+    r = run_tilt(TiltConfig(block="metal", goal_deg=8.0, settle_steps=12))
+    assert r.config.cup_coords == "conjugate"
+    s = r.summary()
+    assert not s["seal_lost"] and bool(r.sealed.all()) and s["final_mode"] == "RUNNING"
+    assert abs(s["final_angle_deg"] - 8.0) < 1.0
+    assert s["max_abs_estimation_error_deg"] < 2.0
