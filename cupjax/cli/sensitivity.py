@@ -23,6 +23,9 @@ def main(
     plant_contact: Annotated[Literal["sticky", "soft"], tyro.conf.arg(
         help="plant's block–table contact: sticky = the main job's (elliptic cones, impratio 10), soft = MuJoCo's pyramidal default")] = "sticky",
     ft_lowpass_hz: Annotated[float, tyro.conf.arg(help="wrist sensor's on-board low-pass cut-off (Hz; 0 = raw samples)")] = 10.0,
+    cup_coords: Annotated[Literal["conjugate", "physical"] | None, tyro.conf.arg(
+        help="wrench coordinates of the cup model's SPD fit (docs/cup_model.md); default: the main job's "
+             "(experiment.TiltConfig: conjugate)")] = None,
     rtol: Annotated[float, tyro.conf.arg(help="relative agreement tolerance vs finite differences (–)")] = 0.05,
     json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the result as JSON")] = False,
 ) -> int:
@@ -43,7 +46,7 @@ def main(
     from cupjax.sensitivity import OUTCOMES, sensitivities
 
     base = main_job_scenario(block, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz)
-    params = ControllerParams.make(make_task(base), default_cup_model(), TiltPlan.make(goal_deg=goal_deg, rate_deg=rate_deg),
+    params = ControllerParams.make(make_task(base), default_cup_model(coords=cup_coords), TiltPlan.make(goal_deg=goal_deg, rate_deg=rate_deg),
                                    backend="interior")
     ep = make_episode(base, params=params, settle_steps=settle_steps)
     x0 = [table_offset_mm * 1e-3, pad_mm * 1e-3, mass_scale, stiffness_scale, friction]
