@@ -52,7 +52,7 @@ class TiltConfig:
         wooden cube; ring for the metal block, which only the ring's push-for-shear allowance
         can tilt: see docs/results.md §Metal block).
     init_height: what the controller does with height errors: "observe" (default: the
-        online height observer, ``controller.height_update``), "off" (the paper's method),
+        online height observer, ``controller.height_update``: table height, contact offset along the face normal, block offset across the pivot edge), "off" (the paper's method),
         or the first wrench's height error (``controller.initial_height``) taken as "table"
         (a table-height calibration) or "pad" (the cup sits that much above the top face).
     plant_contact: the plant's block–table contact model: "sticky" (elliptic friction cones,
@@ -244,7 +244,7 @@ class TiltResult:
     loop: dict
     wall_s: float
     warnings: dict = field(default_factory=dict)
-    height: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (T, 2) observer's (δ, ε) (m)
+    height: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (T, nβ) observer's (δ, ε[, ξ]) (m)
 
     def summary(self) -> dict:
         deg = np.degrees

@@ -376,32 +376,40 @@ def test_initial_height_recovers_a_raised_table():
 
 
 
-def test_height_observer_least_squares_against_the_geometry():
-    """height_update on exact measurements: the contact point of a truth whose table is δ higher
-    and whose C' sits ε further out along the face normal, seen at tilts 0…60° about the
-    pivot edge; the estimate at each tilt is the nominal pose at the true angle.  The
-    recursive least squares converges to (δ, ε); at θ = 0 alone only δ + ε is observable."""
+@pytest.mark.parametrize("prior", [(2e-3, 4e-3), (2e-3, 4e-3, 1e-3)], ids=["delta-eps", "delta-eps-xi"])
+def test_height_observer_least_squares_against_the_geometry(prior):
+    """height_update on exact measurements: the contact point of a truth whose table is δ higher,
+    whose C' sits ε further out along the face normal and (three unknowns) whose object sits
+    ξ off its nominal place across the pivot edge, seen at tilts 0…60° about the pivot edge;
+    the estimate at each tilt is the nominal pose at the true angle, moved by the current β̂.
+    The recursive least squares converges to (δ, ε[, ξ]); with two unknowns, at θ = 0 alone
+    only δ + ε is observable."""
     params = C.ControllerParams.make(TASK, CUP, TiltPlan.make(20.0), backend="interior", init_height="observe",
-                                     height_noise=1e-5)
-    delta, eps = 0.0015, -0.0025
+                                     height_noise=1e-5, height_prior=prior)
+    nb = len(prior)
+    delta, eps, xi = 0.0015, -0.0025, (0.0007 if nb == 3 else 0.0)
     n_out = -TASK.oc_R[:, 2]
+    edge = np.asarray(TASK.env_points[0] - TASK.env_points[1])  # the pivot axis (world: the object starts upright)
+    e_t = np.cross(edge / np.linalg.norm(edge), [0.0, 0.0, 1.0])  # horizontal, across the edge
     truth = dataclasses.replace(TASK, oc_p=TASK.oc_p + eps * n_out)
     upd = jax.jit(C.height_update)
-    beta, info, eta = jnp.zeros(2), jnp.zeros((2, 2)), jnp.zeros(2)
+    beta, info, eta = jnp.zeros(nb), jnp.zeros((nb, nb)), jnp.zeros(nb)
     for k, th in enumerate(np.radians(np.linspace(0.0, 60.0, 31))):
         g_o = tilted_pose(TASK, th)
-        g_true = sp.Pose(g_o.R, g_o.p + jnp.array([0.0, 0.0, delta]))
+        g_true = sp.Pose(g_o.R, g_o.p + jnp.array([0.0, 0.0, delta]) + xi * e_t)
         c_true = S.contact_frame(truth, g_true)
         # any hand pose: X_knn is what places the measured contact point at the true one
         g_h = sp.pose_compose(sp.Pose(c_true.R, c_true.p - c_true.R @ jnp.array([0, 0, 0.14])), sp.Pose(jnp.eye(3), jnp.zeros(3)))
         X_knn = sp.deformation(S.cup_frame(TASK, g_h), c_true)
         task_k = dataclasses.replace(TASK, table_z=TASK.table_z + beta[0], oc_p=TASK.oc_p + beta[1] * n_out)
-        g_est = sp.Pose(g_o.R, g_o.p + jnp.array([0.0, 0.0, 1.0]) * beta[0])
+        g_est = sp.Pose(g_o.R, g_o.p + jnp.array([0.0, 0.0, 1.0]) * beta[0] + (beta[2] * e_t if nb == 3 else 0.0))
         beta, info, eta = upd(params, task_k, g_est, g_h, X_knn, None, beta, info, eta)
-        if k == 0:
+        if k == 0 and nb == 2:
             np.testing.assert_allclose(float(beta[0] + beta[1]), delta + eps, atol=1e-7)  # the sum only
             assert abs(float(beta[0]) - delta) > 1e-4
-    np.testing.assert_allclose(np.asarray(beta), [delta, eps], atol=2e-5)
+        if k == 0 and nb == 3:
+            assert abs(float(beta[2]) - xi) > 1e-4  # one step cannot tell ξ from δ + ε
+    np.testing.assert_allclose(np.asarray(beta), [delta, eps, xi][:nb], atol=2e-5)
 
 
 def _run_truth(params, truth, n):
@@ -431,7 +439,7 @@ def test_height_observer_closed_loop(delta, eps):
         state0 = C.init(params, observe(g_h, plant(g_h, 0.0, truth)[1]))
         out[mode] = (state0,) + _run_truth(params, truth, plan.n_steps + 2)
     state0, phi, state, info = out["observe"]
-    np.testing.assert_allclose(float(jnp.sum(state0.height)), delta + eps, atol=2e-4)  # m
+    np.testing.assert_allclose(float(state0.height[0] + state0.height[1]), delta + eps, atol=2e-4)  # m
     assert abs(np.degrees(phi) - 20.0) < 0.5
     err_obs = abs(np.degrees(float(info.tilt) - phi))
     err_off = abs(np.degrees(float(out["off"][3].tilt) - out["off"][1]))

@@ -43,8 +43,9 @@ def main(
     print(f"  peak cup force              {s['peak_cup_force_N']:7.2f} N")
     print(f"  QP failures                 {s['qp_failures']}   final mode {s['final_mode']}")
     if s.get("height_estimate_mm") is not None and cfg.init_height == "observe":
-        d, e = s["height_estimate_mm"]
-        print(f"  height observer             table {d:+.2f} mm, contact offset {e:+.2f} mm (estimated)")
+        h = s["height_estimate_mm"]
+        across = f", across the edge {h[2]:+.2f} mm" if len(h) > 2 else ""
+        print(f"  height observer             table {h[0]:+.2f} mm, contact offset {h[1]:+.2f} mm{across} (estimated)")
     print(f"  step time median / p99      {s['step_ms_median']:.3f} / {s['step_ms_p99']:.3f} ms   (compile {s['compile_s']:.1f} s)")
     if plot is not None:
         print(f"  plot: {s['plot']}")
