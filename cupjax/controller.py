@@ -88,8 +88,9 @@ class ControllerParams:
     backoff: retreat distance on vacuum loss (m).  init_height: what the step does with
     height errors (cup finger only; static): "observe" (default: the height observer,
     :func:`height_update`, estimates the table height δ, the contact point's offset ε
-    along the face normal and the object's horizontal offset ξ across the pivot edge
-    online, prior std ``height_prior`` (2, 4, 0.5) mm (two entries: δ and ε only), per-step noise
+    along the face normal, the object's horizontal offset ξ across the pivot edge and the
+    contact's compliance κ along the normal online, prior std ``height_prior``
+    (2 mm, 4 mm, 0.5 mm, 0.5 mm/N; fewer entries drop the last unknowns), per-step noise
     ``height_noise`` 0.5 mm), "off" (nothing: the paper's method), or a one-off correction
     from the first wrench's height error Δz (:func:`initial_height`): "table" (the table is
     Δz higher: raise the object's resting pose and the table) or "pad" (the cup sits Δz
@@ -131,7 +132,7 @@ class ControllerParams:
              ctl_weights: _control.ControlWeights | None = None, max_hold: int = 5, backoff: float = 0.02,
              wrench_limit=(40.0, 40.0, 120.0, 2.0, 2.0, 2.0), preload_gain: float = 0.5,
              max_preload: int = 60, preload_margin: float = 0.8,
-             init_height: str = "observe", height_prior=(2e-3, 4e-3, 5e-4), height_noise: float = 5e-4) -> "ControllerParams":
+             init_height: str = "observe", height_prior=(2e-3, 4e-3, 5e-4, 5e-4), height_noise: float = 5e-4) -> "ControllerParams":
         """Build params (outside jit).  ``backend``: "boxosqp" (default, jaxopt BoxOSQP),
         "interior" (dense interior point, stops at convergence, implicit derivatives in both
         modes; "interior-fast" is the same), "interior-scan" (fixed 25 iterations, derivatives
@@ -147,9 +148,9 @@ class ControllerParams:
         if init_height not in INIT_HEIGHT_MODES:
             raise ValueError(f"init_height must be one of {INIT_HEIGHT_MODES}, got {init_height!r}")
         hp = jnp.asarray(height_prior, float)
-        if hp.shape not in ((2,), (3,)) or not bool(jnp.all(hp > 0)) or not float(height_noise) > 0:
-            raise ValueError(f"height_prior must be two or three positive std devs (m: δ, ε[, ξ]) and "
-                             f"height_noise > 0 (m); got {height_prior}, {height_noise}")
+        if hp.shape not in ((2,), (3,), (4,)) or not bool(jnp.all(hp > 0)) or not float(height_noise) > 0:
+            raise ValueError(f"height_prior must be two to four positive std devs (δ m, ε m[, ξ m[, κ m/N]]) "
+                             f"and height_noise > 0 (m); got {height_prior}, {height_noise}")
         if int(max_hold) < 0:
             raise ValueError(f"max_hold must be ≥ 0, got {max_hold}")
         if not (0.0 < float(preload_gain) <= 1.0) or int(max_preload) < 0 or not (0 < preload_margin <= 1):
@@ -244,7 +245,8 @@ class State(NamedTuple):
     table_z: jnp.ndarray  # table height (m, world): task.table_z (+ Δz with "table", + δ̂ with "observe")
     oc_p: jnp.ndarray  # (3,) C' in the object frame (m): task.oc_p (+ Δz up with "pad", + ε̂ n with "observe")
     height: jnp.ndarray  # (nβ,) init_height="observe": (δ table height, ε contact offset along the face
-    #                      normal[, ξ horizontal object offset across the pivot edge]) (m); nβ = len(height_prior)
+    #   normal[, ξ horizontal object offset across the pivot edge[, κ contact compliance along the normal]])
+    #   (m, m, m, m/N); nβ = len(height_prior)
     height_info: jnp.ndarray  # (nβ, nβ) their accumulated information (1/m²), prior excluded
     height_eta: jnp.ndarray  # (nβ,) accumulated information vector (1/m)
     est_warm: _qp.WarmStart
@@ -278,7 +280,7 @@ class Info(NamedTuple):
     seal_margin_meas: jnp.ndarray  # margin of the measured λ_c = T_c W (N)
     hold: jnp.ndarray
     preload: jnp.ndarray  # True when this step was a preload step (plan not started)
-    height: jnp.ndarray  # (nβ,) the height observer's (δ, ε[, ξ]) after this step (m; zeros unless "observe")
+    height: jnp.ndarray  # (nβ,) the height observer's (δ, ε[, ξ[, κ]]) after this step (m, m/N; zeros unless "observe")
 
 
 def _initial_forces(task: Task, g_o: Pose, X, W):
@@ -323,7 +325,7 @@ def _across_edge(task: Task, g_o: Pose) -> jnp.ndarray:
     return t / jnp.sqrt(t @ t + 1e-30)
 
 
-def height_rows(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_knn, anchors=None):
+def height_rows(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_knn, anchors=None, W=None):
     """One measurement of the height observer (``init_height="observe"``): ``(A (3, nβ), r (3,))``.
 
     r = p(C' measured) − p(C' estimated) (m, world): the contact point the hand pose and the
@@ -332,18 +334,23 @@ def height_rows(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_kn
     point's offset ε along the face's outward normal n (a pad, a compression error of the
     cup model) and, with three unknowns (``len(params.height_prior) == 3``), in the object's
     horizontal position ξ across the pivot edge (e_t, :func:`_across_edge`: the block placed
-    or settled off its nominal pose) move the measured point by ``δ e_z + ε R_o n + ξ e_t``;
+    or settled off its nominal pose) and, with four, a compliance κ (m/N) of the contact
+    along the normal (a compressible pad, a cup softer or stiffer axially than its model:
+    the offset along n grows with the measured axial force f = W_z) move the measured
+    point by ``δ e_z + (ε + κ f) R_o n + ξ e_t``;
     the estimator absorbs whatever the object's free motion can explain (the null space of
     the contact rows: rotation about the pivot edge), so both the residual and the
     directions are projected onto its complement P⊥: ``P⊥ r ≈ A (β − β̂)``,
-    ``A = P⊥ [e_z, R_o n, e_t]``.  At θ = 0 (no null space) e_t is seen directly and e_z,
-    R_o n are alike (only δ + ε is seen); as the object tilts they part (docs/estimation_control.md §7)."""
+    ``A = P⊥ [e_z, R_o n, e_t, f R_o n]``.  At θ = 0 e_z and R_o n are alike (only δ + ε is seen);
+    as the object tilts the directions part (docs/estimation_control.md §7)."""
     r = measured_contact_point(task, g_h, X_knn) - S.contact_frame(task, g_o).p
     A_eq = _estimate.env_velocity_rows(task, g_o, anchors)[0]
     k = 6 - (A_eq.shape[0] if params.est_rank is None else params.est_rank)
     dirs = [jnp.array([0.0, 0.0, 1.0]), g_o.R @ _face_normal(task)]
-    if params.height_prior.shape[0] == 3:
+    if params.height_prior.shape[0] >= 3:
         dirs.append(_across_edge(task, g_o))
+    if params.height_prior.shape[0] == 4:
+        dirs.append(dirs[1] * _axial_force(W))
     cols = jnp.stack(dirs, 1)
     if k > 0:
         # projectors by regularised inverses, not eigh/SVD: smooth, so forward- and reverse-mode
@@ -362,11 +369,16 @@ def height_rows(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_kn
     return P @ cols, P @ r
 
 
-def height_update(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_knn, anchors, beta, info, eta):
-    """Recursive least squares of β = (δ, ε[, ξ]) (m) over the steps so far (prior N(0,
+def _axial_force(W) -> jnp.ndarray:
+    """f (N): the axial component W_z of the measured tip wrench (C axes) that κ multiplies."""
+    return W[2]
+
+
+def height_update(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_knn, anchors, beta, info, eta, W=None):
+    """Recursive least squares of β = (δ, ε[, ξ[, κ]]) (m, m/N) over the steps so far (prior N(0,
     diag(height_prior²)), per-step noise ``height_noise`` per axis): returns
     ``(β̂, info, eta)``, β̂ clipped to ±``MAX_INIT_HEIGHT``."""
-    A, r = height_rows(params, task, g_o, g_h, X_knn, anchors)
+    A, r = height_rows(params, task, g_o, g_h, X_knn, anchors, W)
     w = 1.0 / params.height_noise**2
     info = info + w * A.T @ A
     eta = eta + w * A.T @ (r + A @ beta)
@@ -376,15 +388,16 @@ def height_update(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_
     return beta_n, info, eta
 
 
-def _apply_height(params: ControllerParams, beta_old, beta, g_o: Pose, anchors):
+def _apply_height(params: ControllerParams, beta_old, beta, g_o: Pose, anchors, W=None):
     """Table height, C' on the object, the object pose and the anchors for a new β̂: the
     object and its sticking points move with the table (δ) and across the pivot edge (ξ);
-    C' moves on the object (ε)."""
+    C' moves on the object along the face normal by ε + κ f (f = W_z, N)."""
     task = params.task
     shift = jnp.array([0.0, 0.0, 1.0]) * (beta[0] - beta_old[0])
-    if beta.shape[0] == 3:
+    if beta.shape[0] >= 3:
         shift = shift + _across_edge(task, g_o) * (beta[2] - beta_old[2])
-    return (jnp.asarray(task.table_z + beta[0]), task.oc_p + beta[1] * _face_normal(task),
+    eps = beta[1] + (beta[3] * _axial_force(W) if beta.shape[0] == 4 else 0.0)
+    return (jnp.asarray(task.table_z + beta[0]), task.oc_p + eps * _face_normal(task),
             Pose(g_o.R, g_o.p + shift), anchors + shift)
 
 
@@ -414,9 +427,9 @@ def init(params: ControllerParams, obs0: Observation, g_o0: Pose | None = None) 
     anchors = S.env_points_world(task, g_o)
     if params.init_height == "observe" and g_o0 is None:
         X_knn = params.cup.local_fit(W)[1]
-        b1, i1, e1 = height_update(params, task, g_o, g_h, X_knn, anchors, beta, h_info, h_eta)
+        b1, i1, e1 = height_update(params, task, g_o, g_h, X_knn, anchors, beta, h_info, h_eta, W)
         beta, h_info, h_eta = _sel(w_ok, (b1, i1, e1), (beta, h_info, h_eta))
-        tz, oc_p, g_o, anchors = _apply_height(params, jnp.zeros(nb, f), beta, g_o, anchors)
+        tz, oc_p, g_o, anchors = _apply_height(params, jnp.zeros(nb, f), beta, g_o, anchors, W)
         dz = tz - task.table_z
         task = _qp.replace(task, oc_p=oc_p)
     X = S.deformation(task, g_o, g_h)
@@ -600,8 +613,8 @@ def step(params: ControllerParams, state: State, obs: Observation) -> tuple[Stat
     if params.init_height == "observe" and params.finger == "cup":
         # the observer learns only from good, sealed steps (its update is skipped otherwise)
         learn = good & obs.sealed & ~latched
-        b1, i1, e1 = height_update(params, task, g_o, g_h, X_knn, state.anchors, beta, h_info, h_eta)
-        tz1, oc1, go1, an1 = _apply_height(params, beta, b1, g_o, state.anchors)
+        b1, i1, e1 = height_update(params, task, g_o, g_h, X_knn, state.anchors, beta, h_info, h_eta, W)
+        tz1, oc1, go1, an1 = _apply_height(params, beta, b1, g_o, state.anchors, W)
         (beta, h_info, h_eta, table_z, oc_p, g_o_next, anchors) = _sel(
             learn, (b1, i1, e1, tz1, oc1, go1, an1), (beta, h_info, h_eta, table_z, oc_p, g_o_next, anchors))
     new_state = _strong(State(

@@ -55,6 +55,8 @@ class TiltConfig:
         online height observer, ``controller.height_update``: table height, contact offset along the face normal, block offset across the pivot edge), "off" (the paper's method),
         or the first wrench's height error (``controller.initial_height``) taken as "table"
         (a table-height calibration) or "pad" (the cup sits that much above the top face).
+    height_prior_mm: the observer's prior std devs of (δ, ε, ξ, κ) (mm, mm, mm, mm/N); fewer
+        entries drop the last unknowns (two: (δ, ε) only).
     plant_contact: the plant's block–table contact model: "sticky" (elliptic friction cones,
         impratio 10, stiff solimp: the pivot edge creeps 0.2 mm over a 60° tilt) or "soft"
         (MuJoCo's pyramidal default of the original plant: 4.7 mm of creep).
@@ -81,6 +83,7 @@ class TiltConfig:
     plant_contact: str = "sticky"
     seal: str = "auto"
     init_height: str = "observe"
+    height_prior_mm: tuple = (2.0, 4.0, 0.5, 0.5)
 
 
 def make_scenario(cfg: TiltConfig):
@@ -159,8 +162,14 @@ def make_controller(cfg: TiltConfig, scenario, cup=None):
     task = make_task(scenario, controller_seal(cfg))
     cup = load_cup_model(cfg.dataset, cfg.k, coords=cfg.cup_coords) if cup is None else cup
     plan = TiltPlan.make(goal_deg=float(cfg.goal_deg), rate_deg=float(cfg.rate_deg))
+    hp = tuple(float(x) for x in cfg.height_prior_mm)
+    if len(hp) not in (2, 3, 4) or not all(x > 0 for x in hp):
+        raise ValueError(f"height_prior_mm must be two to four positive std devs (table height mm, contact "
+                         f"offset mm[, block offset across the edge mm[, contact compliance mm/N]]); got "
+                         f"{cfg.height_prior_mm}")
     return ControllerParams.make(task, cup, plan, estimator=cfg.estimator, finger=cfg.finger, backend=cfg.backend,
-                                 init_height=cfg.init_height)
+                                 init_height=cfg.init_height,
+                                 height_prior=tuple(x * 1e-3 for x in hp))
 
 
 class ControllerPolicy:

@@ -376,40 +376,45 @@ def test_initial_height_recovers_a_raised_table():
 
 
 
-@pytest.mark.parametrize("prior", [(2e-3, 4e-3), (2e-3, 4e-3, 1e-3)], ids=["delta-eps", "delta-eps-xi"])
+@pytest.mark.parametrize("prior", [(2e-3, 4e-3), (2e-3, 4e-3, 1e-3), (2e-3, 4e-3, 1e-3, 5e-4)],
+                         ids=["delta-eps", "delta-eps-xi", "delta-eps-xi-kappa"])
 def test_height_observer_least_squares_against_the_geometry(prior):
     """height_update on exact measurements: the contact point of a truth whose table is δ higher,
-    whose C' sits ε further out along the face normal and (three unknowns) whose object sits
-    ξ off its nominal place across the pivot edge, seen at tilts 0…60° about the pivot edge;
-    the estimate at each tilt is the nominal pose at the true angle, moved by the current β̂.
-    The recursive least squares converges to (δ, ε[, ξ]); with two unknowns, at θ = 0 alone
-    only δ + ε is observable."""
+    whose C' sits ε further out along the face normal, (three unknowns) whose object sits
+    ξ off its nominal place across the pivot edge and (four) whose contact gives κ per newton
+    of the measured axial force f = W_z (varied along the tilt), seen at tilts 0…60° about
+    the pivot edge; the estimate at each tilt is the nominal pose at the true angle, moved
+    by the current β̂.  The recursive least squares converges to (δ, ε[, ξ[, κ]]); with two
+    unknowns, at θ = 0 alone only δ + ε is observable."""
     params = C.ControllerParams.make(TASK, CUP, TiltPlan.make(20.0), backend="interior", init_height="observe",
                                      height_noise=1e-5, height_prior=prior)
     nb = len(prior)
-    delta, eps, xi = 0.0015, -0.0025, (0.0007 if nb == 3 else 0.0)
+    delta, eps, xi, kappa = 0.0015, -0.0025, (0.0007 if nb >= 3 else 0.0), (2e-4 if nb == 4 else 0.0)
     n_out = -TASK.oc_R[:, 2]
     edge = np.asarray(TASK.env_points[0] - TASK.env_points[1])  # the pivot axis (world: the object starts upright)
     e_t = np.cross(edge / np.linalg.norm(edge), [0.0, 0.0, 1.0])  # horizontal, across the edge
-    truth = dataclasses.replace(TASK, oc_p=TASK.oc_p + eps * n_out)
     upd = jax.jit(C.height_update)
     beta, info, eta = jnp.zeros(nb), jnp.zeros((nb, nb)), jnp.zeros(nb)
     for k, th in enumerate(np.radians(np.linspace(0.0, 60.0, 31))):
         g_o = tilted_pose(TASK, th)
         g_true = sp.Pose(g_o.R, g_o.p + jnp.array([0.0, 0.0, delta]) + xi * e_t)
+        f = 4.0 + 3.0 * np.sin(0.7 * k)  # N, the measured axial force
+        W = jnp.array([0.0, 0.0, f, 0.0, 0.0, 0.0])
+        truth = dataclasses.replace(TASK, oc_p=TASK.oc_p + (eps + kappa * f) * n_out)
         c_true = S.contact_frame(truth, g_true)
         # any hand pose: X_knn is what places the measured contact point at the true one
         g_h = sp.pose_compose(sp.Pose(c_true.R, c_true.p - c_true.R @ jnp.array([0, 0, 0.14])), sp.Pose(jnp.eye(3), jnp.zeros(3)))
         X_knn = sp.deformation(S.cup_frame(TASK, g_h), c_true)
-        task_k = dataclasses.replace(TASK, table_z=TASK.table_z + beta[0], oc_p=TASK.oc_p + beta[1] * n_out)
-        g_est = sp.Pose(g_o.R, g_o.p + jnp.array([0.0, 0.0, 1.0]) * beta[0] + (beta[2] * e_t if nb == 3 else 0.0))
-        beta, info, eta = upd(params, task_k, g_est, g_h, X_knn, None, beta, info, eta)
+        eps_k = beta[1] + (beta[3] * f if nb == 4 else 0.0)
+        task_k = dataclasses.replace(TASK, table_z=TASK.table_z + beta[0], oc_p=TASK.oc_p + eps_k * n_out)
+        g_est = sp.Pose(g_o.R, g_o.p + jnp.array([0.0, 0.0, 1.0]) * beta[0] + (beta[2] * e_t if nb >= 3 else 0.0))
+        beta, info, eta = upd(params, task_k, g_est, g_h, X_knn, None, beta, info, eta, W)
         if k == 0 and nb == 2:
             np.testing.assert_allclose(float(beta[0] + beta[1]), delta + eps, atol=1e-7)  # the sum only
             assert abs(float(beta[0]) - delta) > 1e-4
-        if k == 0 and nb == 3:
+        if k == 0 and nb >= 3:
             assert abs(float(beta[2]) - xi) > 1e-4  # one step cannot tell ξ from δ + ε
-    np.testing.assert_allclose(np.asarray(beta), [delta, eps, xi][:nb], atol=2e-5)
+    np.testing.assert_allclose(np.asarray(beta), [delta, eps, xi, kappa][:nb], atol=2e-5)  # m, m, m, m/N
 
 
 def _run_truth(params, truth, n):

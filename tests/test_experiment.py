@@ -101,3 +101,15 @@ def test_metal_block_tips_inside_the_seal_and_reaches_a_short_goal():
     assert not s["seal_lost"] and bool(r.sealed.all()) and s["final_mode"] == "RUNNING"
     assert abs(s["final_angle_deg"] - 8.0) < 1.0
     assert s["max_abs_estimation_error_deg"] < 2.0
+
+
+def test_height_prior_mm_is_checked_in_mm():
+    """The tilt's height-observer prior (mm, mm/N) is refused, naming the option, unless it holds
+    two to four positive std devs; four is the default (δ, ε, ξ, κ)."""
+    from cupjax.experiment import TiltConfig, make_controller, make_scenario
+
+    for bad in ((2.0,), (2.0, -1.0, 0.5), (1.0, 2.0, 3.0, 4.0, 5.0), (2.0, 0.0), (2.0, 4.0, 0.5, float("nan"))):
+        cfg = TiltConfig(height_prior_mm=bad)
+        with pytest.raises(ValueError, match="height_prior_mm"):
+            make_controller(cfg, make_scenario(cfg), cup=object())
+    assert TiltConfig().height_prior_mm == (2.0, 4.0, 0.5, 0.5)

@@ -28,6 +28,7 @@ class ScenarioArgs:
     k: Annotated[int, tyro.conf.arg(help="neighbours of the local cup model")] = 20
     ft_lowpass_hz: Annotated[float, tyro.conf.arg(help="wrist sensor's on-board low-pass filter cut-off (Hz; 0 = raw 1 kHz samples)")] = 10.0
     init_height: Annotated[Literal["off", "table", "pad", "observe"], tyro.conf.arg(help="how the controller handles table-height and pad errors: observe (default) = estimate the table height, the contact point's offset along the face normal and the block's horizontal offset across the pivot edge online (m inside; the JSON's height_estimate_mm reports them in mm) by recursive least squares while the block tilts; off = ignore them (the paper's method); table / pad = take the first wrench's height error (mm) once as a table height error (raise block and table) or as a pad on the top face (raise the contact point on the block)")] = "observe"
+    height_prior_mm: Annotated[tuple[float, ...], tyro.conf.arg(help="height observer's prior std devs: table height δ (mm), contact offset ε along the face normal (mm), block offset ξ across the pivot edge (mm), contact compliance κ along the normal (mm/N); fewer values drop the last unknowns (two = δ, ε only)")] = (2.0, 4.0, 0.5, 0.5)
     seal: Annotated[Literal["auto", "box", "ring"], tyro.conf.arg(help="controller's seal limits: box = the paper's bounds (N, N·m), ring = Dex-Net ring with this cup's identified μ, V (N), r (m), κ (N); auto = box for wood, ring for metal")] = "auto"
 
     def config(self, **extra):
@@ -39,7 +40,8 @@ class ScenarioArgs:
                           table_offset_mm=self.table_offset_mm, pad_mm=self.pad_mm, mass_scale=self.mass_scale,
                           stiffness_scale=self.stiffness_scale, friction=self.friction, seed=self.seed,
                           dataset=str(self.dataset) if self.dataset else None, k=self.k,
-                          ft_lowpass_hz=self.ft_lowpass_hz, seal=self.seal, init_height=self.init_height, **extra)
+                          ft_lowpass_hz=self.ft_lowpass_hz, seal=self.seal, init_height=self.init_height,
+                          height_prior_mm=tuple(float(x) for x in self.height_prior_mm), **extra)
 
 
 Scenario = Annotated[ScenarioArgs, tyro.conf.OmitArgPrefixes, tyro.conf.arg(name="")]

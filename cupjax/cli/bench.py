@@ -108,8 +108,14 @@ def make_params(inputs: dict, backend: Any = "boxosqp"):
 
     cup = LocalLinearCup.fit(CupDataset(inputs["ds_X"], inputs["ds_W"]), k=int(inputs["k"]))
     plan = TiltPlan.make(goal_deg=float(inputs["goal_deg"]), rate_deg=float(inputs["rate_deg"]))
+    kw = {}
+    names = np.asarray(inputs.get("state_names", [])).tolist()
+    if ".height" in names:  # a recording made with the two-unknown height observer replays with it
+        nb = int(np.shape(inputs[f"state_{names.index('.height')}"])[-1])
+        if nb == 2:
+            kw["height_prior"] = (2e-3, 4e-3)
     return ControllerParams.make(_task_from(inputs), cup, plan, backend=backend,
-                                 init_height=str(inputs.get("init_height", "observe")))
+                                 init_height=str(inputs.get("init_height", "observe")), **kw)
 
 
 def record_inputs(n_steps: int, n_samples: int, k: int, jitter: float = 0.02, progress: bool = True) -> dict:
