@@ -444,7 +444,11 @@ def test_height_observer_closed_loop(delta, eps):
         state0 = C.init(params, observe(g_h, plant(g_h, 0.0, truth)[1]))
         out[mode] = (state0,) + _run_truth(params, truth, plan.n_steps + 2)
     state0, phi, state, info = out["observe"]
-    np.testing.assert_allclose(float(state0.height[0] + state0.height[1]), delta + eps, atol=2e-4)  # m
+    # the contact point's height the first step puts up: table (δ̂) + C' along the top face's normal
+    # (ε̂ + κ̂ f, however the observer splits it)
+    n_out = -np.asarray(TASK.oc_R[:, 2])
+    rise = float(state0.table_z - TASK.table_z) + float(np.dot(np.asarray(state0.oc_p - TASK.oc_p), n_out))
+    np.testing.assert_allclose(rise, delta + eps, atol=2e-4)  # m
     assert abs(np.degrees(phi) - 20.0) < 0.5
     err_obs = abs(np.degrees(float(info.tilt) - phi))
     err_off = abs(np.degrees(float(out["off"][3].tilt) - out["off"][1]))
