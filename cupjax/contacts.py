@@ -45,15 +45,21 @@ def contact_frame(n: jnp.ndarray) -> jnp.ndarray:
     ``t1`` is the world x axis projected on the tangent plane (the world y axis when
     n ∥ x), ``t2 = n × t1``: for the table (n = +z) the frame is the world frame.
     """
-    n = jnp.asarray(n)
-    n = n / jnp.linalg.norm(n, axis=-1, keepdims=True)
+    n = _unit(jnp.asarray(n))
     ex = jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0]), n.shape)
     ey = jnp.broadcast_to(jnp.array([0.0, 1.0, 0.0]), n.shape)
     ref = jnp.where(jnp.abs(n[..., :1]) > 0.9, ey, ex)
-    t1 = ref - jnp.sum(ref * n, -1, keepdims=True) * n
-    t1 = t1 / jnp.linalg.norm(t1, axis=-1, keepdims=True)
+    t1 = _unit(ref - _dot3(ref, n)[..., None] * n)
     t2 = jnp.cross(n, t1)
     return jnp.stack([t1, t2, n], -1)
+
+
+def _dot3(a, b):  # a·b over the last axis (3) without a reduction: fuses into its consumer
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def _unit(v):  # v / |v| over the last axis (3); the norm per entry so XLA keeps one kernel
+    return v / jnp.sqrt(_dot3(v, v)[..., None] + 0.0 * v)
 
 
 def friction_octagon(mu: jnp.ndarray) -> jnp.ndarray:

@@ -139,16 +139,16 @@ def control_qp(task: Task, K, W, g_o: Pose, g_h: Pose, R_h0, S_v, v_goal, lam_pr
 
     # ---- cost ------------------------------------------------------------------------
     grav = _estimate.gravity_gradient6(task, g_o)
-    w_r = weights.rot_gain * sp.so3_log(R_h0 @ g_h.R.T)
+    w_r = weights.rot_gain * sp.so3_log(sp.mm(R_h0, g_h.R.T))
     z3 = jnp.zeros(3, dt)
     d12 = 2.0 * (weights.Q_vc + jnp.concatenate([jnp.zeros(9, dt), weights.Q_w]))
     P12 = jnp.diag(d12)
     q12 = jnp.concatenate([grav, z3, -2.0 * weights.Q_w * w_r])
     if finger == "cup":
-        F = S.conjugate_force_map(X) @ W
-        KJ = Ks @ JX
-        P12 = P12 + JX.T @ KJ
-        q12 = q12 + JX.T @ F
+        F = sp.mv(S.conjugate_force_map(X), W)
+        KJ = sp.mm(Ks, JX)  # small products elementwise (sp.mm / sp.mv): fused, no dot kernels
+        P12 = P12 + sp.mm(JX.T, KJ)
+        q12 = q12 + sp.mv(JX.T, F)
     q_dl = jnp.concatenate([jnp.full(nf, weights.Q_dl_env), weights.Q_dl_cup])
     q_l = jnp.concatenate([jnp.full(nf, weights.Q_l_env), weights.Q_l_cup])
     P = jnp.concatenate([jnp.concatenate([P12, jnp.zeros((12, n - 12), dt)], 1),
@@ -174,7 +174,7 @@ def control_qp(task: Task, K, W, g_o: Pose, g_h: Pose, R_h0, S_v, v_goal, lam_pr
             add(place(2, (12 + 3 * i, blk)), jnp.zeros(2))
     if finger == "cup":
         T_c, Kl = _cup_wrench_maps(X, W, Ks)
-        add(place(6, (0, -Kl @ JX), (12 + nf, jnp.eye(6))), T_c @ W)
+        add(place(6, (0, -sp.mm(Kl, JX)), (12 + nf, jnp.eye(6))), sp.mv(T_c, W))
     else:
         add(place(3, (12 + nf + 3, jnp.eye(3))), jnp.zeros(3))
         tip_h = S.cup_frame(task, g_h).p
@@ -231,11 +231,11 @@ def _cup_wrench_maps(X, W, Ks):
     f, tau = W[:3], W[3:]
     Jl = sp.so3_left_jacobian(th)
     Z = jnp.zeros((3, 3), X.dtype)
-    ad = jnp.concatenate([jnp.concatenate([RT, Z], 1), jnp.concatenate([-sp.hat(RT @ p) @ RT, RT], 1)], 0)
-    RTf = RT @ sp.hat(f)
-    geo = jnp.concatenate([jnp.concatenate([Z, RTf @ Jl], 1),
-                           jnp.concatenate([RTf, RT @ sp.hat(tau - jnp.cross(p, f)) @ Jl], 1)], 0)
-    return -ad, -ad @ Ks - geo
+    ad = jnp.concatenate([jnp.concatenate([RT, Z], 1), jnp.concatenate([-sp.mm(sp.hat(sp.mv(RT, p)), RT), RT], 1)], 0)
+    RTf = sp.mm(RT, sp.hat(f))
+    geo = jnp.concatenate([jnp.concatenate([Z, sp.mm(RTf, Jl)], 1),
+                           jnp.concatenate([RTf, sp.mm(sp.mm(RT, sp.hat(tau - jnp.cross(p, f))), Jl)], 1)], 0)
+    return -ad, -sp.mm(ad, Ks) - geo
 
 
 def control_eq_rank(task: Task, n_goal: int, env_rank: int) -> int:

@@ -91,7 +91,7 @@ class Estimate(NamedTuple):
 
 def hand_twist(g_prev: Pose, g_now: Pose) -> jnp.ndarray:
     """World-aligned twist (6,) with ``retract(g_prev, v) = g_now``."""
-    return jnp.concatenate([g_now.p - g_prev.p, sp.so3_log(g_now.R @ g_prev.R.T)])
+    return jnp.concatenate([g_now.p - g_prev.p, sp.so3_log(sp.mm(g_now.R, g_prev.R.T))])
 
 
 def deformation_and_jacobian(task: Task, g_o: Pose, g_h: Pose) -> tuple[jnp.ndarray, jnp.ndarray]:
@@ -105,14 +105,14 @@ def deformation_and_jacobian(task: Task, g_o: Pose, g_h: Pose) -> tuple[jnp.ndar
     Units: X in m, rad; J_X per m and rad of the twists."""
     RT = g_h.R.T
     p_C = g_h.p + g_h.R[:, 2] * task.gripper_length
-    R_c = g_o.R @ task.oc_R
-    r_oc = g_o.R @ task.oc_p
+    R_c = sp.mm(g_o.R, task.oc_R)
+    r_oc = sp.mv(g_o.R, task.oc_p)
     p_c = g_o.p + r_oc
-    th = sp.so3_log(RT @ R_c)
-    X = jnp.concatenate([RT @ (p_c - p_C), th])
-    Jli = sp.so3_left_jacobian_inv(th) @ RT
+    th = sp.so3_log(sp.mm(RT, R_c))
+    X = jnp.concatenate([sp.mv(RT, p_c - p_C), th])
+    Jli = sp.mm(sp.so3_left_jacobian_inv(th), RT)
     Z = jnp.zeros((3, 3), RT.dtype)
-    top = jnp.concatenate([RT, -RT @ sp.hat(r_oc), -RT, RT @ sp.hat(p_c - g_h.p)], 1)
+    top = jnp.concatenate([RT, -sp.mm(RT, sp.hat(r_oc)), -RT, sp.mm(RT, sp.hat(p_c - g_h.p))], 1)
     bot = jnp.concatenate([Z, Jli, Z, -Jli], 1)
     return X, jnp.concatenate([top, bot], 0)
 
@@ -120,7 +120,7 @@ def deformation_and_jacobian(task: Task, g_o: Pose, g_h: Pose) -> tuple[jnp.ndar
 def gravity_gradient6(task: Task, g_o: Pose) -> jnp.ndarray:
     """∂(m g h)/∂v_o (6,) in closed form: ``m g (0, 0, 1, c_y, −c_x, 0)``, ``c = R_o com``
     (J per m and rad; ``system.gravity_gradient`` without its zero hand part)."""
-    c = g_o.R @ task.com
+    c = sp.mv(g_o.R, task.com)
     z = jnp.zeros((), c.dtype)
     return task.mass * S.GRAVITY * jnp.stack([z, z, jnp.ones((), c.dtype), c[1], -c[0], z])
 
@@ -139,21 +139,22 @@ def env_velocity_rows(task: Task, g_o: Pose, anchors=None) -> tuple[jnp.ndarray,
         drift = jnp.zeros((task.n_contacts, 3))
     else:
         Rc = S.env_frames(task)
-        drift = jnp.einsum("cji,cj->ci", Rc, S.env_points_world(task, g_o) - anchors)
+        drift = sp.mv(jnp.swapaxes(Rc, -1, -2), S.env_points_world(task, g_o) - anchors)
+    # row blocks sliced from one array each (one concatenate, not a kernel per scalar)
+    nd = -drift
     eq, rhs, ge = [], [], []
     for i, mode in enumerate(task.env_modes):
         if mode == SLIDING:
             s = task.slide_dirs[i]
-            perp = jnp.array([-s[1], s[0]])
-            eq += [J[i, 2], perp @ J[i, :2]]
-            rhs += [-drift[i, 2], jnp.zeros(())]
-            ge.append(s @ J[i, :2])
+            eq += [J[i, 2:3], (s[0] * J[i, 1] - s[1] * J[i, 0])[None]]  # normal; across s: (−s_y, s_x)·J_t
+            rhs += [nd[i, 2:3], jnp.zeros(1, nd.dtype)]
+            ge.append((s[0] * J[i, 0] + s[1] * J[i, 1])[None])
         else:
-            eq += [J[i, 0], J[i, 1], J[i, 2]]
-            rhs += [-drift[i, 0], -drift[i, 1], -drift[i, 2]]
-    A = jnp.stack(eq) if eq else jnp.zeros((0, 6))
-    b = jnp.stack(rhs) if rhs else jnp.zeros((0,))
-    C = jnp.stack(ge) if ge else jnp.zeros((0, 6))
+            eq.append(J[i])
+            rhs.append(nd[i])
+    A = jnp.concatenate(eq, 0) if eq else jnp.zeros((0, 6))
+    b = jnp.concatenate(rhs, 0) if rhs else jnp.zeros((0,))
+    C = jnp.concatenate(ge, 0) if ge else jnp.zeros((0, 6))
     return A, b, C
 
 
@@ -166,7 +167,7 @@ def table_rows(task: Task, g_o: Pose, slack: float = 1e-4) -> tuple[jnp.ndarray,
     ``C`` holds the corners' height gradients, ``lo = z_table − z_corner − slack``; the
     slack (m) keeps the rows of the corners already on the table (the pivot corners,
     held by the equality rows) from fighting the equalities through round-off."""
-    r = jnp.einsum("ij,cj->ci", g_o.R, BOX_CORNERS * task.half_sizes)  # world offsets
+    r = sp.mv(g_o.R, BOX_CORNERS * task.half_sizes)  # world offsets (8, 3)
     Jz = _contacts.point_velocity_jacobian(r)[:, 2, :]
     lo = task.table_z - (g_o.p[2] + r[:, 2]) - slack
     return Jz, lo
@@ -190,19 +191,23 @@ def estimation_qp(task: Task, K, X_knn, W, g_o_prev: Pose, g_h_prev: Pose, g_h: 
     Jo, Jh = J[:, :6], J[:, 6:]
     Ks = 0.5 * (K + K.T)
     d = X_knn - X_prev
-    dXh = Jh @ v_h  # deformation change from the hand alone
+    # small products elementwise (sp.mm / sp.mv): fused, no dot kernels
+    dXh = sp.mv(Jh, v_h)  # deformation change from the hand alone
     grav = gravity_gradient6(task, g_o_prev)
+    JoT = Jo.T
     if mode == "energy":
-        F = S.conjugate_force_map(X_prev) @ W
-        P = Jo.T @ Ks @ Jo + 2.0 * jnp.diag(weights.Q_v)
-        q = grav + Jo.T @ F + Jo.T @ Ks @ (dXh - d)
+        F = sp.mv(S.conjugate_force_map(X_prev), W)
+        KJ = sp.mm(Ks, Jo)
+        P = sp.mm(JoT, KJ) + 2.0 * jnp.diag(weights.Q_v)
+        q = grav + sp.mv(JoT, F + sp.mv(Ks, dXh - d))
     elif mode == "paper":
-        P = Jo.T @ Ks @ Jo + 2.0 * jnp.diag(weights.Q_v)
-        q = grav + Jo.T @ W + Jo.T @ Ks @ dXh
+        KJ = sp.mm(Ks, Jo)
+        P = sp.mm(JoT, KJ) + 2.0 * jnp.diag(weights.Q_v)
+        q = grav + sp.mv(JoT, W + sp.mv(Ks, dXh))
     else:  # fit
-        Wf = jnp.diag(weights.W_fit)
-        P = 2.0 * (jnp.diag(weights.Q_fit) + Jo.T @ Wf @ Jo)
-        q = 2.0 * Jo.T @ Wf @ (dXh - d)
+        WJ = weights.W_fit[:, None] * Jo
+        P = 2.0 * (jnp.diag(weights.Q_fit) + sp.mm(JoT, WJ))
+        q = 2.0 * sp.mv(JoT, weights.W_fit * (dXh - d))
     A_eq, b_eq, C_ge = env_velocity_rows(task, g_o_prev, anchors)
     C_t, lo_t = table_rows(task, g_o_prev)
     C = jnp.concatenate([C_ge, C_t, jnp.eye(6)], 0)

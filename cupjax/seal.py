@@ -145,7 +145,9 @@ def constraints(params) -> tuple[jnp.ndarray, jnp.ndarray]:
     """
     A, b = _raw(params)
     s = _scale(params)  # λ = diag(s) λ̂ with λ̂ = (f, τ/ℓ)
-    norm = jnp.linalg.norm(A * s, axis=-1)
+    As = A * s
+    # row norms as a 6-term sum (no reduction kernel: fuses into the scaling)
+    norm = jnp.sqrt(sum(As[:, j] * As[:, j] for j in range(6)))
     return A / norm[:, None], b / norm
 
 

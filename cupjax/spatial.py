@@ -51,6 +51,8 @@ __all__ = [
     "deformation",
     "deformation_pose",
     "deformation_conjugate_map",
+    "mm",
+    "mv",
 ]
 
 _EPS = 1e-12
@@ -63,19 +65,55 @@ class Pose(NamedTuple):
     p: jnp.ndarray  # (..., 3)
 
 
+def mm(A: jnp.ndarray, B: jnp.ndarray) -> jnp.ndarray:
+    """Small matrix product ``A @ B`` ((…, n, k) @ (…, k, m), batch axes broadcast) as the
+    sum of k broadcast outer products ``A[…, :, i] B[…, i, :]``.
+
+    Elementwise only, so XLA fuses it into the kernel of its consumer; a ``dot`` is a
+    kernel of its own on CPU (≈ 0.5 µs whatever its size), and the control step is
+    bound by its number of kernels (``docs/performance.md``).  Meant for k ≲ 12; the
+    sum runs in index order (no FMA reassociation guarantees either way)."""
+    A, B = jnp.asarray(A), jnp.asarray(B)
+    out = A[..., :, 0:1] * B[..., 0:1, :]
+    for i in range(1, A.shape[-1]):
+        out = out + A[..., :, i:i + 1] * B[..., i:i + 1, :]
+    return out
+
+
+def mv(A: jnp.ndarray, x: jnp.ndarray) -> jnp.ndarray:
+    """Small matrix–vector product ``A @ x`` ((…, n, k) @ (…, k) → (…, n), batch axes
+    broadcast) as a sum of k scaled columns: elementwise, fused like :func:`mm`."""
+    A, x = jnp.asarray(A), jnp.asarray(x)
+    out = A[..., :, 0] * x[..., None, 0]
+    for i in range(1, A.shape[-1]):
+        out = out + A[..., :, i] * x[..., None, i]
+    return out
+
+
 def hat(w: jnp.ndarray) -> jnp.ndarray:
     """Skew matrix ``[w]×`` (…, 3, 3) with ``hat(a) @ b == cross(a, b)``."""
     w = jnp.asarray(w)
-    z = jnp.zeros_like(w[..., 0])
-    x, y, zz = w[..., 0], w[..., 1], w[..., 2]
-    return jnp.stack(
-        [
-            jnp.stack([z, -zz, y], -1),
-            jnp.stack([zz, z, -x], -1),
-            jnp.stack([-y, x, z], -1),
-        ],
-        -2,
-    )
+    # Σ_k w_k E_k with the constant generators E_k (no stack/concatenate: broadcast
+    # products only, which XLA fuses into any consumer, also one that reuses entries)
+    E = _HAT_GEN.astype(w.dtype) if jnp.issubdtype(w.dtype, jnp.floating) else _HAT_GEN
+    return w[..., 0, None, None] * E[0] + w[..., 1, None, None] * E[1] + w[..., 2, None, None] * E[2]
+
+
+_HAT_GEN = jnp.array([[[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]],
+                      [[0.0, 0.0, 1.0], [0.0, 0.0, 0.0], [-1.0, 0.0, 0.0]],
+                      [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]]])
+
+
+def _root(x, ref):
+    """``x`` unchanged (``x / (1 + 0·ref)``, exact for finite ``ref``), ending in a division.
+
+    XLA does not fuse an expensive elementwise op (division, sqrt, sin, atan2, …) into a
+    consumer that reads its entries more than once (a matrix product, a skew matrix);
+    the costly parts of a map then become one kernel each.  With an expensive op at the
+    root, the whole map fuses into that op's kernel, materialised once, and only cheap
+    consumers fuse below it.  ``ref``: a finite array of ``x``'s shape (a zero times it
+    keeps the simplifier from folding the division)."""
+    return x / (1.0 + 0.0 * ref)
 
 
 def vee(S: jnp.ndarray) -> jnp.ndarray:
@@ -114,7 +152,7 @@ def _poly3(w, coeff):
     t2 = _theta2(w)[..., None, None] + 0.0 * ww
     alpha, beta = coeff(t2)
     eye = jnp.eye(3, dtype=ww.dtype)
-    return eye + alpha * hat(w) + beta * (ww - t2 * eye)
+    return _root(eye + alpha * hat(w) + beta * (ww - t2 * eye), t2)
 
 
 def so3_exp(w: jnp.ndarray) -> jnp.ndarray:
@@ -186,7 +224,7 @@ def so3_log(R: jnp.ndarray) -> jnp.ndarray:
     w_safe = jnp.where(small, qw, 1.0)
     factor = jnp.where(small, 2.0 / w_safe - (2.0 / 3.0) * n2 / (w_safe * w_safe * w_safe),
                        2.0 * jnp.arctan2(n, qw) / n)
-    return factor * v
+    return _root(factor * v, n2)
 
 
 def so3_left_jacobian(w: jnp.ndarray) -> jnp.ndarray:
@@ -224,23 +262,26 @@ def so3_right_jacobian_inv(w: jnp.ndarray) -> jnp.ndarray:
 def quat_to_matrix(q: jnp.ndarray) -> jnp.ndarray:
     """Rotation matrix of a w-first quaternion ``(w, x, y, z)`` (normalized first)."""
     q = jnp.asarray(q)
-    q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return jnp.stack(
+    # the unit quaternion's matrix with q/|q|: every entry's products carry 1/|q|², so
+    # s = 2/|q|² scales them (no reduction, no sqrt; per entry, so XLA keeps one kernel)
+    M = jnp.stack(
         [
-            jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+            jnp.stack([-(y * y + z * z), x * y - w * z, x * z + w * y], -1),
+            jnp.stack([x * y + w * z, -(x * x + z * z), y * z - w * x], -1),
+            jnp.stack([x * z - w * y, y * z + w * x, -(x * x + y * y)], -1),
         ],
         -2,
     )
+    s = 2.0 / ((w * w + x * x + y * y + z * z)[..., None, None] + 0.0 * M)
+    return jnp.eye(3, dtype=M.dtype) + s * M
 
 
 def matrix_to_quat(R: jnp.ndarray) -> jnp.ndarray:
     """w-first unit quaternion of a rotation matrix, with ``w ≥ 0`` (:func:`_quat_candidate`)."""
     Q, t = _quat_candidate(jnp.asarray(R))
     Q = jnp.stack(Q, -1)
-    scale = 0.5 / jnp.sqrt(jnp.broadcast_to(t[..., None], Q.shape))
+    scale = 0.5 / jnp.sqrt(t[..., None] + 0.0 * Q)  # per entry: no scalar rsqrt kernel
     return jnp.where(Q[..., :1] < 0, -scale, scale) * Q
 
 
@@ -251,13 +292,13 @@ def pose_identity(dtype=jnp.float64) -> Pose:
 
 def pose_compose(a: Pose, b: Pose) -> Pose:
     """``a ∘ b``: pose of frame C in A given ``a`` = B in A and ``b`` = C in B."""
-    return Pose(a.R @ b.R, jnp.einsum("...ij,...j->...i", a.R, b.p) + a.p)
+    return Pose(mm(a.R, b.R), mv(a.R, b.p) + a.p)
 
 
 def pose_inverse(a: Pose) -> Pose:
     """Inverse pose: A in B given B in A."""
     Rt = jnp.swapaxes(a.R, -1, -2)
-    return Pose(Rt, -jnp.einsum("...ij,...j->...i", Rt, a.p))
+    return Pose(Rt, -mv(Rt, a.p))
 
 
 def pose_relative(a: Pose, b: Pose) -> Pose:
@@ -267,7 +308,7 @@ def pose_relative(a: Pose, b: Pose) -> Pose:
 
 def pose_apply(a: Pose, x: jnp.ndarray) -> jnp.ndarray:
     """Map points ``x`` (…, 3) from the child frame to the parent frame."""
-    return jnp.einsum("...ij,...j->...i", a.R, x) + a.p
+    return mv(a.R, x) + a.p
 
 
 def pose_from_quat(p: jnp.ndarray, q_wxyz: jnp.ndarray) -> Pose:
@@ -287,7 +328,7 @@ def twist_adjoint(a: Pose) -> jnp.ndarray:
     """
     R, p = a.R, a.p
     Z = jnp.zeros_like(R)
-    top = jnp.concatenate([R, hat(p) @ R], -1)
+    top = jnp.concatenate([R, mm(hat(p), R)], -1)
     bot = jnp.concatenate([Z, R], -1)
     return jnp.concatenate([top, bot], -2)
 
@@ -301,13 +342,13 @@ def wrench_adjoint(a: Pose) -> jnp.ndarray:
     R, p = a.R, a.p
     Z = jnp.zeros_like(R)
     top = jnp.concatenate([R, Z], -1)
-    bot = jnp.concatenate([hat(p) @ R, R], -1)
+    bot = jnp.concatenate([mm(hat(p), R), R], -1)
     return jnp.concatenate([top, bot], -2)
 
 
 def transform_wrench(a: Pose, w: jnp.ndarray) -> jnp.ndarray:
     """Apply :func:`wrench_adjoint` to a wrench ``w`` (…, 6)."""
-    return jnp.einsum("...ij,...j->...i", wrench_adjoint(a), w)
+    return mv(wrench_adjoint(a), w)
 
 
 def retract(a: Pose, xi: jnp.ndarray) -> Pose:
@@ -317,7 +358,7 @@ def retract(a: Pose, xi: jnp.ndarray) -> Pose:
     origin (m) and ``ω`` the rotation vector (rad), both in parent axes.
     """
     xi = jnp.asarray(xi)
-    return Pose(so3_exp(xi[..., 3:]) @ a.R, a.p + xi[..., :3])
+    return Pose(mm(so3_exp(xi[..., 3:]), a.R), a.p + xi[..., :3])
 
 
 def deformation(g_cup: Pose, g_contact: Pose) -> jnp.ndarray:
@@ -349,5 +390,5 @@ def deformation_conjugate_map(X: jnp.ndarray) -> jnp.ndarray:
     eye = jnp.broadcast_to(jnp.eye(3, dtype=X.dtype), JlT.shape)
     Z = jnp.zeros_like(JlT)
     top = jnp.concatenate([eye, Z], -1)
-    bot = jnp.concatenate([-JlT @ hat(p), JlT], -1)
+    bot = jnp.concatenate([-mm(JlT, hat(p)), JlT], -1)
     return jnp.concatenate([top, bot], -2)

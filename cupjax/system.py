@@ -102,7 +102,7 @@ def env_jacobian(task: Task, g_o: Pose) -> jnp.ndarray:
     r = env_points_world(task, g_o) - g_o.p
     Jp = _contacts.point_velocity_jacobian(r)  # (nc, 3, 6)
     Rc = env_frames(task)
-    return jnp.einsum("cji,cjk->cik", Rc, Jp).reshape((-1, 6))
+    return sp.mm(jnp.swapaxes(Rc, -1, -2), Jp).reshape((-1, 6))
 
 
 def com_height(task: Task, g_o: Pose) -> jnp.ndarray:
@@ -123,7 +123,7 @@ def object_wrench_map(task: Task, g_o: Pose) -> jnp.ndarray:
     object at C' in C' axes (N, N·m)."""
     r = env_points_world(task, g_o) - g_o.p
     Rc = env_frames(task)
-    cols = [jnp.concatenate([Rc[i], sp.hat(r[i]) @ Rc[i]], 0) for i in range(task.n_contacts)]
+    cols = [jnp.concatenate([Rc[i], sp.mm(sp.hat(r[i]), Rc[i])], 0) for i in range(task.n_contacts)]
     gc = contact_frame(task, g_o)
     cols.append(sp.wrench_adjoint(Pose(gc.R, gc.p - g_o.p)))
     return jnp.concatenate(cols, 1)
@@ -132,7 +132,7 @@ def object_wrench_map(task: Task, g_o: Pose) -> jnp.ndarray:
 def gravity_wrench(task: Task, g_o: Pose) -> jnp.ndarray:
     """G_o (6,): gravity on the object, world axes, moment about the object origin."""
     f = jnp.array([0.0, 0.0, -1.0]) * task.mass * GRAVITY
-    c = g_o.R @ task.com
+    c = sp.mv(g_o.R, task.com)
     return jnp.concatenate([f, jnp.cross(c, f)])
 
 
@@ -177,8 +177,9 @@ def tilt_angle(task: Task, g_o: Pose, R0: jnp.ndarray | None = None) -> jnp.ndar
     """Rotation (rad) of the object from orientation R0 (default identity) about the
     pivot axis (``pivot_axis`` carried to the world by R0)."""
     R0 = jnp.eye(3) if R0 is None else R0
-    w = sp.so3_log(g_o.R @ R0.T)
-    return jnp.dot(w, R0 @ pivot_axis(task))
+    w = sp.so3_log(sp.mm(g_o.R, R0.T))
+    a = sp.mv(R0, pivot_axis(task))
+    return w[..., 0] * a[0] + w[..., 1] * a[1] + w[..., 2] * a[2]
 
 
 @dataclass(frozen=True)
