@@ -328,22 +328,45 @@ def height_rows(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_kn
     r = measured_contact_point(task, g_h, X_knn) - S.contact_frame(task, g_o).p
     A_eq = _estimate.env_velocity_rows(task, g_o, anchors)[0]
     k = 6 - (A_eq.shape[0] if params.est_rank is None else params.est_rank)
-    cols = jnp.stack([jnp.array([0.0, 0.0, 1.0]), g_o.R @ _face_normal(task)], 1)
+    cols = jnp.stack([jnp.array([0.0, 0.0, 1.0]), sp.mv(g_o.R, _face_normal(task))], 1)
     if k > 0:
         # projectors by regularised inverses, not eigh/SVD: smooth, so forward- and reverse-mode
         # derivatives stay finite where eigenvalues coincide.  N = ε(AᵀA + εI)⁻¹ ≈ the projector
-        # onto the null space of the contact rows (eigenvalues 1 there, ε/λ ≈ 1e-9 elsewhere)
-        AtA = A_eq.T @ A_eq
-        e1 = 1e-9 * jnp.trace(AtA)
-        N = e1 * jnp.linalg.inv(AtA + e1 * jnp.eye(6))
-        Jc = jnp.concatenate([jnp.eye(3), -sp.hat(g_o.R @ task.oc_p)], 1)  # C' displacement per v_o
-        B = Jc @ N
-        BBt = B @ B.T
-        e2 = 1e-9 * jnp.trace(BBt) + 1e-30
-        P = e2 * jnp.linalg.inv(BBt + e2 * jnp.eye(3))  # ≈ I − projector onto B's columns
+        # onto the null space of the contact rows (eigenvalues 1 there, ε/λ ≈ 1e-9 elsewhere).
+        # Few kernels: small products elementwise (sp.mm), B = Jc N by a Cholesky solve of the
+        # SPD AᵀA + εI (no explicit inverse), the 3×3 inverse by its adjugate (_inv3).
+        AtA = sp.mm(A_eq.T, A_eq)
+        e1 = 1e-9 * _trace(AtA)
+        Jc = jnp.concatenate([jnp.eye(3), -sp.hat(sp.mv(g_o.R, task.oc_p))], 1)  # C' displacement per v_o
+        B = e1 * _spd_solve(AtA + e1 * jnp.eye(6), Jc.T).T  # = Jc N (N symmetric)
+        BBt = sp.mm(B, B.T)
+        e2 = 1e-9 * _trace(BBt) + 1e-30
+        P = e2 * _inv3(BBt + e2 * jnp.eye(3))  # ≈ I − projector onto B's columns
     else:
         P = jnp.eye(3)
-    return P @ cols, P @ r
+    return sp.mm(P, cols), sp.mv(P, r)
+
+
+def _trace(M):
+    """Trace of a small square matrix as a sum of its diagonal entries (no reduction kernel)."""
+    return sum(M[..., i, i] for i in range(M.shape[-1]))
+
+
+def _spd_solve(M, Y):
+    """``M⁻¹ Y`` for an SPD ``M`` (n, n) by Cholesky and two triangular solves (M read
+    from its lower triangle)."""
+    L = jax.lax.linalg.cholesky(M, symmetrize_input=False)
+    Z = jax.lax.linalg.triangular_solve(L, Y, left_side=True, lower=True)
+    return jax.lax.linalg.triangular_solve(L, Z, left_side=True, lower=True, transpose_a=True)
+
+
+def _inv3(M):
+    """Inverse of a 3×3 matrix by its adjugate: the columns of ``M⁻¹`` are the cross
+    products of ``M``'s rows, ``(r₁×r₂, r₂×r₀, r₀×r₁) / det M`` (elementwise: one fused kernel)."""
+    r0, r1, r2 = M[..., 0, :], M[..., 1, :], M[..., 2, :]
+    C = jnp.stack([jnp.cross(r1, r2), jnp.cross(r2, r0), jnp.cross(r0, r1)], -1)
+    det = r0[..., 0] * C[..., 0, 0] + r0[..., 1] * C[..., 1, 0] + r0[..., 2] * C[..., 2, 0]
+    return C / det[..., None, None]
 
 
 def height_update(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_knn, anchors, beta, info, eta):
@@ -352,10 +375,13 @@ def height_update(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_
     ``(β̂, info, eta)``, β̂ clipped to ±``MAX_INIT_HEIGHT``."""
     A, r = height_rows(params, task, g_o, g_h, X_knn, anchors)
     w = 1.0 / params.height_noise**2
-    info = info + w * A.T @ A
-    eta = eta + w * A.T @ (r + A @ beta)
-    beta_n = jnp.linalg.solve(jnp.diag(1.0 / params.height_prior**2) + info, eta)
-    ok = jnp.all(jnp.isfinite(beta_n))
+    info = info + w * sp.mm(A.T, A)
+    eta = eta + w * sp.mv(A.T, r + sp.mv(A, beta))
+    M = jnp.diag(1.0 / params.height_prior**2) + info
+    # the 2×2 solve by Cramer's rule (elementwise, no LU kernels)
+    det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+    beta_n = jnp.stack([M[1, 1] * eta[0] - M[0, 1] * eta[1], M[0, 0] * eta[1] - M[1, 0] * eta[0]]) / det
+    ok = jnp.isfinite(beta_n[0]) & jnp.isfinite(beta_n[1])
     beta_n = jnp.clip(jnp.where(ok, beta_n, beta), -MAX_INIT_HEIGHT, MAX_INIT_HEIGHT)
     return beta_n, info, eta
 
@@ -430,6 +456,15 @@ def _strong(tree):
     """Drop weak types so that a state from :func:`init` and one from :func:`step` share one
     compiled signature (weak-typed Python scalars would otherwise trigger a recompile)."""
     return jax.tree.map(lambda a: jnp.asarray(a, dtype=jnp.asarray(a).dtype), tree)
+
+
+def _all(x):
+    """``jnp.all`` over a short last axis as a chain of ``&`` (elementwise: fuses into its
+    consumers, where a reduction would be a kernel of its own)."""
+    out = x[..., 0]
+    for i in range(1, x.shape[-1]):
+        out = out & x[..., i]
+    return out
 
 
 def _sel(c, a, b):
@@ -531,11 +566,12 @@ def step(params: ControllerParams, state: State, obs: Observation) -> tuple[Stat
     """One control cycle (pure).  Returns ``(new_state, command, info)``."""
     task = _qp.replace(params.task, table_z=state.table_z, oc_p=state.oc_p)
     g_h_obs = sp.pose_from_quat(obs.p, obs.q)
-    pose_ok = jnp.all(jnp.isfinite(obs.p)) & jnp.all(jnp.isfinite(obs.q)) & (jnp.linalg.norm(obs.q) > 0.5)
+    q2 = obs.q[0] * obs.q[0] + obs.q[1] * obs.q[1] + obs.q[2] * obs.q[2] + obs.q[3] * obs.q[3]
+    pose_ok = _all(jnp.isfinite(obs.p)) & _all(jnp.isfinite(obs.q)) & (q2 > 0.25)  # |q| > 0.5
     g_h = _sel(pose_ok, g_h_obs, state.g_h_prev)
     W_raw = S.flange_to_cup_wrench(task, jnp.where(jnp.isfinite(obs.wrench), obs.wrench, 0.0))
-    wrench_ok = (obs.wrench_valid & jnp.all(jnp.isfinite(obs.wrench))
-                 & jnp.all(jnp.abs(obs.wrench) <= params.wrench_limit))
+    wrench_ok = (obs.wrench_valid & _all(jnp.isfinite(obs.wrench))
+                 & _all(jnp.abs(obs.wrench) <= params.wrench_limit))
     W = jnp.where(wrench_ok, W_raw, state.W_prev)
 
     K, X_knn = params.cup.local_fit(W)
@@ -557,7 +593,7 @@ def step(params: ControllerParams, state: State, obs: Observation) -> tuple[Stat
                                lambda: g_h_cmd)
     cmd_p, cmd_q = sp.pose_to_quat(g_h_cmd)
     ctl_ok = jnp.where(preloading, state.preload < params.max_preload, ctl.ok)
-    good = est_good & ctl_ok & jnp.all(jnp.isfinite(cmd_p)) & jnp.all(jnp.isfinite(cmd_q))
+    good = est_good & ctl_ok & _all(jnp.isfinite(cmd_p)) & _all(jnp.isfinite(cmd_q))
 
     # ---- fault logic -------------------------------------------------------------
     hold = jnp.where(good, 0, state.hold + 1)
@@ -600,7 +636,10 @@ def step(params: ControllerParams, state: State, obs: Observation) -> tuple[Stat
     ))
     nf = 3 * task.n_contacts
     lam_c = ctl.lam[nf:]
-    X_est = S.deformation(task, g_o, g_h)
+    # the control QP's deformation and wrench transport at (g_o, g_h), the same expressions
+    # (closed forms), so XLA computes them once (CSE) instead of again through system.*
+    X_est = _estimate.deformation_and_jacobian(task, g_o, g_h)[0]
+    T_c = _control._cup_wrench_maps(X_est, W, K)[0]
     go_p, go_q = sp.pose_to_quat(g_o)
     info = Info(
         est_status=est.solution.status, ctl_status=ctl.solution.status,
@@ -611,7 +650,7 @@ def step(params: ControllerParams, state: State, obs: Observation) -> tuple[Stat
         g_o_p=go_p, g_o_q=go_q, X=X_est, X_knn=X_knn, W=W, K=K, v=ctl.v,
         env_forces=ctl.lam[:nf].reshape(task.n_contacts, 3), cup_wrench=lam_c,
         seal_margin=_seal.margin(task.seal, lam_c) if params.finger == "cup" else jnp.asarray(jnp.inf),
-        seal_margin_meas=_seal.margin(task.seal, S.cup_wrench_map(X_est) @ W),
+        seal_margin_meas=_seal.margin(task.seal, sp.mv(T_c, W)),
         hold=hold, preload=preloading, height=beta,
     )
     return new_state, command, info
