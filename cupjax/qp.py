@@ -231,12 +231,66 @@ def _row_normalise(A, *rhs):
     return (A / nrm[:, None],) + tuple(r / nrm for r in rhs) + (nrm,)
 
 
+def _lower_solve_unrolled(L, Bm):
+    """``L⁻¹ Bm`` for lower-triangular ``L`` (n, n), by forward substitution unrolled over the
+    n rows (element-wise products and sums of rows: fuses on a GPU, where a batched
+    ``trsm`` is a cuBLAS call per solve)."""
+    n = L.shape[-1]
+    X = []
+    for i in range(n):
+        r = Bm[i]
+        for k in range(i):
+            r = r - L[i, k] * X[k]
+        X.append(r / L[i, i])
+    return jnp.stack(X)
+
+
+def _cholesky_unrolled(M):
+    """The lower Cholesky factor of the SPD ``M`` (n, n), column by column, unrolled (reads the
+    lower triangle; NaN where M is not positive definite, as LAPACK's through jax)."""
+    n = M.shape[-1]
+    rows = jnp.arange(n)
+    cols = []
+    for j in range(n):
+        c = M[:, j]
+        for k in range(j):
+            c = c - cols[k] * cols[k][j]
+        cols.append(jnp.where(rows >= j, c / jnp.sqrt(c[j]), 0.0))
+    return jnp.stack(cols, axis=1)
+
+
+_UNROLL_MAX = 12  # the GPU path unrolls dense factorisations up to this size
+
+
+def _lower_solve(L, Bm):
+    """``L⁻¹ Bm`` (L lower triangular): LAPACK ``trsm`` on the CPU; unrolled elsewhere
+    (:func:`_lower_solve_unrolled`) for n ≤ 2 · ``_UNROLL_MAX``."""
+    lapack = lambda L, Bm: jax.lax.linalg.triangular_solve(L, Bm, left_side=True, lower=True)
+    if L.shape[-1] > 2 * _UNROLL_MAX:
+        return lapack(L, Bm)
+    return jax.lax.platform_dependent(L, Bm, cpu=lapack, default=_lower_solve_unrolled)
+
+
+def _cholesky_solve_factor(M, Bm):
+    """``X = L⁻¹ Bm`` with ``M = L Lᵀ`` (M SPD, lower triangle read): LAPACK ``potrf`` + ``trsm``
+    on the CPU; unrolled (:func:`_cholesky_unrolled`, :func:`_lower_solve_unrolled`) elsewhere
+    for n ≤ ``_UNROLL_MAX``."""
+    def lapack(M, Bm):
+        L = jax.lax.linalg.cholesky(M, symmetrize_input=False)
+        return jax.lax.linalg.triangular_solve(L, Bm, left_side=True, lower=True)
+
+    if M.shape[-1] > _UNROLL_MAX:
+        return lapack(M, Bm)
+    return jax.lax.platform_dependent(M, Bm, cpu=lapack,
+                                      default=lambda M, Bm: _lower_solve_unrolled(_cholesky_unrolled(M), Bm))
+
+
 @jax.custom_jvp
 def _inv_lower(M):
     """``M⁻¹`` for an ``M`` that is lower triangular at its value (``A_r V_r = R₁₁ᵀ`` of the
     pivoted QR, up to round-off in its upper part), by one triangular solve instead of an LU;
     the derivative is the general ``−M⁻¹ dM M⁻¹`` (the tangent ``dM`` is not triangular)."""
-    return jax.lax.linalg.triangular_solve(M, jnp.eye(M.shape[-1], dtype=M.dtype), left_side=True, lower=True)
+    return _lower_solve(M, jnp.eye(M.shape[-1], dtype=M.dtype))
 
 
 @_inv_lower.defjvp
@@ -244,6 +298,58 @@ def _inv_lower_jvp(primals, tangents):
     (M,), (dM,) = primals, tangents
     Mi = _inv_lower(M)
     return Mi, -Mi @ dM @ Mi
+
+
+def _pivoted_basis_lapack(A, rank: int):
+    """``(Q (n, n), piv (rank,))`` of LAPACK's pivoted QR ``A[:, piv] = Q R`` (``geqp3`` + ``orgqr``)."""
+    Q, _, piv = jax.scipy.linalg.qr(A, pivoting=True, mode="full")
+    return Q, piv[:rank].astype(jnp.int32)
+
+
+def _pivoted_basis_householder(A, rank: int):
+    """The same basis as :func:`_pivoted_basis_lapack`, by ``rank`` Householder steps with
+    column pivoting written as plain element-wise ops and reductions (no solver call).
+
+    Step k takes the unused column of largest norm below row k (its rows ≥ k), reflects it
+    onto ``e_k`` and accumulates ``Q = H₁ ⋯ H_k``.  Columns are never permuted (the chosen
+    one is masked as used), so everything is masks and one-hot sums: on a GPU each step
+    fuses into a few kernels, where XLA's pivoted QR runs on the host (``hybrid_geqp3``:
+    LAPACK on the CPU, with a device↔host copy) and ``orgqr`` loops over the batch.  The
+    first ``rank`` columns of Q span the chosen columns (so ``A[:, piv]ᵀ Q[:, :rank]`` is
+    lower triangular), the others their orthogonal complement; only that rank-``rank``
+    split is used by :func:`_reduce`, and the QP's solution does not depend on the bases
+    chosen within the two subspaces (the interior point is equivariant under an orthogonal
+    change of the reduced variables)."""
+    n, me = A.shape
+    dt = A.dtype
+    rows, cols = jnp.arange(n), jnp.arange(me)
+    Q = jnp.eye(n, dtype=dt)
+    R = A
+    used = jnp.zeros((me,), bool)
+    piv = []
+    for k in range(rank):
+        below = (rows >= k)[:, None]
+        nrm2 = jnp.where(used, -1.0, jnp.sum(jnp.where(below, R * R, 0.0), axis=0))
+        p = jnp.argmax(nrm2).astype(jnp.int32)  # first of the largest, as LAPACK's idamax
+        hot = cols == p
+        x = jnp.sum(jnp.where(hot[None, :] & below, R, 0.0), axis=1)  # column p, zero above row k
+        nx = jnp.sqrt(jnp.sum(x * x))
+        alpha = jnp.where(x[k] >= 0, -nx, nx)
+        v = jnp.where(rows == k, x - alpha, x)
+        vv = jnp.sum(v * v)
+        beta = jnp.where(vv > 0, 2.0 / jnp.where(vv > 0, vv, 1.0), 0.0)
+        R = R - (beta * v)[:, None] * jnp.sum(v[:, None] * R, axis=0)[None, :]
+        Q = Q - jnp.sum(Q * v[None, :], axis=1)[:, None] * (beta * v)[None, :]
+        used = used | hot
+        piv.append(p)
+    return Q, jnp.stack(piv)
+
+
+def _pivoted_basis(A, rank: int):
+    """Orthonormal ``Q`` (n, n) and pivots ``piv`` (rank,) of a rank-revealing QR of ``A`` (n, me):
+    LAPACK on the CPU, :func:`_pivoted_basis_householder` elsewhere (GPU)."""
+    return jax.lax.platform_dependent(A, cpu=functools.partial(_pivoted_basis_lapack, rank=rank),
+                                      default=functools.partial(_pivoted_basis_householder, rank=rank))
 
 
 def _reduce(qp: QP) -> _Reduced:
@@ -274,7 +380,7 @@ def _reduce(qp: QP) -> _Reduced:
         # is singular for repeated singular values)
         # (pivoted QR of Ãᵀ: 3x cheaper than an SVD here; the first `rank` pivots pick
         # independent rows, the last n − rank columns of Q span the null space)
-        Qf, _, piv = jax.scipy.linalg.qr(jax.lax.stop_gradient(At).T, pivoting=True, mode="full")
+        Qf, piv = _pivoted_basis(jax.lax.stop_gradient(At).T, rank)
         Ur = jax.nn.one_hot(piv[:rank], me, dtype=At.dtype).T  # (me, rank) row selection
         Vr = Qf[:, :rank]  # (n, rank) row space
         V0 = Qf[:, rank:]  # (n, n - rank) null space
@@ -605,8 +711,7 @@ def _ip_while(H, g, G, h, z, iters: int, tol: float):
         if nz == 1:  # one reduced variable (e.g. the estimation QP): L = √M, elementwise
             X = GtI / jnp.sqrt(M)
         else:
-            L = jax.lax.linalg.cholesky(M, symmetrize_input=False)  # reads the lower triangle
-            X = jax.lax.linalg.triangular_solve(L, GtI, left_side=True, lower=True)
+            X = _cholesky_solve_factor(M, GtI)  # L⁻¹[Gᵀ | I], M = L Lᵀ (reads the lower triangle)
 
         def newton(rc):
             t = X @ jnp.concatenate([(rc - y * rp) / s, -rd])

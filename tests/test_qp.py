@@ -203,3 +203,53 @@ def test_scan_interior_point_grad_matches_finite_differences():
     for b in (scan, implicit):
         np.testing.assert_allclose(jax.grad(f)(0.0, b), fd, rtol=2e-3, atol=1e-8)
         np.testing.assert_allclose(jax.jacfwd(f)(0.0, b), fd, rtol=2e-3, atol=1e-8)
+
+
+def test_gpu_linear_algebra_paths_match_lapack():
+    """The element-wise pivoted QR, Cholesky and triangular solve that the GPU path uses
+    (they run on the CPU too when called directly) against LAPACK: the same row-space /
+    null-space split (full rank and rank-deficient), a lower-triangular ``A_r V_r``, and
+    the same ``L⁻¹B``."""
+    rng = np.random.default_rng(11)
+    for n, me, r in [(24, 19, 19), (24, 19, 16), (6, 6, 5), (6, 6, 6), (3, 1, 1)]:
+        A = rng.normal(size=(me, n))
+        if r < me:  # dependent rows: combinations of the first r
+            A[r:] = rng.normal(size=(me - r, r)) @ A[:r]
+        A /= np.linalg.norm(A, axis=1, keepdims=True)
+        Ql, pl = Q._pivoted_basis_lapack(jnp.asarray(A.T), r)
+        Qh, ph = jax.jit(Q._pivoted_basis_householder, static_argnums=1)(jnp.asarray(A.T), r)
+        Ql, Qh = np.asarray(Ql), np.asarray(Qh)
+        np.testing.assert_allclose(Qh.T @ Qh, np.eye(n), atol=1e-13)
+        np.testing.assert_allclose(Qh[:, :r] @ Qh[:, :r].T, Ql[:, :r] @ Ql[:, :r].T, atol=1e-12)
+        assert np.max(np.abs(A @ Qh[:, r:]), initial=0.0) < 1e-13  # null space of every row
+        Ar = A[np.asarray(ph)]
+        assert np.linalg.matrix_rank(Ar) == r  # the chosen rows are independent
+        assert np.max(np.abs(np.triu(Ar @ Qh[:, :r], 1))) < 1e-13
+        assert len(set(np.asarray(pl).tolist())) == len(set(np.asarray(ph).tolist())) == r  # (unit rows: ties)
+    for n in (2, 5, 6, 12):
+        Mh = rng.normal(size=(n, n))
+        M = Mh @ Mh.T + 0.1 * np.eye(n)
+        Bm = rng.normal(size=(n, 30))
+        L = np.linalg.cholesky(M)
+        np.testing.assert_allclose(Q._cholesky_unrolled(jnp.asarray(M)), L, atol=1e-13)
+        np.testing.assert_allclose(Q._lower_solve_unrolled(jnp.asarray(L), jnp.asarray(Bm)),
+                                   np.linalg.solve(L, Bm), rtol=1e-11, atol=1e-12)
+    assert np.all(np.isnan(np.asarray(Q._cholesky_unrolled(-jnp.eye(3)))[:, 0]))  # not PD: NaN, as LAPACK
+
+
+def test_gpu_path_solves_the_same_qps(monkeypatch):
+    """The whole solve with the GPU path's linear algebra forced on the CPU: the same
+    solutions as the LAPACK path (and CVXOPT), redundant equality rows included, under vmap."""
+    qps = [random_qp(s) for s in (0, 1, 2)]
+    backend = Q.InteriorPointBackend(iters=30)
+    ref = [np.asarray(jax.jit(Q.solve, static_argnums=1)(qp, backend).x) for qp, _, _ in qps]
+    monkeypatch.setattr(Q, "_pivoted_basis", Q._pivoted_basis_householder)
+    monkeypatch.setattr(Q, "_lower_solve", Q._lower_solve_unrolled)
+    monkeypatch.setattr(Q, "_cholesky_solve_factor", lambda M, Bm: Q._lower_solve_unrolled(Q._cholesky_unrolled(M), Bm))
+    batch = jax.tree.map(lambda *a: jnp.stack(a), *[qp for qp, _, _ in qps])
+    sol = jax.jit(jax.vmap(lambda qp: Q.solve(qp, backend)))(batch)
+    assert np.all(np.asarray(sol.status) == Q.SOLVED)
+    for i, (qp, data, scale) in enumerate(qps):
+        x = np.asarray(sol.x[i])
+        np.testing.assert_allclose(x / scale, ref[i] / scale, atol=1e-7)
+        np.testing.assert_allclose(x / scale, cvx_solve(*data) / scale, atol=1e-4)

@@ -511,6 +511,78 @@ def _components(params, states, obss, n: int, progress: bool) -> dict:
     return out
 
 
+def components_batched(params, states, obss, B: int, n: int = 20, progress: bool = False) -> dict:
+    """Each component as ``jax.jit(jax.vmap(component))`` over ``B`` independent steps (the
+    recorded ones, cyclically), on the intermediate values of the batched step: distances,
+    the kNN selection, the whole kNN, the SPD fit (two 6×6 ``eigh``), the estimation QP
+    (build + solve), the control QP (build + solve) and, inside it, the null-space
+    reduction.  Per component: median / min call (ms) over ``n`` calls and the share of the
+    sum of the medians.  Where a GPU spends its time in the batched step (``--components-batch``)."""
+    import jax
+    import jax.numpy as jnp
+
+    from cupjax import control as CT
+    from cupjax import estimate as E
+    from cupjax import qp as Q
+    from cupjax import spatial as sp
+    from cupjax import system as S
+    from cupjax.cup import _smallest_k_auto as _knn_select
+    from cupjax.plan import tilt_goal
+
+    task, cup = params.task, params.cup
+    st, ob = stack_batch(states, obss, int(B))
+
+    def pre(st, ob):
+        g_h = sp.pose_from_quat(ob.p, ob.q)
+        return g_h, jnp.where(ob.wrench_valid, S.flange_to_cup_wrench(task, ob.wrench), st.W_prev)
+
+    def dist(Wq):
+        wt = (cup.W * cup.dist_weight).T
+        qs = Wq * cup.dist_weight
+        return sum((wt[a] - qs[a]) ** 2 for a in range(6))
+
+    def est(st, g_h, W, K, Xk):
+        qp = E.estimation_qp(task, K, Xk, W, st.g_o, st.g_h_prev, g_h, params.est_weights, params.estimator,
+                             params.est_rank, st.anchors)[0]
+        return qp, Q.solve(qp, params.est_backend, st.est_warm)
+
+    def ctl_in(st, esol):
+        g_o = sp.retract(st.g_o, jnp.where(jnp.all(jnp.isfinite(esol.x)), esol.x, 0.0))
+        S_v, v_goal, _ = tilt_goal(params.plan, task, st.t, g_o)
+        return g_o, S_v, v_goal
+
+    def ctl_qp(st, g_h, W, K, g_o, S_v, v_goal):
+        return CT.control_qp(task, K, W, g_o, g_h, st.R_h0, S_v, v_goal, st.lam_prev, params.ctl_weights,
+                             params.finger, params.ctl_rank, st.anchors)
+
+    V = lambda f: jax.jit(jax.vmap(f))
+    g_h, W = V(pre)(st, ob)
+    d2 = V(dist)(W)
+    idx = V(lambda Wq: cup.neighbours(Wq)[0])(W)
+    K, Xk = V(lambda Wq, i: cup._one(Wq, i)[:2])(W, idx)
+    eqp, esol = V(est)(st, g_h, W, K, Xk)
+    g_o, S_v, v_goal = V(ctl_in)(st, esol)
+    cqp = V(ctl_qp)(st, g_h, W, K, g_o, S_v, v_goal)
+    cases = {
+        "distances": (V(dist), (W,)),
+        "knn_select": (V(lambda d: _knn_select(d, cup.k)), (d2,)),
+        "knn": (V(lambda Wq: cup.neighbours(Wq)[0]), (W,)),
+        "spd_fit": (V(lambda Wq, i: cup._one(Wq, i)[:2]), (W, idx)),
+        "est_qp": (V(lambda *a: est(*a)[1].x), (st, g_h, W, K, Xk)),
+        "ctl_qp_build": (V(ctl_qp), (st, g_h, W, K, g_o, S_v, v_goal)),
+        "ctl_qp_reduce": (V(lambda qp: tuple(Q._reduce(qp))[:-1]), (cqp,)),
+        "ctl_qp_solve": (V(lambda qp, w: Q.solve(qp, params.ctl_backend, w).x), (cqp, st.ctl_warm)),
+    }
+    out = {}
+    for name, (fn, args) in cases.items():
+        out[name] = _stats(time_calls(fn, [args], n, warmup=2, desc=f"vmap {name} B={B}", progress=progress))
+    tot = sum(v["median_ms"] for v in out.values())
+    for v in out.values():
+        v["share_of_sum"] = v["median_ms"] / tot
+    out["batch"] = int(B)
+    return out
+
+
 def _cost(compiled) -> dict:
     res = {}
     try:
@@ -536,7 +608,7 @@ def _cost(compiled) -> dict:
 def run_bench(inputs: dict, *, n_steps: int = 1000, backends=("interior", "boxosqp"), levers=(),
               batches=(1, 64, 1024), skip_reference: bool = False, components: bool = True,
               progress: bool = True, ref_steps: int | None = None, cmd_tol: float = 1e-4,
-              batch_backends=None, kernels: bool = True) -> dict:
+              batch_backends=None, kernels: bool = True, components_batch: tuple[int, ...] = ()) -> dict:
     """All measurements on one set of inputs; returns the JSON-able result dict.
 
     kernels: also count the XLA CPU kernels per step (:func:`count_kernels`)."""
@@ -654,6 +726,9 @@ def run_bench(inputs: dict, *, n_steps: int = 1000, backends=("interior", "boxos
                 "good_fraction": float(np.mean(np.asarray(info.good))),
                 "ctl_iterations_max": int(np.max(np.asarray(info.ctl_iterations))), **cost, **per}
     res["batched"] = batched
+    if components_batch:
+        res["components_batched"] = {str(B): components_batched(params, states, obss, int(B), progress=progress)
+                                     for B in components_batch}
     res["loadavg_end"] = list(os.getloadavg())
     return res
 
@@ -693,6 +768,11 @@ def _table(res: dict) -> str:
         for k, v in rows.items():
             L.append(f"| {name} | {k} | {v['median_ms']:.2f} | {v['steps_per_s']:.0f} | "
                      f"{v.get('temp_bytes_per_step', float('nan')):.0f} | {v['compile_s']:.1f} |")
+    for B, comp in res.get("components_batched", {}).items():
+        L += ["", f"| component, jit(vmap) at batch {B} | median call (ms) | min (ms) | share |", "|---|---|---|---|"]
+        for k, v in comp.items():
+            if isinstance(v, dict):
+                L.append(f"| {k} | {v['median_ms']:.3f} | {v['min_ms']:.3f} | {100 * v['share_of_sum']:.0f} % |")
     L.append(f"\nrecompiled after warm-up: {res['recompiled']}")
     return "\n".join(L)
 
@@ -716,6 +796,7 @@ def main(
     cold_compile: Annotated[bool, tyro.conf.arg(help="disable the persistent compilation cache so compile times are cold")] = True,
     init_height: Annotated[str, tyro.conf.arg(help="the controller's height correction: observe (default, as the controller) | off | table | pad; the numpy+CVXOPT reference reads the table height (m) and contact point (m) from the replayed state, so the 1e-4 command check holds in every mode")] = "observe",
     count_kernels_: Annotated[bool, tyro.conf.arg(name="count-kernels", help="count the XLA CPU kernels (thunks) per step from a profiler trace of 20 steps, and the step's argument / result buffers (counts, not times)")] = True,
+    components_batch: Annotated[tuple[int, ...], tyro.conf.arg(help="also time each component as jit(vmap(component)) at these batch sizes (independent steps per call; ms per call): where a GPU spends its time")] = (),
     out: Annotated[Path | None, tyro.conf.arg(help="also write the JSON result to this file")] = None,
     json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the result as JSON")] = False,
 ) -> int:
@@ -735,7 +816,7 @@ def main(
         save_inputs(inp, save_inputs_to)
     res = run_bench(inp, n_steps=steps, backends=backend, levers=lever, batches=batch, skip_reference=skip_reference,
                     components=not skip_components, progress=not json_out, ref_steps=ref_steps,
-                    batch_backends=batch_backend, kernels=count_kernels_)
+                    batch_backends=batch_backend, kernels=count_kernels_, components_batch=components_batch)
     res["init_height"] = init_height
     res["command"] = "cupjax bench " + " ".join(os.sys.argv[2:]) if len(os.sys.argv) > 1 else "cupjax bench"
     text = json.dumps(res, indent=2)
