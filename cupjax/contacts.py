@@ -45,21 +45,23 @@ def contact_frame(n: jnp.ndarray) -> jnp.ndarray:
     ``t1`` is the world x axis projected on the tangent plane (the world y axis when
     n ∥ x), ``t2 = n × t1``: for the table (n = +z) the frame is the world frame.
     """
-    n = _unit(jnp.asarray(n))
-    ex = jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0]), n.shape)
-    ey = jnp.broadcast_to(jnp.array([0.0, 1.0, 0.0]), n.shape)
-    ref = jnp.where(jnp.abs(n[..., :1]) > 0.9, ey, ex)
-    t1 = _unit(ref - _dot3(ref, n)[..., None] * n)
-    t2 = jnp.cross(n, t1)
-    return jnp.stack([t1, t2, n], -1)
+    # For m = n unnormalised, s = |m|², c = ref·m (|ref| = 1):
+    #   n = m/√s,  t1 = (s ref − c m)/√(s (s − c²)),  t2 = n × t1 = (m × ref)/√(s − c²):
+    # numerators and squared norms are cheap products, so the frame is one division of two
+    # stacks (one kernel; XLA would not fuse the separate normalisations into the crosses).
+    m = jnp.asarray(n)
+    ex = jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0], m.dtype), m.shape)
+    ey = jnp.broadcast_to(jnp.array([0.0, 1.0, 0.0], m.dtype), m.shape)
+    s = _dot3(m, m)[..., None]
+    ref = jnp.where(m[..., :1] * m[..., :1] > 0.81 * s, ey, ex)  # |n_x| > 0.9
+    c = _dot3(ref, m)[..., None]
+    num = jnp.stack([s * ref - c * m, jnp.cross(m, ref), m], -1)
+    den2 = jnp.stack([s * (s - c * c), s - c * c, s], -1) + 0.0 * num
+    return num / jnp.sqrt(den2)
 
 
 def _dot3(a, b):  # a·b over the last axis (3) without a reduction: fuses into its consumer
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
-
-
-def _unit(v):  # v / |v| over the last axis (3); the norm per entry so XLA keeps one kernel
-    return v / jnp.sqrt(_dot3(v, v)[..., None] + 0.0 * v)
 
 
 def friction_octagon(mu: jnp.ndarray) -> jnp.ndarray:

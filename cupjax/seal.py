@@ -146,9 +146,10 @@ def constraints(params) -> tuple[jnp.ndarray, jnp.ndarray]:
     A, b = _raw(params)
     s = _scale(params)  # λ = diag(s) λ̂ with λ̂ = (f, τ/ℓ)
     As = A * s
-    # row norms as a 6-term sum (no reduction kernel: fuses into the scaling)
-    norm = jnp.sqrt(sum(As[:, j] * As[:, j] for j in range(6)))
-    return A / norm[:, None], b / norm
+    # squared row norms as a 6-term sum, the square root per entry: no reduction and no
+    # broadcast of a costly result, so A and b are one fused kernel each
+    n2 = sum(As[:, j] * As[:, j] for j in range(6))
+    return A / jnp.sqrt(n2[:, None] + 0.0 * A), b / jnp.sqrt(n2)
 
 
 def face_margins(params, wrench: jnp.ndarray) -> jnp.ndarray:

@@ -279,10 +279,11 @@ def quat_to_matrix(q: jnp.ndarray) -> jnp.ndarray:
 
 def matrix_to_quat(R: jnp.ndarray) -> jnp.ndarray:
     """w-first unit quaternion of a rotation matrix, with ``w ≥ 0`` (:func:`_quat_candidate`)."""
-    Q, t = _quat_candidate(jnp.asarray(R))
-    Q = jnp.stack(Q, -1)
-    scale = 0.5 / jnp.sqrt(t[..., None] + 0.0 * Q)  # per entry: no scalar rsqrt kernel
-    return jnp.where(Q[..., :1] < 0, -scale, scale) * Q
+    (qw, qx, qy, qz), t = _quat_candidate(jnp.asarray(R))
+    Q = jnp.stack([qw, qx, qy, qz], -1)
+    half = jnp.where(qw < 0, -0.5, 0.5)[..., None]
+    # ends in the division, √t per entry: the whole map is one kernel
+    return half * Q / jnp.sqrt(t[..., None] + 0.0 * Q)
 
 
 def pose_identity(dtype=jnp.float64) -> Pose:

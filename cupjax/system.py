@@ -170,7 +170,7 @@ def cup_to_flange_wrench(task: Task, W: jnp.ndarray) -> jnp.ndarray:
 def pivot_axis(task: Task) -> jnp.ndarray:
     """Unit axis (3,) of the pivot edge, object frame: from contact 2 to contact 1."""
     a = task.env_points[0] - task.env_points[1]
-    return a / jnp.linalg.norm(a)
+    return a / jnp.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2] + 0.0 * a)  # per entry: one kernel
 
 
 def tilt_angle(task: Task, g_o: Pose, R0: jnp.ndarray | None = None) -> jnp.ndarray:
