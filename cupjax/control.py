@@ -234,7 +234,7 @@ def _cup_wrench_maps(X, W, Ks):
     ad = jnp.concatenate([jnp.concatenate([RT, Z], 1), jnp.concatenate([-sp.mm(sp.hat(sp.mv(RT, p)), RT), RT], 1)], 0)
     RTf = sp.mm(RT, sp.hat(f))
     geo = jnp.concatenate([jnp.concatenate([Z, sp.mm(RTf, Jl)], 1),
-                           jnp.concatenate([RTf, sp.mm(sp.mm(RT, sp.hat(tau - jnp.cross(p, f))), Jl)], 1)], 0)
+                           jnp.concatenate([RTf, sp.mm(sp.mm(RT, sp.hat(tau - sp.cross(p, f))), Jl)], 1)], 0)
     return -ad, -sp.mm(ad, Ks) - geo
 
 

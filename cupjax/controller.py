@@ -364,7 +364,7 @@ def _inv3(M):
     """Inverse of a 3×3 matrix by its adjugate: the columns of ``M⁻¹`` are the cross
     products of ``M``'s rows, ``(r₁×r₂, r₂×r₀, r₀×r₁) / det M`` (elementwise: one fused kernel)."""
     r0, r1, r2 = M[..., 0, :], M[..., 1, :], M[..., 2, :]
-    C = jnp.stack([jnp.cross(r1, r2), jnp.cross(r2, r0), jnp.cross(r0, r1)], -1)
+    C = jnp.stack([sp.cross(r1, r2), sp.cross(r2, r0), sp.cross(r0, r1)], -1)
     det = r0[..., 0] * C[..., 0, 0] + r0[..., 1] * C[..., 1, 0] + r0[..., 2] * C[..., 2, 0]
     return C / det[..., None, None]
 

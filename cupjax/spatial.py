@@ -53,6 +53,7 @@ __all__ = [
     "deformation_conjugate_map",
     "mm",
     "mv",
+    "cross",
 ]
 
 _EPS = 1e-12
@@ -88,6 +89,12 @@ def mv(A: jnp.ndarray, x: jnp.ndarray) -> jnp.ndarray:
     for i in range(1, A.shape[-1]):
         out = out + A[..., :, i] * x[..., None, i]
     return out
+
+
+def cross(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
+    """``a × b`` (…, 3) as ``[a]× b`` in broadcast products (:func:`hat`, :func:`mv`): no
+    stack/concatenate (``jnp.cross``), so it fuses into its consumers."""
+    return mv(hat(a), b)
 
 
 def hat(w: jnp.ndarray) -> jnp.ndarray:

@@ -133,7 +133,7 @@ def gravity_wrench(task: Task, g_o: Pose) -> jnp.ndarray:
     """G_o (6,): gravity on the object, world axes, moment about the object origin."""
     f = jnp.array([0.0, 0.0, -1.0]) * task.mass * GRAVITY
     c = sp.mv(g_o.R, task.com)
-    return jnp.concatenate([f, jnp.cross(c, f)])
+    return jnp.concatenate([f, sp.cross(c, f)])
 
 
 def _ad_cc(X: jnp.ndarray) -> jnp.ndarray:
