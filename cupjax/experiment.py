@@ -52,7 +52,8 @@ class TiltConfig:
         wooden cube; ring for the metal block, which only the ring's push-for-shear allowance
         can tilt: see docs/results.md §Metal block).
     init_height: what the controller does with height errors: "observe" (default: the
-        online height observer, ``controller.height_update``: table height, contact offset along the face normal, block offset across the pivot edge), "off" (the paper's method),
+        online height observer, ``controller.height_update``: table height, contact offset and
+        compliance along the face normal, block offset across the pivot edge), "off" (the paper's method),
         or the first wrench's height error (``controller.initial_height``) taken as "table"
         (a table-height calibration) or "pad" (the cup sits that much above the top face).
     height_prior_mm: the observer's prior std devs of (δ, ε, ξ, κ) (mm, mm, mm, mm/N); fewer
@@ -253,7 +254,7 @@ class TiltResult:
     loop: dict
     wall_s: float
     warnings: dict = field(default_factory=dict)
-    height: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (T, nβ) observer's (δ, ε[, ξ]) (m)
+    height: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (T, nβ) observer's (δ, ε[, ξ[, κ]]) (m, m/N)
 
     def summary(self) -> dict:
         deg = np.degrees

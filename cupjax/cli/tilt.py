@@ -44,8 +44,8 @@ def main(
     print(f"  QP failures                 {s['qp_failures']}   final mode {s['final_mode']}")
     if s.get("height_estimate_mm") is not None and cfg.init_height == "observe":
         h = s["height_estimate_mm"]
-        across = f", across the edge {h[2]:+.2f} mm" if len(h) > 2 else ""
-        print(f"  height observer             table {h[0]:+.2f} mm, contact offset {h[1]:+.2f} mm{across} (estimated)")
+        more = (f", across the edge {h[2]:+.2f} mm" if len(h) > 2 else "") + (f", compliance {h[3]:+.3f} mm/N" if len(h) > 3 else "")
+        print(f"  height observer             table {h[0]:+.2f} mm, contact offset {h[1]:+.2f} mm{more} (estimated)")
     print(f"  step time median / p99      {s['step_ms_median']:.3f} / {s['step_ms_p99']:.3f} ms   (compile {s['compile_s']:.1f} s)")
     if plot is not None:
         print(f"  plot: {s['plot']}")
