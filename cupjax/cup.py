@@ -441,49 +441,6 @@ def smallest_k(d: jnp.ndarray, k: int, chunk: int | None = None) -> jnp.ndarray:
     return jax.lax.fori_loop(0, k, body, carry)[2]
 
 
-_PREFILTER_EXTRA = 12  # candidates beyond k kept by the float32 prefilter
-_TOPK_MAX = 16
-
-
-def _smallest_k_prefiltered(d: jnp.ndarray, k: int, extra: int = _PREFILTER_EXTRA) -> jnp.ndarray:
-    """:func:`smallest_k` (the same indices in the same order) through a float32 prefilter.
-
-    ``jax.lax.top_k`` keeps the ``k + extra`` smallest entries of ``float32(d)``; rounding to
-    float32 is monotone, so every one of the k smallest entries of ``d`` (ties by index) has
-    a float32 value ≤ the k-th smallest float32 value ``c_k``; if the last candidate's value
-    is strictly larger than ``c_k``, every entry with value ≤ ``c_k`` is a candidate, and a
-    sort of the candidates by ``(d, index)`` in float64 gives the exact answer.  Otherwise
-    (more than ``extra`` float32 ties at the k-th value) the exact tournament runs instead,
-    in a ``while_loop`` that is skipped when no query needs it (under ``vmap`` it runs once
-    if any lane needs it, for all lanes, keeping the others' results).  For GPUs, where
-    ``top_k`` is one fused kernel and the tournament's k dependent rounds are not."""
-    n = d.shape[-1]
-    kk = k + int(extra)
-    if kk >= n:
-        return smallest_k(d, k)
-    out = jax.eval_shape(lambda d: smallest_k(d, k), d).dtype  # the tournament's index type
-    d32 = d.astype(jnp.float32)
-    rounds = -(-kk // _TOPK_MAX)  # rounds of top_k(≤ 16): XLA GPU's fused top_k kernel stops at k = 16
-    cand, c = [], []
-    for r in range(rounds):
-        j = jax.lax.top_k(-d32, min(_TOPK_MAX, kk - r * _TOPK_MAX))[1].astype(out)
-        cand.append(j)  # (top_k's values unused: with them XLA CPU sorts the whole row)
-        c.append(jnp.take(d32, j))  # the values this round saw, ascending
-        if r + 1 < rounds:
-            d32 = d32.at[j].set(jnp.inf)  # an index taken again shows as inf: no pass below
-    cand, c = jnp.concatenate(cand), jnp.concatenate(c)
-    ok = (c[kk - 1] > c[k - 1]) & (c[kk - 1] < jnp.inf)
-    _, order = jax.lax.sort((jnp.take(d, cand), cand), num_keys=2)
-    return jax.lax.while_loop(lambda c: ~c[0], lambda c: (jnp.asarray(True), smallest_k(d, k).astype(out)),
-                              (ok, order[:k]))[1]
-
-
-def _smallest_k_auto(d: jnp.ndarray, k: int) -> jnp.ndarray:
-    """:func:`smallest_k` on the CPU, :func:`_smallest_k_prefiltered` elsewhere (same result)."""
-    return jax.lax.platform_dependent(d, cpu=lambda d: smallest_k(d, k),
-                                      default=lambda d: _smallest_k_prefiltered(d, k))
-
-
 class LocalFit(NamedTuple):
     """Diagnostics of one local fit (SI units; leading batch axes as the query).
 
@@ -701,9 +658,9 @@ class LocalLinearCup:
             return idx, -neg
         flat = d2.reshape((-1, d2.shape[-1]))
         if flat.shape[0] == 1:  # one query (the control step): no batched gathers/scatters in the rounds
-            idx = _smallest_k_auto(flat[0], self.k).reshape(d2.shape[:-1] + (self.k,))
+            idx = smallest_k(flat[0], self.k).reshape(d2.shape[:-1] + (self.k,))
         else:
-            idx = jax.vmap(lambda d: _smallest_k_auto(d, self.k))(flat).reshape(d2.shape[:-1] + (self.k,))
+            idx = jax.vmap(lambda d: smallest_k(d, self.k))(flat).reshape(d2.shape[:-1] + (self.k,))
         return idx, jnp.take_along_axis(d2, idx, axis=-1)
 
     def _block(self, Wq: jnp.ndarray) -> LocalFit:

@@ -354,27 +354,3 @@ def test_coords_is_validated():
     ds = CupDataset(X=np.random.default_rng(0).normal(size=(30, 6)) * 1e-3, W=np.random.default_rng(1).normal(size=(30, 6)))
     with pytest.raises(ValueError, match="coords"):
         LocalLinearCup.fit(ds, k=10, coords="body")
-
-
-def test_float32_prefiltered_knn_equals_the_tournament():
-    """The GPU path's kNN (float32 top_k prefilter + exact float64 order, tournament fallback
-    when float32 ties reach past the candidates) gives exactly the first k of a stable argsort:
-    distinct values, integer ties (fallback), values equal in float32 but not in float64,
-    +inf entries, and under vmap with lanes that need the fallback beside lanes that don't."""
-    from cupjax.cup import _smallest_k_prefiltered
-
-    rng = np.random.default_rng(5)
-    f = jax.jit(lambda x: _smallest_k_prefiltered(x, 20))
-    cases = []
-    for trial in range(8):
-        n = (10_000, 3001)[trial % 2]
-        kind = trial % 4
-        d = (rng.random(n) if kind == 0 else rng.integers(0, 5, n).astype(float) if kind == 1 else
-             0.5 + rng.integers(0, 3, n) * 1e-3 + rng.random(n) * 1e-12 if kind == 2 else
-             np.round(rng.exponential(size=n), 2))
-        d[rng.integers(0, n, 30)] = np.inf
-        cases.append(d)
-        np.testing.assert_array_equal(np.asarray(f(jnp.asarray(d))), np.argsort(d, kind="stable")[:20])
-    D = np.stack([c[:3000] for c in cases])
-    got = np.asarray(jax.jit(jax.vmap(lambda x: _smallest_k_prefiltered(x, 20)))(jnp.asarray(D)))
-    np.testing.assert_array_equal(got, np.argsort(D, -1, kind="stable")[:, :20])

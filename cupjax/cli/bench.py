@@ -532,7 +532,7 @@ def components_batched(params, states, obss, B: int, n: int = 20, progress: bool
     from cupjax import qp as Q
     from cupjax import spatial as sp
     from cupjax import system as S
-    from cupjax.cup import _smallest_k_auto as _knn_select
+    from cupjax.cup import smallest_k
     from cupjax.plan import tilt_goal
 
     task, cup = params.task, params.cup
@@ -571,7 +571,7 @@ def components_batched(params, states, obss, B: int, n: int = 20, progress: bool
     cqp = V(ctl_qp)(st, g_h, W, K, g_o, S_v, v_goal)
     cases = {
         "distances": (V(dist), (W,)),
-        "knn_select": (V(lambda d: _knn_select(d, cup.k)), (d2,)),
+        "knn_select": (V(lambda d: smallest_k(d, cup.k)), (d2,)),
         "knn": (V(lambda Wq: cup.neighbours(Wq)[0]), (W,)),
         "spd_fit": (V(lambda Wq, i: cup._one(Wq, i)[:2]), (W, idx)),
         "est_qp": (V(lambda *a: est(*a)[1].x), (st, g_h, W, K, Xk)),
