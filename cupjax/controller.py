@@ -46,6 +46,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -59,7 +61,7 @@ from cupjax.plan import TiltPlan, tilt_goal
 from cupjax.spatial import Pose
 from cupjax.task import Task
 
-__all__ = ["ControllerParams", "State", "Observation", "Command", "Info", "init", "step",
+__all__ = ["ControllerParams", "State", "Observation", "Command", "Info", "init", "step", "specialize",
            "RUN", "HOLD", "STOP", "BACKOFF"]
 
 RUN, HOLD, STOP, BACKOFF = 0, 1, 2, 3
@@ -689,3 +691,19 @@ def step(params: ControllerParams, state: State, obs: Observation) -> tuple[Stat
         hold=hold, preload=preloading, height=beta,
     )
     return new_state, command, info
+
+
+def specialize(params: ControllerParams):
+    """The step compiled for one controller: ``jax.jit(partial(step, params))``, a function of
+    ``(state, obs)`` only, with ``params`` (task, cup dataset, plan, weights) baked into the
+    executable as constants.
+
+    For live control, where the parameters do not change during a run: each call passes and
+    checks 30 argument buffers instead of 76 (the dataset alone is two), and XLA folds what
+    depends on the parameters only.  The same commands as :func:`step` (to 1e-10 in
+    ``tests/test_controller.py``; constant folding reorders some arithmetic, which moves the
+    height observer's ill-conditioned information matrix by ≈ 1e-8 relative); each new
+    ``params`` compiles anew (≈ 7 s on a 2-core CPU),
+    so batch studies and sweeps keep ``jax.jit(step)``, which compiles once per shape.
+    Measured in docs/performance.md (``cupjax bench``: ``specialized_ms_median``)."""
+    return jax.jit(functools.partial(step, params))

@@ -117,6 +117,28 @@ def test_closed_loop_reaches_goal_and_tracks(params_ip):
     assert all(float(l[2].seal_margin) > 0 for l in log)
 
 
+def test_specialized_step_gives_the_step_s_commands(params_ip):
+    """controller.specialize (parameters baked in as constants) against jax.jit(step) along a
+    closed loop with a NaN-wrench fault: the same commands and modes, compiled once."""
+    log, _, _ = run_loop(params_ip, 6, faults={3: dict(nan=True)})
+    sstep = C.specialize(params_ip)
+    g_h = start_hand()
+    phi, W = plant(g_h, 0.0)
+    state = s_state = C.init(params_ip, observe(g_h, W))
+    for t in range(6):
+        obs = observe(g_h, jnp.full(6, jnp.nan) if t == 3 else W)
+        state, cmd, info = JSTEP(params_ip, state, obs)
+        s_state, s_cmd, s_info = sstep(s_state, obs)
+        np.testing.assert_allclose(np.asarray(s_cmd.p), np.asarray(cmd.p), rtol=0, atol=1e-10)  # m
+        np.testing.assert_allclose(np.asarray(s_cmd.q), np.asarray(cmd.q), rtol=0, atol=1e-10)
+        assert int(s_cmd.mode) == int(cmd.mode) == int(log[t][1].mode)
+        np.testing.assert_allclose(float(s_info.tilt), float(info.tilt), rtol=0, atol=1e-10)  # rad
+        if bool(cmd.valid):
+            g_h = sp.pose_from_quat(cmd.p, cmd.q)
+        phi, W = plant(g_h, phi)
+    assert sstep._cache_size() == 1
+
+
 @pytest.fixture(scope="module")
 def params_box(params_ip):
     return C.ControllerParams.make(TASK, CUP, params_ip.plan, backend="boxosqp")

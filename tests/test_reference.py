@@ -105,6 +105,9 @@ def test_run_bench_tiny(inputs):
         assert key in res
     assert res["max_command_diff"] <= 1e-4 and res["commands_match"]
     assert not res["recompiled"]
+    spec = res["backends"]["boxosqp"]["specialized"]  # controller.specialize: parameters baked in
+    assert spec["max_command_diff_vs_step"] <= 1e-10 and not spec["recompiled"]
+    assert res["specialized_ms_median"] > 0 and res["specialized_speedup"] > 0
     assert res["batched"] == {"boxosqp": {}}
     assert res["machine"]["x64"] is True
     assert set(res["components"]) >= {"knn", "spd_fit", "est_qp", "ctl_qp", "assembly_and_fault_logic"}

@@ -659,9 +659,24 @@ def run_bench(inputs: dict, *, n_steps: int = 1000, backends=("interior", "boxos
         }
         if kernels:
             per_backend[name].update(count_kernels(step, args))
+        # the same step with the parameters baked in (controller.specialize: the live loop's choice)
+        sstep = C.specialize(params)
+        t0 = time.perf_counter()
+        jax.block_until_ready(sstep(states[0], obss[0]))
+        s_compile = time.perf_counter() - t0
+        sargs = [(s, o) for s, o in zip(states, obss)]
+        s_cmd = [_cmd_np(jax.device_get(sstep(*a))[1]) for a in sargs]
+        s_cache0 = sstep._cache_size()
+        ms_s = time_calls(sstep, sargs, n_steps, warmup=50, desc=f"specialized step [{name}]", progress=progress)
+        per_backend[name]["specialized"] = {
+            **_stats(ms_s), "compile_s": s_compile,
+            "recompiled": bool(sstep._cache_size() != s_cache0),
+            "max_command_diff_vs_step": float(np.max([np.max(np.abs(a - b)) for a, b in zip(s_cmd, commands[name])])),
+            **(count_kernels(sstep, sargs) if kernels else {})}
     params, states, obss = base
     first = backends[0]
     fb = per_backend[first]
+    res.update(specialized_ms_median=fb["specialized"]["median_ms"], specialized_ms_p99=fb["specialized"]["p99_ms"])
     res.update(step_ms_median=fb["median_ms"], step_ms_p99=fb["p99_ms"], compile_s=fb["compile_s"],
                step_backend=first, recompiled=bool(fb["jit_cache_entries_after"] != fb["jit_cache_entries_before"]
                                                    or fb["compiles_during_timing"] > 0))
@@ -696,6 +711,7 @@ def run_bench(inputs: dict, *, n_steps: int = 1000, backends=("interior", "boxos
         res["reference_ms_median"] = rst["median_ms"]
         res["reference_ms_p99"] = rst["p99_ms"]
         res["speedup"] = rst["median_ms"] / res["step_ms_median"]
+        res["specialized_speedup"] = rst["median_ms"] / res["specialized_ms_median"]
         for name in per_backend:
             d = np.max([np.max(np.abs(a - b)) for a, b in zip(commands[name], ref_cmd)])
             per_backend[name]["max_command_diff_vs_reference"] = float(d)
@@ -756,10 +772,16 @@ def _table(res: dict) -> str:
         L.append(f"| JAX {name} | {b['median_ms']:.3f} | {b['p99_ms']:.3f} | {b['compile_s']:.1f} | "
                  f"{b['est_iterations']['median']:.0f} / {b['ctl_iterations']['median']:.0f} | "
                  f"{b.get('max_command_diff_vs_reference', float('nan')):.2e} |")
+        if "specialized" in b:
+            sp_ = b["specialized"]
+            L.append(f"| JAX {name}, params baked in (`controller.specialize`) | {sp_['median_ms']:.3f} | "
+                     f"{sp_['p99_ms']:.3f} | {sp_['compile_s']:.1f} | – | {sp_['max_command_diff_vs_step']:.2e} vs step |")
     if "reference" in res:
         r = res["reference"]
         L.append(f"| numpy+CVXOPT | {r['median_ms']:.3f} | {r['p99_ms']:.3f} | – | – | – |")
         L.append(f"\nspeedup (reference median / JAX {res['step_backend']} median): {res['speedup']:.2f}×")
+        if "specialized_speedup" in res:
+            L.append(f"speedup (reference median / specialized {res['step_backend']} median): {res['specialized_speedup']:.2f}×")
     if "components" in res:
         L += ["", "| component (JAX, jitted alone) | median (ms) | p99 (ms) |", "|---|---|---|"]
         for k, v in res["components"].items():
@@ -798,7 +820,7 @@ def main(
     ref_steps: Annotated[int | None, tyro.conf.arg(help="timed reference steps (default: --steps)")] = None,
     inputs: Annotated[Path | None, tyro.conf.arg(help="replay recorded inputs (npz from --save-inputs); no MuJoCo needed")] = None,
     save_inputs_to: Annotated[Path | None, tyro.conf.arg(name="save-inputs", help="write the recorded inputs (npz) here")] = None,
-    pin_core: Annotated[int, tyro.conf.arg(help="pin the process to this CPU core (−1: no pinning)")] = -1,
+    pin_core: Annotated[int, tyro.conf.arg(help="pin the process (every thread) to this CPU core (default 0: the targets are for one core, and on these VMs cross-core wake-ups cost more than the second core gives; −1: no pinning)")] = 0,
     cold_compile: Annotated[bool, tyro.conf.arg(help="disable the persistent compilation cache so compile times are cold")] = True,
     init_height: Annotated[str, tyro.conf.arg(help="the controller's height correction: observe (default, as the controller) | off | table | pad; the numpy+CVXOPT reference reads the table height (m) and contact point (m) from the replayed state, so the 1e-4 command check holds in every mode")] = "observe",
     count_kernels_: Annotated[bool, tyro.conf.arg(name="count-kernels", help="count the XLA CPU kernels (thunks) per step from a profiler trace of 20 steps, and the step's argument / result buffers (counts, not times)")] = True,
