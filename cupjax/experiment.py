@@ -178,9 +178,12 @@ class ControllerPolicy:
 
     Converts protocol samples to an :class:`~cupjax.controller.Observation`, carries the
     controller state between cycles, and records each cycle's info (host-side numpy).
+    ``specialize``: compile the step with ``params`` baked in (:func:`cupjax.controller.specialize`:
+    ≈ 15 % less per call, one compile per controller) — the live loop's choice; the default
+    ``jax.jit(step)`` compiles once for every run of the same shapes (experiments, tests).
     """
 
-    def __init__(self, params, robot0, wrench0, vacuum0=None):
+    def __init__(self, params, robot0, wrench0, vacuum0=None, specialize: bool = False):
         import jax
 
         from cupjax import controller as C
@@ -188,7 +191,11 @@ class ControllerPolicy:
         self._C = C
         self.params = params
         self._x64 = bool(jax.config.read("jax_enable_x64"))
-        self._step = jax.jit(C.step)
+        if specialize:
+            fixed = C.specialize(params)
+            self._step = lambda _params, state, obs: fixed(state, obs)
+        else:
+            self._step = jax.jit(C.step)
         self._init = jax.jit(C.init)
         obs0 = self._obs(robot0, wrench0, vacuum0)
         self.state = self._init(params, obs0)

@@ -81,7 +81,8 @@ def flush_links(robot, sensor=None, seconds: float = 0.1) -> None:
 def make_tilt_policy(cfg, robot, sensor, vacuum=None, *, plant=None, period: float = 0.004, cup=None,
                      timeout_s: float = 5.0):
     """The tilt controller for ``cfg`` as a loop policy (a compiled
-    :class:`~cupjax.experiment.ControllerPolicy`), initialised from the first samples of
+    :class:`~cupjax.experiment.ControllerPolicy`, parameters baked in:
+    :func:`cupjax.controller.specialize`), initialised from the first samples of
     ``robot`` / ``sensor`` / ``vacuum`` (task frame, SI).  ``cup``: a fitted cup model
     (default: :func:`cupjax.experiment.load_cup_model` on ``cfg.dataset``, the shipped one)."""
     from cupjax.experiment import ControllerPolicy, make_controller, make_scenario
@@ -90,4 +91,4 @@ def make_tilt_policy(cfg, robot, sensor, vacuum=None, *, plant=None, period: flo
         raise ValueError("--policy tilt needs a wrench sensor (the estimator is force based): not --sensor none")
     params = make_controller(cfg, make_scenario(cfg), cup=cup)
     r0, w0, v0 = first_samples(robot, sensor, vacuum, plant=plant, period=period, timeout_s=timeout_s)
-    return ControllerPolicy(params, r0, w0, v0)
+    return ControllerPolicy(params, r0, w0, v0, specialize=True)
