@@ -49,6 +49,7 @@ def test_sweep_verb_json_npz_png(tmp_path, capsys):
     assert s["scenarios_per_s"] == pytest.approx(4 / s["run_seconds"])
     assert s["mjx_solver"] == dict(iterations=50, ls_iterations=20, tolerance=1e-10)  # the C plant's, by default
     assert s["scenarios"] == 4 and 0.0 <= s["success_fraction"] <= 1.0
+    assert s["height_prior_mm"] == [2.0, 4.0, 0.5, 0.5]  # the main job's observer (δ, ε, ξ, κ)
     z = np.load(out)
     assert z["error"].shape == (4,) and z["final_tilt"].shape == (4,)
     # success is exactly |final − goal| ≤ 1° and no seal loss
@@ -58,3 +59,11 @@ def test_sweep_verb_json_npz_png(tmp_path, capsys):
     # the last batch (1 of 3) was padded and trimmed: 4 distinct scenarios
     assert len({(a, b) for a, b in zip(z["table_offset"], z["pad"])}) == 4
     assert (tmp_path / "s.png").stat().st_size > 1000
+
+
+def test_sweep_verb_rejects_a_bad_height_prior(tmp_path):
+    from cupjax.cli.sweep import main
+
+    for bad in ((1.0,), (2.0, -4.0), (1.0, 2.0, 3.0, 4.0, 5.0)):
+        with pytest.raises(ValueError, match="height-prior-mm"):
+            main(random=2, batch=2, height_prior_mm=bad, out=tmp_path / "x.npz", json_out=True)

@@ -33,6 +33,10 @@ def main(
         help="controller's height correction (controller.ControllerParams.init_height; heights in m): off (the "
              "paper's method), table / pad (the first wrench's height error), observe (table height and contact "
              "offset estimated online); default: the main job's (experiment.TiltConfig)")] = None,
+    height_prior_mm: Annotated[tuple[float, ...] | None, tyro.conf.arg(
+        help="height observer's prior std devs: table height (mm), contact offset (mm), block offset across the "
+             "pivot edge (mm), contact compliance (mm/N); fewer values drop the last unknowns (two = the "
+             "two-unknown observer); default: the main job's (experiment.TiltConfig)")] = None,
     dataset: Annotated[Path | None, tyro.conf.arg(help="cup dataset checkpoint; default: shipped data/cup_dataset, "
                                                        "else a synthetic one from the nominal cup law")] = None,
     cup_coords: Annotated[Literal["conjugate", "physical"] | None, tyro.conf.arg(
@@ -80,8 +84,11 @@ def main(
     cup = default_cup_model(dataset, coords=cup_coords)
     init_height = TiltConfig().init_height if init_height is None else init_height
     plan = TiltPlan.make(goal_deg=goal_deg, rate_deg=rate_deg)
+    hp = TiltConfig().height_prior_mm if height_prior_mm is None else tuple(height_prior_mm)
+    if len(hp) not in (2, 3, 4) or not all(float(x) > 0 for x in hp):
+        raise ValueError(f"--height-prior-mm needs two to four positive std devs (mm, mm, mm, mm/N); got {hp}")
     params = ControllerParams.make(make_task(base), cup, plan, estimator=estimator, backend=backend,
-                                    init_height=init_height)
+                                    init_height=init_height, height_prior=tuple(float(x) * 1e-3 for x in hp))
     from cupjax.sim.mjx_plant import MjxSolver
 
     solver = MjxSolver(mjx_iterations, mjx_ls_iterations, mjx_tolerance)
@@ -97,7 +104,7 @@ def main(
                    seal_loss_fraction=float(np.mean(res["seal_lost"])),
                    median_abs_error_deg=float(np.median(err)), max_abs_error_deg=float(np.max(err)),
                    median_abs_est_error_deg=float(np.median(np.degrees(np.abs(res["est_error"])))),
-                   goal_deg=goal_deg, init_height=init_height, cup_coords=cup.coords, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz,
+                   goal_deg=goal_deg, init_height=init_height, height_prior_mm=list(hp), cup_coords=cup.coords, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz,
                    mjx_solver=dict(iterations=int(episode.model.m.opt.iterations),
                                    ls_iterations=int(episode.model.m.opt.ls_iterations),
                                    tolerance=float(episode.model.m.opt.tolerance)),
