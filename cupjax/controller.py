@@ -334,7 +334,7 @@ def height_rows(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_kn
     cup model's deformation at the measured wrench place, ``C · X_knn(W)``, minus the one of
     the estimated object pose.  Errors in the table height δ (world z) and in the contact
     point's offset ε along the face's outward normal n (a pad, a compression error of the
-    cup model) and, with three unknowns (``len(params.height_prior) == 3``), in the object's
+    cup model) and, with three or four unknowns (``len(params.height_prior)``), in the object's
     horizontal position ξ across the pivot edge (e_t, :func:`_across_edge`: the block placed
     or settled off its nominal pose) and, with four, a compliance κ (m/N) of the contact
     along the normal (a compressible pad, a cup softer or stiffer axially than its model:
@@ -396,6 +396,9 @@ def _inv3(M):
 
 def _axial_force(W) -> jnp.ndarray:
     """f (N): the axial component W_z of the measured tip wrench (C axes) that κ multiplies."""
+    if W is None:
+        raise ValueError("the height observer's fourth unknown κ (len(height_prior) == 4) needs the measured "
+                         "tip wrench: pass W (N, N·m, C axes) to height_rows / height_update / _apply_height")
     return W[2]
 
 

@@ -437,6 +437,9 @@ def test_height_observer_least_squares_against_the_geometry(prior):
         if k == 0 and nb >= 3:
             assert abs(float(beta[2]) - xi) > 1e-4  # one step cannot tell ξ from δ + ε
     np.testing.assert_allclose(np.asarray(beta), [delta, eps, xi, kappa][:nb], atol=2e-5)  # m, m, m, m/N
+    if nb == 4:  # κ multiplies the measured axial force: without the wrench it is refused by name
+        with pytest.raises(ValueError, match="needs the measured tip wrench"):
+            C.height_update(params, task_k, g_est, g_h, X_knn, None, beta, info, eta)
 
 
 def _run_truth(params, truth, n):
