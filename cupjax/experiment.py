@@ -24,7 +24,8 @@ from typing import Any, Literal
 
 import numpy as np
 
-__all__ = ["TiltConfig", "TiltResult", "ControllerPolicy", "make_scenario", "make_task", "make_controller", "controller_seal",
+__all__ = ["TiltConfig", "TiltResult", "ControllerPolicy", "make_scenario", "make_task", "make_controller", "height_prior_si",
+           "controller_seal",
            "run_tilt", "plot_tilt", "plot_tilt_seeds", "plot_wrench_conditions"]
 
 
@@ -155,6 +156,17 @@ def controller_seal(cfg: TiltConfig) -> str:
     return cfg.seal
 
 
+def height_prior_si(prior_mm) -> tuple[float, ...]:
+    """The height observer's prior std devs in SI (m, m, m, m/N) from mm (mm, mm, mm, mm/N),
+    refused with a message naming the option unless two to four positive values."""
+    hp = tuple(float(x) for x in prior_mm)
+    if len(hp) not in (2, 3, 4) or not all(x > 0 for x in hp):
+        raise ValueError(f"height_prior_mm (--height-prior-mm) must be two to four positive std devs (table height "
+                         f"mm, contact offset mm[, block offset across the edge mm[, contact compliance mm/N]]); "
+                         f"got {tuple(prior_mm)}")
+    return tuple(x * 1e-3 for x in hp)
+
+
 def make_controller(cfg: TiltConfig, scenario, cup=None):
     """ControllerParams for the scenario's nominal task and the configured plan."""
     from cupjax.controller import ControllerParams
@@ -163,14 +175,9 @@ def make_controller(cfg: TiltConfig, scenario, cup=None):
     task = make_task(scenario, controller_seal(cfg))
     cup = load_cup_model(cfg.dataset, cfg.k, coords=cfg.cup_coords) if cup is None else cup
     plan = TiltPlan.make(goal_deg=float(cfg.goal_deg), rate_deg=float(cfg.rate_deg))
-    hp = tuple(float(x) for x in cfg.height_prior_mm)
-    if len(hp) not in (2, 3, 4) or not all(x > 0 for x in hp):
-        raise ValueError(f"height_prior_mm must be two to four positive std devs (table height mm, contact "
-                         f"offset mm[, block offset across the edge mm[, contact compliance mm/N]]); got "
-                         f"{cfg.height_prior_mm}")
     return ControllerParams.make(task, cup, plan, estimator=cfg.estimator, finger=cfg.finger, backend=cfg.backend,
                                  init_height=cfg.init_height,
-                                 height_prior=tuple(x * 1e-3 for x in hp))
+                                 height_prior=height_prior_si(cfg.height_prior_mm))
 
 
 class ControllerPolicy:

@@ -64,7 +64,7 @@ def main(
 
     from cupjax import sweep as SW
     from cupjax.controller import ControllerParams
-    from cupjax.experiment import TiltConfig, make_task
+    from cupjax.experiment import TiltConfig, height_prior_si, make_task
     from cupjax.plan import TiltPlan
     from cupjax.rollout import default_cup_model, main_job_scenario, make_episode
 
@@ -85,10 +85,8 @@ def main(
     init_height = TiltConfig().init_height if init_height is None else init_height
     plan = TiltPlan.make(goal_deg=goal_deg, rate_deg=rate_deg)
     hp = TiltConfig().height_prior_mm if height_prior_mm is None else tuple(height_prior_mm)
-    if len(hp) not in (2, 3, 4) or not all(float(x) > 0 for x in hp):
-        raise ValueError(f"--height-prior-mm needs two to four positive std devs (mm, mm, mm, mm/N); got {hp}")
     params = ControllerParams.make(make_task(base), cup, plan, estimator=estimator, backend=backend,
-                                    init_height=init_height, height_prior=tuple(float(x) * 1e-3 for x in hp))
+                                    init_height=init_height, height_prior=height_prior_si(hp))
     from cupjax.sim.mjx_plant import MjxSolver
 
     solver = MjxSolver(mjx_iterations, mjx_ls_iterations, mjx_tolerance)
