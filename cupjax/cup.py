@@ -118,16 +118,34 @@ class CupDataset:
     ``f_z ≈ +V``). ``meta``: JSON-able metadata (source, units of the original file, …),
     carried as static aux data.
 
+    ``slipped_X``, ``slipped_W`` (M, 6) or None: the attempts of a self-supervised collection
+    whose seal broke (``cupjax.sim.collect``): the deformation (m, rad) and the sensed wrench
+    (N, N·m; same frames as ``X``, ``W``) last read before the slip was detected. ``None``:
+    not recorded (datasets collected before slips were stored, the paper's files); an
+    (0, 6) array: recorded, none slipped. They are what :mod:`cupjax.seal_id` identifies the
+    controller's seal from, together with the kept pairs.
+
     Construction validates (see :func:`validate_cup_arrays`); pytree unflattening (inside
     jit/vmap) does not, so traced datasets work.
     """
 
-    __slots__ = ("X", "W", "_meta")
+    __slots__ = ("X", "W", "slipped_X", "slipped_W", "_meta")
 
-    def __init__(self, X: Any, W: Any, meta: Mapping[str, Any] | None = None):
+    def __init__(self, X: Any, W: Any, meta: Mapping[str, Any] | None = None,
+                 slipped_X: Any = None, slipped_W: Any = None):
         X, W = validate_cup_arrays(X, W)
+        if (slipped_X is None) != (slipped_W is None):
+            raise ValueError("CupDataset: slipped_X and slipped_W must be given together (or neither)")
+        if slipped_X is not None:
+            sX = np.asarray(slipped_X, np.float64).reshape(-1, 6) if np.size(slipped_X) == 0 else slipped_X
+            sW = np.asarray(slipped_W, np.float64).reshape(-1, 6) if np.size(slipped_W) == 0 else slipped_W
+            if np.size(sX) or np.size(sW):
+                sX, sW = validate_cup_arrays(sX, sW, what="CupDataset slipped samples")
+            slipped_X, slipped_W = sX, sW
         object.__setattr__(self, "X", X)
         object.__setattr__(self, "W", W)
+        object.__setattr__(self, "slipped_X", slipped_X)
+        object.__setattr__(self, "slipped_W", slipped_W)
         object.__setattr__(self, "_meta", _freeze_meta(meta))
 
     # -- immutability / pytree -------------------------------------------------------
@@ -135,15 +153,22 @@ class CupDataset:
         raise AttributeError("CupDataset is immutable")
 
     def tree_flatten_with_keys(self):
-        return ((jax.tree_util.GetAttrKey("X"), self.X), (jax.tree_util.GetAttrKey("W"), self.W)), self._meta
+        K = jax.tree_util.GetAttrKey
+        return ((K("X"), self.X), (K("W"), self.W), (K("slipped_X"), self.slipped_X),
+                (K("slipped_W"), self.slipped_W)), self._meta
 
     @classmethod
     def tree_unflatten(cls, aux, children):
         obj = object.__new__(cls)
-        object.__setattr__(obj, "X", children[0])
-        object.__setattr__(obj, "W", children[1])
+        for name, c in zip(("X", "W", "slipped_X", "slipped_W"), children):
+            object.__setattr__(obj, name, c)
         object.__setattr__(obj, "_meta", aux)
         return obj
+
+    @property
+    def slips_recorded(self) -> bool:
+        """Whether the dataset records its slipped attempts (``slipped_X`` is not None)."""
+        return self.slipped_X is not None
 
     # -- basics ----------------------------------------------------------------------
     @property
@@ -166,7 +191,7 @@ class CupDataset:
     def subset(self, idx: Any) -> CupDataset:
         """The samples ``idx`` (index array or boolean mask), same metadata."""
         idx = np.asarray(idx)
-        return CupDataset(np.asarray(self.X)[idx], np.asarray(self.W)[idx], self.meta)
+        return CupDataset(np.asarray(self.X)[idx], np.asarray(self.W)[idx], self.meta, self.slipped_X, self.slipped_W)
 
     def folds(self, k: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
         """``k`` shuffled cross-validation splits ``[(train_idx, test_idx), …]``."""
@@ -318,8 +343,12 @@ class CupDataset:
 
         meta = dict(self.meta)
         meta.setdefault("units", {"X": ["m", "m", "m", "rad", "rad", "rad"], "W": ["N", "N", "N", "N·m", "N·m", "N·m"]})
-        return save_arrays(path, {"X": np.asarray(self.X), "W": np.asarray(self.W)}, kind="CupDataset",
-                           meta=meta, overwrite=overwrite)
+        arrays = {"X": np.asarray(self.X), "W": np.asarray(self.W)}
+        if self.slips_recorded:  # orbax cannot store a zero-size array: "none slipped" is the header's
+            meta["slips_recorded"] = True
+            if len(self.slipped_X):
+                arrays.update(slipped_X=np.asarray(self.slipped_X), slipped_W=np.asarray(self.slipped_W))
+        return save_arrays(path, arrays, kind="CupDataset", meta=meta, overwrite=overwrite)
 
     @classmethod
     def load(cls, path: str | Path) -> CupDataset:
@@ -332,7 +361,9 @@ class CupDataset:
 
         arrays, meta = load_arrays(path, kind="CupDataset", required=("X", "W"))
         X, W = validate_cup_arrays(arrays["X"], arrays["W"], what=f"CupDataset checkpoint {path}")
-        return cls(X, W, meta)
+        sX = arrays.get("slipped_X", np.zeros((0, 6)) if meta.get("slips_recorded") else None)
+        sW = arrays.get("slipped_W", np.zeros((0, 6)) if meta.get("slips_recorded") else None)
+        return cls(X, W, meta, sX, sW)
 
 
 # =====================================================================================

@@ -48,6 +48,23 @@ def test_slips_are_detected_and_discarded():
     assert np.max(np.abs(np.asarray(ds.W)[:, 2] - W_true[:, 2])) < 0.1
 
 
+def test_slipped_attempts_are_recorded_just_inside_the_true_seal(tmp_path):
+    """Each slipped attempt keeps the wrench last read 5 ms before the vacuum dropped: one the
+    true seal still held (margin ≥ −noise) close to its boundary; saved and loaded with the pairs."""
+    from cupjax.seal import margin
+    from cupjax.seal_id import contact_wrenches
+
+    weak = Scenario.wood(seal=RingSeal(mu=0.4, vacuum_force=12.0, radius=0.01245, kappa=2.5, length_scale=0.01245))
+    ds, rep = collect_dataset(CollectConfig(samples=3, seed=1, scenario=weak), progress=False)
+    assert rep["slipped"] > 0 and ds.slipped_X.shape == ds.slipped_W.shape == (rep["slipped"], 6)
+    assert rep["slipped_seen_by_vacuum"] == rep["slipped"]
+    m = np.asarray(margin(weak.seal, jnp.asarray(contact_wrenches(ds.slipped_X, ds.slipped_W))))
+    assert np.all(m > -0.3) and np.all(m < 1.5), m  # held (single-reading noise ≈ 0.1 N), near the face
+    ds.save(tmp_path / "ds")
+    back = CupDataset.load(tmp_path / "ds")
+    np.testing.assert_array_equal(back.slipped_W, ds.slipped_W)
+
+
 def test_interrupted_collection_writes_nothing(tmp_path):
     out = tmp_path / "ds"
     old = CupDataset(np.array([[0.0, 0, -0.01, 0, 0, 0]] * 3), np.array([[0.0, 0, -1.0, 0, 0, 0]] * 3))

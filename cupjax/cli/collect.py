@@ -10,7 +10,7 @@ from typing import Annotated
 import numpy as np
 import tyro
 
-SUMMARY = "self-supervised cup dataset collection on the simulated plant; slips detected and discarded"
+SUMMARY = "self-supervised cup dataset collection on the simulated plant; slips detected and recorded apart"
 
 
 def main(
@@ -39,8 +39,9 @@ def main(
 ) -> int:
     """Stick the cup to a calibrated fixed point, command sampled contact-frame displacements,
     record the sensed wrench, detect slips from the neutral-pose wrench before/after each
-    sample (0.35, 0.35, 1.0 N; 0.035, 0.035, 0.02 N·m), re-engage after a slip, discard
-    slipped samples, and save a CupDataset checkpoint (written only when complete)."""
+    sample (0.35, 0.35, 1.0 N; 0.035, 0.035, 0.02 N·m), re-engage after a slip, keep
+    slipped attempts apart (their last wrench before the vacuum dropped: the seal's far side,
+    docs/seal.md), and save a CupDataset checkpoint (written only when complete)."""
     from cupjax.sim.collect import CollectConfig, collect_parallel
     from cupjax.sim.scene import Scenario
 
@@ -78,6 +79,6 @@ def main(
         print(_json.dumps(rep, indent=1))
     else:
         print(f"collected {rep['accepted']} samples in {rep['attempts']} attempts: {rep['slipped']} slipped "
-              f"(discarded), {rep['missed']} undetected seal breaks kept, {rep['false_alarms']} false alarms; "
+              f"(recorded apart), {rep['missed']} undetected seal breaks kept, {rep['false_alarms']} false alarms; "
               f"{rep['sim_time_s']:.0f} s simulated in {rep['wall_s']:.0f} s; saved {outp}")
     return 0

@@ -11,10 +11,20 @@ replaced by a fixed body carrying the contact frame C').  For each sample the ro
 
 A slip is declared when the neutral wrench after the sample differs from the one before
 by more than the thresholds (0.35, 0.35, 1.0 N; 0.035, 0.035, 0.02 N·m, per axis, in C);
-the sample is discarded and the cup re-engaged (vacuum off, back to neutral, vacuum on).
+the sample is discarded from the pairs and the cup re-engaged (vacuum off, back to neutral,
+vacuum on).
 What is stored is what the robot knows: ``X = X_cmd`` (the *commanded* deformation) and
 ``W = Ad*(g_hc⁻¹) · W_flange`` (the averaged sensor wrench carried to the cup frame C;
-``docs/conventions.md``).  Nothing is saved until the collection has finished, and the
+``docs/conventions.md``).  A slipped attempt is kept too, apart (``CupDataset.slipped_X``,
+``slipped_W``): the robot reads its wrist sensor, pose feedback and vacuum sensor all along
+the attempt, and stores the deformation (from the pose feedback and the calibrated C') and
+the single sensed wrench (in C) of the last reading taken at least ``SLIP_LOOKBACK`` s
+before the vacuum reading first fell below ``SLIP_PRESSURE`` of its value at the start of
+the attempt — the wrench the seal still held just before it broke (the pressure falls
+5 % about 1 ms after a break, 25× its noise, so that reading is before the break).  A slip
+the vacuum did not see (declared from the wrench alone) stores the commanded X and its
+averaged W.  Reading the sensors changes nothing in the simulation, so the kept pairs are
+those of a collection that does not record slips.  Nothing is saved until the collection has finished, and the
 ``CupDataset`` checkpoint is written atomically, so an interrupted run leaves no corrupt
 checkpoint.
 """
@@ -32,10 +42,14 @@ from cupjax.sim.plant import MujocoPlant
 from cupjax.sim.scene import Scenario
 
 __all__ = ["CollectConfig", "collect_dataset", "collect_parallel", "worker_seeds", "sample_deformations",
-           "SLIP_THRESHOLDS"]
+           "SLIP_THRESHOLDS", "SLIP_PRESSURE", "SLIP_LOOKBACK"]
 
 #: slip thresholds on the neutral-pose wrench change (N, N, N, N·m, N·m, N·m)
 SLIP_THRESHOLDS = np.array([0.35, 0.35, 1.0, 0.035, 0.035, 0.02])
+#: a vacuum reading below this fraction of the attempt's starting reading marks a seal loss (–)
+SLIP_PRESSURE = 0.95
+#: the slipped record is the last sensor reading at least this long before that mark (s)
+SLIP_LOOKBACK = 0.005
 
 
 @dataclass(frozen=True)
@@ -156,6 +170,42 @@ class _Rig:
         self._pose_fn = self._make_pose_fn(self.g_c1, L)
         self.neutral = np.array([0.0, 0.0, cfg.neutral_z, 0.0, 0.0, 0.0])
         self._X = self.neutral.copy()
+        self.trace: list = []  # this attempt's readings: (t (s), flange pose, W in C (N, N·m), pressure (Pa))
+        self._pose = None
+
+    def watch(self, w_flange=None) -> None:
+        """Log the robot's latest readings (pose feedback, wrist wrench, vacuum) into ``trace``."""
+        p = self.plant
+        s = p.robot.read()
+        if s is not None:
+            self._pose = (np.asarray(s.pose_p, float), np.asarray(s.pose_q, float))
+        if w_flange is None:
+            r = p.ft.read()
+            if r is None:
+                return
+            w_flange = r.wrench
+        v = p.vacuum.read()
+        self.trace.append((p.time, self._pose, self.Ad_ch @ np.asarray(w_flange, float), float(v.pressure_pa)))
+
+    def deformation_from_pose(self, pose) -> np.ndarray:
+        """X (m, rad) of the calibrated C' in the cup frame C of a flange pose ``(p, q)``."""
+        g_h = spatial.pose_from_quat(pose[0], pose[1])
+        g_c = spatial.pose_compose(g_h, spatial.Pose(np.eye(3), np.array([0.0, 0.0, self.L])))
+        return np.asarray(spatial.deformation(g_c, self.g_c1))
+
+    def slip_record(self, X_cmd, W) -> tuple[np.ndarray, np.ndarray, bool]:
+        """(X, W, seen by the vacuum) of a slipped attempt from ``trace`` (module docstring)."""
+        if not self.trace:
+            return np.asarray(X_cmd, float), np.asarray(W, float), False
+        p0 = self.trace[0][3]
+        low = [i for i, e in enumerate(self.trace) if e[3] < SLIP_PRESSURE * p0]
+        if low:
+            t_mark = self.trace[low[0]][0]
+            before = [e for e in self.trace if e[0] <= t_mark - SLIP_LOOKBACK and e[1] is not None]
+            if before:
+                e = before[-1]
+                return self.deformation_from_pose(e[1]), e[2], True
+        return np.asarray(X_cmd, float), np.asarray(W, float), False
 
     def flange_pose(self, X):
         """Flange (p (m), q w-first) realising deformation X at the calibrated C' (jitted)."""
@@ -184,8 +234,12 @@ class _Rig:
         for s in np.arange(1, n + 1) / n:
             self.plant.robot.command(*self.flange_pose(self._X + s * d))
             self.plant.advance(sc.robot_dt)
+            self.watch()
         self._X = X
-        self.plant.advance(cfg.arrive)
+        for _ in range(int(round(cfg.arrive / sc.robot_dt))):
+            self.plant.advance(sc.robot_dt)
+            self.watch()
+        self.plant.advance(cfg.arrive - round(cfg.arrive / sc.robot_dt) * sc.robot_dt)
 
     def wrench_C(self) -> np.ndarray:
         sc = self.cfg.scenario
@@ -193,7 +247,9 @@ class _Rig:
         acc = np.zeros(6)
         for _ in range(n):
             self.plant.advance(sc.sensor_dt)
-            acc += self.plant.ft.read().wrench
+            w = self.plant.ft.read().wrench
+            self.watch(w)
+            acc += w
         return self.Ad_ch @ (acc / n)
 
     def reengage(self) -> None:
@@ -219,8 +275,8 @@ def collect_dataset(cfg: CollectConfig, progress: bool = True, on_sample=None):
     rng = np.random.default_rng(int(cfg.seed))
     rig = _Rig(cfg)
     max_attempts = cfg.max_attempts or 3 * cfg.samples + 100
-    Xs, Ws = [], []
-    slipped = true_breaks = missed = false_alarms = attempts = 0
+    Xs, Ws, sXs, sWs = [], [], [], []
+    slipped = true_breaks = missed = false_alarms = attempts = slip_vacuum = 0
     bar = None
     if progress:
         from tqdm import tqdm
@@ -232,6 +288,7 @@ def collect_dataset(cfg: CollectConfig, progress: bool = True, on_sample=None):
         while len(Xs) < cfg.samples and attempts < max_attempts:
             X = sample_deformations(cfg, 1, rng)[0]
             attempts += 1
+            rig.trace = []
             rig.go(X)
             W = rig.wrench_C()
             rig.go(rig.neutral)
@@ -244,6 +301,10 @@ def collect_dataset(cfg: CollectConfig, progress: bool = True, on_sample=None):
             if slip:
                 slipped += 1
                 false_alarms += int(not broke)
+                sx, sw, seen = rig.slip_record(X, W)
+                sXs.append(sx)
+                sWs.append(sw)
+                slip_vacuum += int(seen)
                 rig.reengage()
                 w_before = rig.wrench_C()
                 if bar is not None:
@@ -260,14 +321,16 @@ def collect_dataset(cfg: CollectConfig, progress: bool = True, on_sample=None):
             bar.close()
     if not Xs:
         raise RuntimeError(f"collection produced no samples in {attempts} attempts ({slipped} slipped)")
-    report = dict(accepted=len(Xs), attempts=attempts, slipped=slipped, true_breaks=true_breaks, missed=missed,
+    report = dict(accepted=len(Xs), attempts=attempts, slipped=slipped, slipped_seen_by_vacuum=slip_vacuum,
+                  true_breaks=true_breaks, missed=missed,
                   false_alarms=false_alarms, sim_time_s=round(rig.plant.time, 3),
                   wall_s=round(time.perf_counter() - t0, 2))
     meta = dict(source="cupjax simulated plant, self-supervised collection (cupjax.sim.collect)",
                 seed=int(cfg.seed),
                 config={f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name != "scenario"},
                 scenario=_scenario_meta(sc), report=report)
-    return CupDataset(np.array(Xs), np.array(Ws), meta), report
+    return CupDataset(np.array(Xs), np.array(Ws), meta, np.array(sXs).reshape(-1, 6),
+                      np.array(sWs).reshape(-1, 6)), report
 
 
 def _scenario_meta(sc: Scenario) -> dict:
@@ -295,7 +358,7 @@ def worker_seeds(seed: int, workers: int) -> list[int]:
 def _collect_worker(args):
     cfg, = args
     ds, rep = collect_dataset(cfg, progress=False)
-    return np.asarray(ds.X), np.asarray(ds.W), rep
+    return np.asarray(ds.X), np.asarray(ds.W), rep, np.asarray(ds.slipped_X), np.asarray(ds.slipped_W)
 
 
 def collect_parallel(cfg: CollectConfig, workers: int, progress: bool = True):
@@ -333,7 +396,8 @@ def collect_parallel(cfg: CollectConfig, workers: int, progress: bool = True):
                 bar.update(1)
     if bar is not None:
         bar.close()
-    keys = ("accepted", "attempts", "slipped", "true_breaks", "missed", "false_alarms", "sim_time_s")
+    keys = ("accepted", "attempts", "slipped", "slipped_seen_by_vacuum", "true_breaks", "missed", "false_alarms",
+            "sim_time_s")
     report = {k: sum(r[2][k] for r in results) for k in keys}
     report["sim_time_s"] = round(report["sim_time_s"], 3)
     report["wall_s"] = round(time.perf_counter() - t0, 2)
@@ -345,4 +409,6 @@ def collect_parallel(cfg: CollectConfig, workers: int, progress: bool = True):
                 scenario=_scenario_meta(sc), report=report)
     X = np.concatenate([r[0] for r in results])
     W = np.concatenate([r[1] for r in results])
-    return CupDataset(X, W, meta), report
+    sX = np.concatenate([r[3] for r in results]).reshape(-1, 6)
+    sW = np.concatenate([r[4] for r in results]).reshape(-1, 6)
+    return CupDataset(X, W, meta, sX, sW), report
