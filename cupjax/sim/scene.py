@@ -35,6 +35,7 @@ __all__ = [
     "build_mjcf",
     "build_model",
     "R_CONTACT",
+    "PAPER_CUP_SEAL",
 ]
 
 #: rotation of the contact frame C' in the object frame on the top face (z into the object)
@@ -49,6 +50,13 @@ def _true_ring_seal() -> RingSeal:
     # μ = 0.8 gives |f_x| ≤ 5.5 N at zero push (the paper's box bound, 4.5 N, lies inside);
     # κ = 5.5 N gives |τ_x,y| ≤ π r κ / √2 = 0.152 N·m, enough for > 40° of bending.
     return RingSeal(mu=0.8, vacuum_force=12.0, radius=0.01245, kappa=5.5, length_scale=0.01245)
+
+
+#: The plant seal chosen for the real-cup law (docs/plant.md §Seal against the real samples): the
+#: tightest ring holding all 1357 kept real calibration samples (``scripts/plant_seal.py``:
+#: μ 0.3013, V 29.42 N, κ 2.026 N at r = 12.45 mm), rounded outward.  V = 12 N cannot hold them:
+#: 28 pull 12.3–18.8 N.
+PAPER_CUP_SEAL = RingSeal(mu=0.31, vacuum_force=30.0, radius=0.01245, kappa=2.1, length_scale=0.01245)
 
 
 @dataclass(frozen=True)
