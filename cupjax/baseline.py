@@ -336,7 +336,7 @@ def run_open_loop(cfg, progress: bool = False, cup=None, weights: BaselineWeight
     t_wall = time.perf_counter()
     weights = BaselineWeights() if weights is None else weights
     sc = make_scenario(cfg)
-    task = make_task(sc, controller_seal(cfg))
+    task = make_task(sc, controller_seal(cfg), seal_data=cfg.seal_data, dataset=cfg.dataset)
     cup = load_cup_model(cfg.dataset, cfg.k, coords=cfg.cup_coords) if cup is None else cup
     plan = TiltPlan.make(goal_deg=float(cfg.goal_deg), rate_deg=float(cfg.rate_deg))
     fn, compile_s = _compiled_planner(task, cup, plan, weights)

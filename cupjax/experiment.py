@@ -25,7 +25,7 @@ from typing import Any, Literal
 import numpy as np
 
 __all__ = ["TiltConfig", "TiltResult", "ControllerPolicy", "make_scenario", "make_task", "make_controller", "height_prior_si",
-           "controller_seal",
+           "controller_seal", "identified_seal", "default_seal_dataset_path",
            "run_tilt", "plot_tilt", "plot_tilt_seeds", "plot_wrench_conditions"]
 
 
@@ -48,10 +48,15 @@ class TiltConfig:
         2–3× more accurate held out, and it is what tilts the metal block within 1°,
         docs/results.md) or "physical" (the paper's fit on the measured W; better on the
         paper's hardware calibration data, docs/cup_model.md).
-    seal: the controller's seal constraints: "box" (the paper's published bounds), "ring"
-        (Dex-Net ring model with the plant cup's identified parameters) or "auto" (box for the
-        wooden cube; ring for the metal block, which only the ring's push-for-shear allowance
-        can tilt: see docs/results.md §Metal block).
+    seal: the controller's seal constraints: "box" (per-axis bounds) or "ring" (Dex-Net ring
+        model), each **identified** from the kept and slipped samples of the seal dataset
+        (``cupjax.seal_id``, docs/seal.md; never the plant's seal); "paper" (the paper's
+        published box, ``cupjax.seal.PAPER_BOX``); or "auto" (box for the wooden cube; ring for
+        the metal block, which only the ring's push-for-shear allowance can tilt: see
+        docs/results.md §Metal block).
+    seal_data: the collection (CupDataset checkpoint with a slip record) the seal is identified
+        from; default: the cup dataset if it records its slips, else the shipped
+        ``data/seal_dataset`` (a collection of the same plant with its slips).
     init_height: what the controller does with height errors: "observe" (default: the
         online height observer, ``controller.height_update``: table height, contact offset and
         compliance along the face normal, block offset across the pivot edge), "off" (the paper's method),
@@ -84,6 +89,7 @@ class TiltConfig:
     cup_coords: str = "conjugate"
     plant_contact: str = "sticky"
     seal: str = "auto"
+    seal_data: str | None = None
     init_height: str = "observe"
     height_prior_mm: tuple = (2.0, 4.0, 0.5, 0.5)
 
@@ -115,17 +121,25 @@ def make_scenario(cfg: TiltConfig):
     raise ValueError(f"block must be 'wood' or 'metal', got {cfg.block!r}")
 
 
-def make_task(scenario, seal: str = "box"):
-    """The controller's task: the scenario's *nominal* values only (no errors).
+def make_task(scenario, seal="paper", seal_data: str | Path | None = None, dataset: str | Path | None = None):
+    """The controller's task: the scenario's *nominal* values only (no errors, no plant seal).
 
-    seal: "box" (the paper's bounds, :data:`cupjax.seal.PAPER_BOX`) or "ring" (the ring model
-    with the scenario cup's seal parameters, i.e. a seal identified on this cup)."""
+    seal: "paper" (the paper's published bounds, :data:`cupjax.seal.PAPER_BOX`), "box" or
+    "ring" (identified from a collection's kept and slipped samples, :func:`identified_seal`
+    with ``seal_data`` / ``dataset``), or a ``BoxSeal`` / ``RingSeal`` to use as given."""
+    from cupjax.seal import PAPER_BOX, BoxSeal, RingSeal
     from cupjax.task import box_task
 
-    if seal not in ("box", "ring"):
-        raise ValueError(f"seal must be 'box' or 'ring', got {seal!r}")
+    if isinstance(seal, (BoxSeal, RingSeal)):
+        model = seal
+    elif seal == "paper":
+        model = PAPER_BOX
+    elif seal in ("box", "ring"):
+        model = identified_seal(seal, seal_data=seal_data, dataset=dataset).seal
+    else:
+        raise ValueError(f"seal must be 'paper', 'box', 'ring' or a BoxSeal/RingSeal, got {seal!r}")
     return box_task(
-        seal=scenario.seal if seal == "ring" else None,
+        seal=model,
         mass=float(scenario.mass),
         half_sizes=tuple(float(x) for x in scenario.half_size),
         cup_position=tuple(float(x) for x in scenario.contact_position),
@@ -151,9 +165,43 @@ def controller_seal(cfg: TiltConfig) -> str:
     """The seal model the controller uses for ``cfg`` ("auto" resolved)."""
     if cfg.seal == "auto":
         return "ring" if cfg.block == "metal" else "box"
-    if cfg.seal not in ("box", "ring"):
-        raise ValueError(f"seal must be 'auto', 'box' or 'ring', got {cfg.seal!r}")
+    if cfg.seal not in ("box", "ring", "paper"):
+        raise ValueError(f"seal must be 'auto', 'box', 'ring' or 'paper', got {cfg.seal!r}")
     return cfg.seal
+
+
+def default_seal_dataset_path() -> Path:
+    """The shipped collection with a slip record (``<repo>/data/seal_dataset``, data/README.md)."""
+    from cupjax.sim import default_dataset_path
+
+    return default_dataset_path().parent / "seal_dataset"
+
+
+_SEAL_CACHE: dict = {}
+
+
+def identified_seal(model: str, seal_data: str | Path | None = None, dataset: str | Path | None = None):
+    """The controller's seal of family ``model`` ("box" / "ring") identified by
+    :func:`cupjax.seal_id.identify` from a collection's kept and slipped samples: ``seal_data``
+    if given, else the cup ``dataset`` (default: the shipped one) if it records its slips, else
+    the shipped ``data/seal_dataset``.  Cached per (checkpoint, model) in this process."""
+    from cupjax import seal_id
+    from cupjax.cup import CupDataset
+    from cupjax.sim import default_dataset_path
+
+    if seal_data is not None:
+        path = Path(seal_data)
+    else:
+        path = Path(dataset) if dataset else default_dataset_path()
+        if path.exists() and not CupDataset.load(path).slips_recorded:
+            path = default_seal_dataset_path()
+    if not path.exists():
+        raise FileNotFoundError(f"seal dataset {path} not found; collect one with `cupjax collect --out {path}` "
+                                f"or pass --seal-data")
+    key = (str(path.resolve()), path.stat().st_mtime, model)
+    if key not in _SEAL_CACHE:
+        _SEAL_CACHE[key] = seal_id.identify(CupDataset.load(path), model)
+    return _SEAL_CACHE[key]
 
 
 def height_prior_si(prior_mm) -> tuple[float, ...]:
@@ -172,7 +220,7 @@ def make_controller(cfg: TiltConfig, scenario, cup=None):
     from cupjax.controller import ControllerParams
     from cupjax.plan import TiltPlan
 
-    task = make_task(scenario, controller_seal(cfg))
+    task = make_task(scenario, controller_seal(cfg), seal_data=cfg.seal_data, dataset=cfg.dataset)
     cup = load_cup_model(cfg.dataset, cfg.k, coords=cfg.cup_coords) if cup is None else cup
     plan = TiltPlan.make(goal_deg=float(cfg.goal_deg), rate_deg=float(cfg.rate_deg))
     return ControllerParams.make(task, cup, plan, estimator=cfg.estimator, finger=cfg.finger, backend=cfg.backend,

@@ -19,10 +19,15 @@ travel before the break, model mismatch)::
     −log L(θ, σ) = −Σ_kept log Φ(m(θ, λ_i)/σ) − Σ_slipped log Φ(−m(θ, λ_j)/σ)
 
 θ and σ are fitted together (Powell's method on log parameters, from the smallest member of
-the family that holds every kept wrench), σ floored at ``sigma_floor``.  Then the fitted
-polytope is **shrunk** by ``δ = margin_sigmas·σ̂`` (N) on every face (:func:`shrink`): at
-δ = 2σ̂ the fitted model gives a wrench on the shrunk boundary a ``Φ(−2) = 2.3 %`` chance
-of slipping.  The controller's QP keeps its own ``ControlWeights.seal_margin`` from that
+the family that holds every kept wrench), σ floored at ``sigma_floor``.  A face no slip
+bounds stays at the kept wrenches' extreme (box: every bound clipped to the kept range;
+ring: κ without bending slips).  Then the faces the slips locate (the nearest face of some
+slipped record) are **shrunk** by ``MARGIN_SE`` = 2 standard errors of their position (N;
+from ``N_BOOT`` bootstrap refits, :func:`shrink`): the controller's face then lies inside
+the true one with about 98 % confidence (one-sided, normal); the other faces sit at a wrench
+the seal held.  (σ̂ says how blurred the boundary is, the family's misfit included; the
+standard error how well the data locate it: the shrink is about the latter.)  The
+controller's QP keeps its own ``ControlWeights.seal_margin`` from that
 shrunk polytope for the error of its predicted wrench.  The derivation and the measured
 fits are in ``docs/seal.md``.
 
@@ -49,7 +54,9 @@ from cupjax.seal import BoxSeal, RingSeal
 
 __all__ = [
     "CUP_RADIUS",
-    "MARGIN_SIGMAS",
+    "MARGIN_SE",
+    "N_BOOT",
+    "face_offsets",
     "SIGMA_FLOOR",
     "IdentifiedSeal",
     "contact_wrenches",
@@ -68,8 +75,11 @@ CUP_RADIUS = 0.01245
 #: σ is floored at the wrist sensor's single-reading noise in the margin metric (N): 0.04 N on
 #: the forces, 1.4–2·10⁻³ N·m on the bending torques = 0.11–0.16 N at ℓ = r (docs/plant.md §6)
 SIGMA_FLOOR = 0.1
-#: the shrink δ = MARGIN_SIGMAS·σ̂: a 2.3 % slip chance on the shrunk boundary under the fitted model
-MARGIN_SIGMAS = 2.0
+#: each face the slips locate is shrunk by MARGIN_SE bootstrap standard errors of its position
+MARGIN_SE = 2.0
+#: bootstrap resamples (kept and slipped resampled apart) for those standard errors, and their seed
+N_BOOT = 20
+BOOT_SEED = 0
 
 
 @dataclass(frozen=True)
@@ -77,15 +87,17 @@ class IdentifiedSeal:
     """The result of :func:`identify`.
 
     seal: the controller's seal (the fit shrunk by ``delta``); fit: the maximum-likelihood
-    polytope; sigma (N): the fitted boundary spread; delta (N): the shrink; report: counts
-    (kept, slipped, kept outside the fit / the shrunk seal, slipped inside them) and the
-    negative log-likelihood.
+    polytope; sigma (N): the fitted boundary spread; delta (N, one per face of
+    :func:`cupjax.seal.constraints`): the shrink, ``MARGIN_SE`` bootstrap standard errors of
+    the face's position on the faces the slips locate, 0 on the others; report: counts (kept,
+    slipped, kept outside the fit / the shrunk seal, slipped inside them), the shrunk faces,
+    the standard errors and the negative log-likelihood.
     """
 
     seal: BoxSeal | RingSeal
     fit: BoxSeal | RingSeal
     sigma: float
-    delta: float
+    delta: tuple
     report: dict = field(default_factory=dict)
 
 
@@ -221,8 +233,10 @@ def fit_box(lam_kept, lam_slip, length_scale: float = CUP_RADIUS, sigma_floor: f
     return box, float(sigma_floor + np.exp(z[12])), float(f(jnp.asarray(z)))
 
 
-def shrink(seal, delta: float):
-    """The seal with every face moved inward by ``delta`` (N, in the margin metric) or more.
+def shrink(seal, delta, faces=None):
+    """The seal with every face (or those of ``faces``, a boolean mask over the rows of
+    :func:`cupjax.seal.constraints`) moved inward by ``delta`` (N, in the margin metric; a
+    number or one per face) or more.
 
     Box: ``ub − δ·s``, ``lb + δ·s`` (s = 1 on forces, ℓ on torques). Ring (ℓ = r): the friction
     and torsion faces are at distance ``μ(V + f_z)/√(3 + μ²)`` (the same expression for both
@@ -230,14 +244,18 @@ def shrink(seal, delta: float):
     ``δ√(3 + μ²)/μ > δ``; the bending faces are at distance ``πκ/√2 − |τ_x,y|/r``, so
     ``κ ← κ − √2 δ/π``.
     Raises ``ValueError`` when the shrink leaves no polytope (a bound would cross zero)."""
-    d = float(delta)
-    if d < 0:
-        raise ValueError(f"shrink: delta must be ≥ 0 N, got {d}")
+    n_faces = 12 if isinstance(seal, BoxSeal) else 11
+    dv = np.broadcast_to(np.asarray(delta, float), (n_faces,)).copy()
+    if np.any(dv < 0) or not np.all(np.isfinite(dv)):
+        raise ValueError(f"shrink: delta must be finite and ≥ 0 N, got {delta}")
+    if faces is not None:
+        dv = dv * np.asarray(faces, bool).reshape(n_faces)
+    d = float(dv.max())
     if isinstance(seal, BoxSeal):
         ell = float(seal.length_scale)
         s = np.r_[1.0, 1.0, 1.0, ell, ell, ell]
-        ub = np.asarray(seal.ub, float) - d * s
-        lb = np.asarray(seal.lb, float) + d * s
+        ub = np.asarray(seal.ub, float) - dv[:6] * s
+        lb = np.asarray(seal.lb, float) + dv[6:] * s
         if np.any(ub <= 0) or np.any(lb >= 0):
             raise ValueError(f"shrink: a margin of {d:.3g} N leaves no box around zero (ub {ub}, lb {lb})")
         return BoxSeal(lb=jnp.asarray(lb), ub=jnp.asarray(ub), length_scale=ell)
@@ -245,8 +263,9 @@ def shrink(seal, delta: float):
         mu, V, kap = float(seal.mu), float(seal.vacuum_force), float(seal.kappa)
         if abs(float(seal.length_scale) - float(seal.radius)) > 1e-12:
             raise ValueError("shrink: a ring seal must have length_scale = radius")
-        V2 = V - d * math.sqrt(3.0 + mu * mu) / mu
-        k2 = kap - math.sqrt(2.0) * d / math.pi
+        # V carries the friction, torsion and pull faces (rows 0–5, 10), κ the bending ones (6–9)
+        V2 = V - max(float(dv[:6].max()) * math.sqrt(3.0 + mu * mu) / mu, float(dv[10]))
+        k2 = kap - math.sqrt(2.0) * float(dv[6:10].max()) / math.pi
         if V2 <= 0 or k2 <= 0:
             raise ValueError(f"shrink: a margin of {d:.3g} N leaves no ring (V {V2:.3g} N, κ {k2:.3g} N)")
         return RingSeal(mu=mu, vacuum_force=V2, radius=float(seal.radius), kappa=k2, length_scale=float(seal.radius))
@@ -259,24 +278,44 @@ def _counts(seal, lk, ls) -> dict:
     return dict(kept_outside=int(np.sum(mk < 0)), slipped_inside=int(np.sum(ms >= 0)))
 
 
+def face_offsets(seal) -> np.ndarray:
+    """Distance (N, margin metric) of each face of :func:`cupjax.seal.constraints` from zero wrench."""
+    return np.asarray(_seal.constraints(seal)[1])
+
+
 def identify(dataset, model: str = "ring", radius: float = CUP_RADIUS, sigma_floor: float = SIGMA_FLOOR,
-             margin_sigmas: float = MARGIN_SIGMAS) -> IdentifiedSeal:
+             margin_se: float = MARGIN_SE, n_boot: int = N_BOOT, seed: int = BOOT_SEED) -> IdentifiedSeal:
     """The controller's seal of family ``model`` ("ring" or "box") identified from a
     :class:`~cupjax.cup.CupDataset` with a slip record (module docstring): the maximum-
-    likelihood polytope shrunk by ``margin_sigmas·σ̂``.  radius (m): the cup's catalogue lip
-    radius (also the torque length scale ℓ); sigma_floor (N); margin_sigmas (–)."""
+    likelihood polytope with each face the slips locate shrunk by ``margin_se`` standard errors
+    of its position (``n_boot`` bootstrap refits, kept and slipped samples resampled apart,
+    seed ``seed``).  radius (m): the cup's catalogue lip radius (also the torque length scale
+    ℓ); sigma_floor (N); margin_se (–)."""
     if model not in ("ring", "box"):
         raise ValueError(f"seal model must be 'ring' or 'box', got {model!r}")
     lk, ls = seal_samples(dataset)
     if len(ls) == 0:
         raise ValueError(f"{dataset!r} recorded no slipped attempt: with nothing on the far side of the boundary "
                          "its seal cannot be identified (collect with larger deformations)")
-    fit, sigma, nll = (fit_ring if model == "ring" else fit_box)(lk, ls, radius, sigma_floor)
-    delta = float(margin_sigmas) * sigma
+    fitter = fit_ring if model == "ring" else fit_box
+    fit, sigma, nll = fitter(lk, ls, radius, sigma_floor)
+    rng = np.random.default_rng(int(seed))
+    boots = [face_offsets(fitter(lk[rng.integers(0, len(lk), len(lk))], ls[rng.integers(0, len(ls), len(ls))],
+                                 radius, sigma_floor)[0]) for _ in range(int(n_boot))]
+    se = np.std(np.array(boots), axis=0, ddof=1) if int(n_boot) > 1 else np.zeros_like(face_offsets(fit))
+    # the faces the slips locate (nearest face of some slipped record) carry the boundary's
+    # uncertainty and are shrunk; a face no slip is near sits at the kept wrenches' extreme
+    # (a wrench the seal held) and stays
+    near = np.argmin(np.asarray(_seal.face_margins(fit, jnp.asarray(ls))), -1)
+    faces = np.zeros(12 if model == "box" else 11, bool)
+    faces[near] = True
+    delta = float(margin_se) * se * faces
     sealed = shrink(fit, delta)
     rep = dict(model=model, kept=len(lk), slipped=len(ls), neg_log_likelihood=nll,
+               shrunk_faces=[int(i) for i in np.nonzero(faces)[0]], face_se_N=se.round(5).tolist(),
                fit=_counts(fit, lk, ls), shrunk=_counts(sealed, lk, ls))
-    return IdentifiedSeal(seal=sealed, fit=fit, sigma=float(sigma), delta=delta, report=rep)
+    return IdentifiedSeal(seal=sealed, fit=fit, sigma=float(sigma), delta=tuple(float(x) for x in delta),
+                          report=rep)
 
 
 def tightest_ring(lam, radius: float = CUP_RADIUS, vacuum_force: float | None = None,

@@ -66,6 +66,7 @@ def test_metal_preload_target_is_a_recorded_sample_that_tips_the_block():
 
     cfg = TiltConfig(block="metal")
     assert controller_seal(cfg) == "ring" and controller_seal(TiltConfig()) == "box"
+    assert controller_seal(TiltConfig(seal="paper")) == "paper"
     with pytest.raises(ValueError, match="seal"):
         controller_seal(TiltConfig(seal="square"))
     sc = make_scenario(cfg)
@@ -85,7 +86,7 @@ def test_metal_preload_target_is_a_recorded_sample_that_tips_the_block():
     t = np.asarray(task.oc_R) @ np.asarray(lam_c[3:])
     assert np.cross(r, f)[1] + t[1] >= 0.978 * 9.81 * 0.02725 - 1e-9
     # with the paper's box no sample qualifies: the fallback is the static QP equilibrium
-    lam_b, X_b = C.preload_target(make_task(sc, "box"), cup, ControlWeights())
+    lam_b, X_b = C.preload_target(make_task(sc, "paper"), cup, ControlWeights())
     assert np.min(np.linalg.norm(np.asarray(cup.X) - np.asarray(X_b), axis=1)) > 0
     assert np.all(np.isfinite(np.asarray(lam_b)))
 

@@ -3,8 +3,6 @@ the slip record of a dataset, and the real calibration samples against the plant
 
 from __future__ import annotations
 
-import math
-
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -105,12 +103,16 @@ def test_dataset_slip_record_round_trip_and_old_datasets(tmp_path):
 
 
 def test_identify_on_a_synthetic_collection():
-    """identify() = fit, then shrink by MARGIN_SIGMAS·σ̂; the shrunk seal is inside the fit."""
+    """identify() = fit, then shrink the faces the slips locate by MARGIN_SE bootstrap errors."""
     kept, slipped = _labelled(TRUE, band=0.5)
     # a dataset whose W maps to these λ at X = 0: T_c = −I, λ = −W
     ds = CupDataset(np.zeros((len(kept), 6)), -kept, slipped_X=np.zeros((len(slipped), 6)), slipped_W=-slipped)
     out = S.identify(ds, "ring")
-    assert math.isclose(out.delta, S.MARGIN_SIGMAS * out.sigma)
+    d = np.asarray(out.delta)
+    on = out.report["shrunk_faces"]
+    assert d.shape == (11,) and np.all(d >= 0) and np.all(np.delete(d, on) == 0)
+    np.testing.assert_allclose(d[on], S.MARGIN_SE * np.asarray(out.report["face_se_N"])[on])
+    assert 0 < np.max(d) < 0.5  # 1500 kept, 300 slipped: the faces are located to a fraction of a newton
     assert float(out.seal.vacuum_force) < float(out.fit.vacuum_force)
     assert out.report["kept"] == len(kept) and out.report["slipped"] == len(slipped)
     assert out.report["shrunk"]["slipped_inside"] <= out.report["fit"]["slipped_inside"]

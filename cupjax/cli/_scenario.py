@@ -29,7 +29,8 @@ class ScenarioArgs:
     ft_lowpass_hz: Annotated[float, tyro.conf.arg(help="wrist sensor's on-board low-pass filter cut-off (Hz; 0 = raw 1 kHz samples)")] = 10.0
     init_height: Annotated[Literal["off", "table", "pad", "observe"], tyro.conf.arg(help="how the controller handles table-height and pad errors: observe (default) = estimate the table height, the contact point's offset along the face normal, the block's horizontal offset across the pivot edge and the contact's compliance along the normal online (SI inside; the JSON's height_estimate_mm reports them in mm, mm, mm, mm/N) by recursive least squares while the block tilts; off = ignore them (the paper's method); table / pad = take the first wrench's height error (mm) once as a table height error (raise block and table) or as a pad on the top face (raise the contact point on the block)")] = "observe"
     height_prior_mm: Annotated[tuple[float, ...], tyro.conf.arg(help="height observer's prior std devs: table height δ (mm), contact offset ε along the face normal (mm), block offset ξ across the pivot edge (mm), contact compliance κ along the normal (mm/N); fewer values drop the last unknowns (two = δ, ε only)")] = (2.0, 4.0, 0.5, 0.5)
-    seal: Annotated[Literal["auto", "box", "ring"], tyro.conf.arg(help="controller's seal limits: box = the paper's bounds (N, N·m), ring = Dex-Net ring with this cup's identified μ, V (N), r (m), κ (N); auto = box for wood, ring for metal")] = "auto"
+    seal: Annotated[Literal["auto", "box", "ring", "paper"], tyro.conf.arg(help="controller's seal limits, identified from the kept and slipped samples of --seal-data (docs/seal.md): box = per-axis bounds (N, N·m), ring = Dex-Net ring μ, V (N), κ (N) at the catalogue lip radius; paper = the paper's published box; auto = box for wood, ring for metal")] = "auto"
+    seal_data: Annotated[Path | None, tyro.conf.arg(help="collection (CupDataset checkpoint with its slips) the seal is identified from; default: --dataset if it records its slips, else the shipped data/seal_dataset")] = None
 
     def config(self, **extra):
         """The :class:`cupjax.experiment.TiltConfig` of these options (+ verb-specific fields)."""
@@ -41,6 +42,7 @@ class ScenarioArgs:
                           stiffness_scale=self.stiffness_scale, friction=self.friction, seed=self.seed,
                           dataset=str(self.dataset) if self.dataset else None, k=self.k,
                           ft_lowpass_hz=self.ft_lowpass_hz, seal=self.seal, init_height=self.init_height,
+                          seal_data=str(self.seal_data) if self.seal_data else None,
                           height_prior_mm=tuple(float(x) for x in self.height_prior_mm), **extra)
 
 
