@@ -8,90 +8,95 @@ jit-compiled, vmap-able, differentiable functions on pytrees, with an imperative
 shell (command line, drivers, files) around them.
 
 SI units inside (m, rad, N, N·m); quaternions w-first; twists and wrenches ordered
-(linear, angular).  See ``docs/conventions.md``.
+(linear, angular).  See ``docs/conventions.md``; the layers are in ``docs/architecture.md``.
 
-The public surface is re-exported here lazily (importing ``cupjax`` does not import
-MuJoCo or jaxopt until a name that needs them is used).
+Importing cupjax changes no global state.  Call :func:`configure` (float64, compile cache)
+before the first computation, as the command line and the tests do.
 """
 
-from __future__ import annotations
+from cupjax import paths, types
+from cupjax._version import __version__
+from cupjax.config import configure, low_latency_cpu
+from cupjax.core import (
+    contacts,
+    control,
+    controller,
+    cup,
+    estimate,
+    plan,
+    qp,
+    seal,
+    spatial,
+    system,
+    task,
+)
+from cupjax.core.controller import Command, ControllerParams, Observation
+from cupjax.core.cup import CupDataset, GlobalLinearCup, LocalFit, LocalLinearCup
+from cupjax.core.plan import TiltPlan
+from cupjax.core.qp import QP
+from cupjax.core.seal import BoxSeal, RingSeal
+from cupjax.core.spatial import Pose
+from cupjax.core.system import LinearCup
+from cupjax.core.task import Task, box_task, load_task, load_task_file
+from cupjax.experiments.baseline import plan_open_loop
+from cupjax.experiments.calibrate import calibrate_scenario, fit_cup_model
+from cupjax.experiments.config import TiltConfig, load_cup_model
+from cupjax.experiments.live import make_tilt_policy
+from cupjax.experiments.reference import ReferenceController
+from cupjax.experiments.replay import (
+    HardwareRun,
+    load_bag_run,
+    load_log_run,
+    replay_run,
+)
+from cupjax.experiments.rollout import (
+    episode_scenario,
+    main_job_scenario,
+    make_episode,
+    rollout_batch,
+)
+from cupjax.experiments.sweep import run_sweep
+from cupjax.experiments.tilt import TiltResult, run_tilt
+from cupjax.hw.egm import EGMRobot
+from cupjax.hw.frames import TaskFrameRobot
+from cupjax.hw.loop import LoopConfig, run_loop
+from cupjax.hw.netft import NetFT
+from cupjax.hw.safety import SafetyLimits
+from cupjax.hw.testing import LoopbackRig
+from cupjax.io.datasets import (
+    load_dataset,
+    read_calibration_bags,
+    read_paper_json,
+    save_dataset,
+)
+from cupjax.sim.plant import MujocoPlant
+from cupjax.sim.scene import Scenario
+from cupjax.types import PolicyOutput
 
-import importlib
-from typing import Any
-
-from cupjax._jaxconfig import configure as _configure
-
-_configure()
-
-__version__ = "0.1.0"
-
-# public name -> module that defines it
-_EXPORTS: dict[str, str] = {
+__all__ = [
+    "__version__",
+    "configure",
+    "low_latency_cpu",
+    # modules of the core, and the shared types and paths
+    "contacts", "control", "controller", "cup", "estimate", "plan", "qp", "seal", "spatial", "system", "task",
+    "paths", "types",
     # geometry
-    "Pose": "cupjax.spatial",
-    # cup model
-    "CupDataset": "cupjax.cup",
-    "LocalLinearCup": "cupjax.cup",
-    "GlobalLinearCup": "cupjax.cup",
-    "LocalFit": "cupjax.cup",
+    "Pose",
+    # cup model and its files
+    "CupDataset", "LocalLinearCup", "GlobalLinearCup", "LocalFit",
+    "load_dataset", "save_dataset", "read_paper_json", "read_calibration_bags",
     # estimation and control
-    "Task": "cupjax.task",
-    "load_task": "cupjax.task",
-    "load_task_file": "cupjax.task",
-    "box_task": "cupjax.task",
-    "LinearCup": "cupjax.system",
-    "QP": "cupjax.qp",
-    "TiltPlan": "cupjax.plan",
-    "plan_open_loop": "cupjax.baseline",
-    "ControllerParams": "cupjax.controller",
-    "Observation": "cupjax.controller",
-    "Command": "cupjax.controller",
-    "ReferenceController": "cupjax.reference",
+    "Task", "load_task", "load_task_file", "box_task", "LinearCup", "QP", "TiltPlan",
+    "ControllerParams", "Observation", "Command",
     # seal constraints
-    "BoxSeal": "cupjax.seal",
-    "RingSeal": "cupjax.seal",
+    "BoxSeal", "RingSeal",
     # simulated plant
-    "Scenario": "cupjax.sim.scene",
-    "MujocoPlant": "cupjax.sim.plant",
-    # replay of recorded runs
-    "HardwareRun": "cupjax.replay",
-    "load_bag_run": "cupjax.replay",
-    "load_log_run": "cupjax.replay",
-    "replay_run": "cupjax.replay",
+    "Scenario", "MujocoPlant",
+    # experiments
+    "TiltConfig", "TiltResult", "run_tilt", "load_cup_model", "plan_open_loop", "ReferenceController",
+    "HardwareRun", "load_bag_run", "load_log_run", "replay_run",
+    "rollout_batch", "make_episode", "episode_scenario", "main_job_scenario", "run_sweep",
+    "calibrate_scenario", "fit_cup_model", "make_tilt_policy",
     # hardware shell
-    "run_loop": "cupjax.hw.loop",
-    "PolicyOutput": "cupjax.hw.loop",
-    "LoopConfig": "cupjax.hw.loop",
-    "SafetyLimits": "cupjax.hw.safety",
-    "EGMRobot": "cupjax.hw.egm",
-    "NetFT": "cupjax.hw.netft",
-    "LoopbackRig": "cupjax.hw.fakes",
-    "TaskFrameRobot": "cupjax.hw.frames",
-    "make_tilt_policy": "cupjax.hw.tilt",
-    # closed-loop episodes, sweeps, calibration
-    "rollout_batch": "cupjax.rollout",
-    "make_episode": "cupjax.rollout",
-    "episode_scenario": "cupjax.rollout",
-    "main_job_scenario": "cupjax.rollout",
-    "run_sweep": "cupjax.sweep",
-    "calibrate_scenario": "cupjax.calibrate",
-    "fit_cup_model": "cupjax.calibrate",
-}
-
-__all__ = sorted(_EXPORTS) + ["spatial", "__version__"]
-
-
-def __getattr__(name: str) -> Any:
-    mod = _EXPORTS.get(name)
-    if mod is None:
-        if name in {"spatial", "cup", "seal", "contacts", "system", "qp", "estimate", "control",
-                    "controller", "plan", "baseline", "calibrate", "checkpoint", "sim", "hw", "bags"}:
-            return importlib.import_module(f"cupjax.{name}")
-        raise AttributeError(f"module 'cupjax' has no attribute {name!r}")
-    value = getattr(importlib.import_module(mod), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return __all__
+    "run_loop", "PolicyOutput", "LoopConfig", "SafetyLimits", "EGMRobot", "NetFT", "LoopbackRig", "TaskFrameRobot",
+]

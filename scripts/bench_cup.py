@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from cupjax._jaxconfig import low_latency_cpu
+from cupjax.config import low_latency_cpu
 
 low_latency_cpu()
 
@@ -28,6 +28,8 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from cupjax import CupDataset, LocalLinearCup  # noqa: E402
+from cupjax.config import configure
+from cupjax.io.datasets import read_paper_json
 
 PAPER = Path(__file__).resolve().parents[1].parent / "shared/data/paper-hardware/calibration/cup_calibration.json"
 
@@ -35,7 +37,7 @@ PAPER = Path(__file__).resolve().parents[1].parent / "shared/data/paper-hardware
 def dataset(n: int, seed: int = 0) -> tuple[CupDataset, str]:
     rng = np.random.default_rng(seed)
     if PAPER.exists():
-        base = CupDataset.from_paper_json(PAPER)
+        base = read_paper_json(PAPER)
         i = rng.integers(0, base.n, n)
         X = np.asarray(base.X)[i] + rng.normal(size=(n, 6)) * np.asarray(base.X).std(0) * 0.05
         W = np.asarray(base.W)[i] + rng.normal(size=(n, 6)) * np.asarray(base.W).std(0) * 0.05
@@ -69,6 +71,7 @@ def bench(model: LocalLinearCup, W: np.ndarray, batch: int, seconds: float) -> d
 
 
 def main(argv: list[str] | None = None) -> int:
+    configure()  # float64 and the compile cache (importing cupjax changes no JAX setting)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=10_000, help="dataset size (samples)")
     ap.add_argument("--k", type=int, default=20, help="neighbours (count)")

@@ -38,9 +38,10 @@ import time
 
 import numpy as np
 
-from cupjax.hw.fakes import FakeProcess, LinkFaults, LoopbackRig
+from cupjax.config import configure
 from cupjax.hw.loop import LoopConfig, PolicyOutput, RealClock, circle_policy, run_loop
 from cupjax.hw.safety import FAULTS, SafetyLimits
+from cupjax.hw.testing import FakeProcess, LinkFaults, LoopbackRig
 
 K0 = 100  # injection cycle of the fault runs
 
@@ -66,10 +67,10 @@ def timing_run_tilt(rate_hz: float, cycles: int, *, goal_deg: float = 60.0, tilt
                     origin_m=(0.3, 0.2, 0.1), rt_priority: int | None = None, cup=None,
                     all_threads: bool = True, limits: SafetyLimits | None = None) -> dict:
     """One real-time run of the jitted tilt controller through the plant-driven fakes."""
-    from cupjax.experiment import make_scenario
+    from cupjax.experiments.config import make_scenario
+    from cupjax.experiments.live import flush_links, make_tilt_policy, tilt_config
     from cupjax.hw.frames import TaskFrameRobot
     from cupjax.hw.loop import JaxCompileCounter
-    from cupjax.hw.tilt import flush_links, make_tilt_policy, tilt_config
 
     cfg = tilt_config(rate_hz=rate_hz, goal_deg=goal_deg, tilt_rate_deg_s=tilt_rate_deg_s)
     rig = FakeProcess(robot_rate_hz=250.0, sensor_rate_hz=1000.0, scenario=make_scenario(cfg), base_origin=origin_m,
@@ -221,6 +222,7 @@ def fault_runs(cycles: int = 300) -> list[dict]:
 
 
 def main(argv=None) -> int:
+    configure()  # float64 and the compile cache (importing cupjax changes no JAX setting)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cycles", type=int, default=10_000, help="cycles per timing run (count)")
     ap.add_argument("--fault-cycles", type=int, default=300, help="cycles per fault run (count)")
@@ -242,7 +244,7 @@ def main(argv=None) -> int:
                     help="tilt timing runs: SafetyLimits.robot_gap_cycles (cycles; default 3)")
     args = ap.parse_args(argv)
     if args.policy == "tilt":
-        from cupjax._jaxconfig import low_latency_cpu
+        from cupjax.config import low_latency_cpu
 
         low_latency_cpu()
     out = {"machine": {"python": platform.python_version(), "cpu_count": __import__("os").cpu_count(),
@@ -250,7 +252,7 @@ def main(argv=None) -> int:
            "timing": [], "faults": []}
     cup = None
     if args.policy == "tilt":
-        from cupjax.experiment import load_cup_model
+        from cupjax.experiments.config import load_cup_model
         from cupjax.hw.frames import parse_origin_mm
 
         origin = parse_origin_mm(args.task_origin_mm)

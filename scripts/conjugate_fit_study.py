@@ -24,6 +24,8 @@ import json
 
 import numpy as np
 
+from cupjax.io.datasets import load_dataset
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -37,11 +39,13 @@ def main() -> None:
     import jax
     import jax.numpy as jnp
 
-    import cupjax  # noqa: F401  (x64)
-    from cupjax import system as S
-    from cupjax.cup import CupDataset, spd_geometric_fit
+    import cupjax
 
-    ds = CupDataset.load(a.data)
+    cupjax.configure()  # float64
+    from cupjax.core import system as S
+    from cupjax.core.cup import spd_geometric_fit
+
+    ds = load_dataset(a.data)
     X, W = np.asarray(ds.X), np.asarray(ds.W)
     idx = np.random.default_rng(a.seed).permutation(len(X))
     te, tr = idx[: a.test], idx[a.test:]

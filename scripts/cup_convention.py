@@ -24,8 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from cupjax import CupDataset, LocalLinearCup, spatial
-from cupjax.cup import GlobalLinearCup
+from cupjax import CupDataset, LocalLinearCup
+from cupjax.config import configure
+from cupjax.core import spatial
+from cupjax.core.cup import GlobalLinearCup
+from cupjax.io.datasets import read_paper_json
 
 PAPER = Path(__file__).resolve().parents[1].parent / "shared/data/paper-hardware/calibration/cup_calibration.json"
 U = np.r_[1e3, 1e3, 1e3, 180 / np.pi, 180 / np.pi, 180 / np.pi]
@@ -107,7 +110,7 @@ def cv(X, W, folds, k, seed=0) -> tuple[list[float], list[float]]:
 
 
 def bag_pivots(calibration: Path) -> list[dict]:
-    from cupjax.bags import read_bag
+    from cupjax.io.bags import read_bag
 
     rows = []
     for bag in sorted(calibration.glob("suctioncup_cal_rotation*.bag")):
@@ -124,6 +127,7 @@ def bag_pivots(calibration: Path) -> list[dict]:
 
 
 def main(argv=None) -> int:
+    configure()  # float64 and the compile cache (importing cupjax changes no JAX setting)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=PAPER, help="cup_calibration.json (mm, N·mm)")
     ap.add_argument("--folds", type=int, default=5, help="cross-validation folds (count)")
@@ -134,7 +138,7 @@ def main(argv=None) -> int:
         print(f"{a.data} is absent", file=sys.stderr)
         return 2
     C, Wc, Wr = raw(a.data)
-    ds = CupDataset.from_paper_json(a.data)
+    ds = read_paper_json(a.data)
     X, W = np.asarray(ds.X), np.asarray(ds.W)
     res = {"transform": transform_evidence(C, Wc, Wr), "fz_vs_pz": fz_table(ds), "cv": {}}
     for name, (Xc, Wcand) in candidates(C, Wc, Wr).items():

@@ -1,6 +1,6 @@
 """The height observer against the paper's method under the calibration errors (docs/results.md).
 
-Runs the main job (`cupjax.experiment.run_tilt`, wooden cube, 60° goal) for every condition
+Runs the main job (`cupjax.experiments.tilt.run_tilt`, wooden cube, 60° goal) for every condition
 (table offsets ±1–3 mm, foam pads 4–10 mm, cup stiffness 0.7/1.3, no error), several
 sensor seeds, with ``init_height="observe"`` (the default) and ``"off"`` (the paper's
 method), and prints a markdown table: final angle per seed (truth), max |estimation error|,
@@ -18,6 +18,8 @@ import sys
 
 import numpy as np
 
+from cupjax.config import configure
+
 CONDITIONS = [
     ("no error", {}),
     ("table −3 mm", dict(table_offset_mm=-3.0)), ("table −2 mm", dict(table_offset_mm=-2.0)),
@@ -29,6 +31,7 @@ CONDITIONS = [
 
 
 def main(argv=None) -> int:
+    configure()  # float64 and the compile cache (importing cupjax changes no JAX setting)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="sensor-noise seeds")
     ap.add_argument("--modes", nargs="+", default=["off", "observe"], help="init_height modes to compare")
@@ -36,7 +39,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     from tqdm import tqdm
 
-    from cupjax.experiment import TiltConfig, run_tilt
+    from cupjax.experiments.config import TiltConfig
+    from cupjax.experiments.tilt import run_tilt
 
     rows = []
     bar = tqdm(total=len(CONDITIONS) * len(a.seeds) * len(a.modes), unit="run")

@@ -3,7 +3,7 @@
     python scripts/plant_figures.py [--json]
 
 1. the ground-truth cup law against the paper's real cup data (``cup_calibration.json``,
-   read through ``CupDataset.from_paper_json`` in the project's convention): the true law
+   read through ``read_paper_json`` in the project's convention): the true law
    is evaluated at the real deformations and compared with the real wrenches
    → ``docs/figures/plant_cup_vs_real.png``;
 2. the open-loop 60° pivot tilt on both engines (C vs MJX), and an MJX ``vmap`` over
@@ -17,7 +17,7 @@ import json
 import time
 from pathlib import Path
 
-from cupjax._jaxconfig import low_latency_cpu
+from cupjax.config import low_latency_cpu
 
 low_latency_cpu()
 
@@ -29,7 +29,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-import cupjax  # noqa: E402,F401
+import cupjax  # noqa: E402
+
+cupjax.configure()  # float64
+from cupjax.io.datasets import read_paper_json
 from cupjax.sim import cup_truth as ct  # noqa: E402
 from cupjax.sim import mjx_plant as M  # noqa: E402
 from cupjax.sim.plant import MujocoPlant  # noqa: E402
@@ -41,12 +44,11 @@ FIG = REPO / "docs" / "figures"
 
 
 def cup_vs_real(out: dict) -> None:
-    from cupjax.cup import CupDataset
 
     if not PAPER.exists():
         out["cup_vs_real"] = "paper data absent"
         return
-    ds = CupDataset.from_paper_json(PAPER)
+    ds = read_paper_json(PAPER)
     X, W = np.asarray(ds.X), np.asarray(ds.W)
     P = Scenario.wood().true_cup()
     Wt = np.asarray(jax.jit(jax.vmap(lambda x: ct.tip_wrench(P, x)))(jnp.asarray(X)))

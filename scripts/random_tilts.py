@@ -17,13 +17,17 @@ import sys
 
 import numpy as np
 
+from cupjax.config import configure
+
 
 def main(argv=None) -> int:
+    configure()  # float64 and the compile cache (importing cupjax changes no JAX setting)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=40, help="number of random scenarios")
     ap.add_argument("--seed", type=int, default=0, help="scenario sampling seed")
     a = ap.parse_args(argv)
-    from cupjax.experiment import TiltConfig, run_tilt
+    from cupjax.experiments.config import TiltConfig
+    from cupjax.experiments.tilt import run_tilt
 
     rng = np.random.default_rng(a.seed)
     ok = 0

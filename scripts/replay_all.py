@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cupjax.config import configure
+
 REPO = Path(__file__).resolve().parents[1]
 HW = REPO.parent / "shared" / "data" / "paper-hardware"
 
@@ -39,7 +41,7 @@ def evidence(tf, run) -> dict:
     """Frame facts of one loaded run (numbers for docs/replay.md)."""
     import jax.numpy as jnp
 
-    from cupjax import spatial as sp
+    from cupjax.core import spatial as sp
 
     out = {"dt_median_s": float(np.median(np.diff(run.t))) if run.steps > 1 else None}
     fn = np.percentile(np.linalg.norm(run.wrench[:, :3], axis=1), 90)
@@ -69,7 +71,7 @@ def statics_fit(tf, run) -> dict:
     ``m g (lx sin θ − lz cos θ)``; fit s (mm) by least squares (scale fixed to 1)."""
     import jax.numpy as jnp
 
-    from cupjax import spatial as sp
+    from cupjax.core import spatial as sp
 
     task = tf.task
     m, (lx, _, lz) = float(task.mass), np.asarray(task.half_sizes)
@@ -93,12 +95,13 @@ def statics_fit(tf, run) -> dict:
 
 
 def R_paper_tilt(task, run):
-    from cupjax.replay import paper_tilt
+    from cupjax.experiments.replay import paper_tilt
 
     return paper_tilt(task, run)
 
 
 def main(argv=None) -> int:
+    configure()  # float64 and the compile cache (importing cupjax changes no JAX setting)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=Path, default=HW / "runs", help="folder of the paper's run bags")
     ap.add_argument("--tasks", type=Path, default=HW / "tasks", help="folder of the paper's task JSON files")
@@ -118,13 +121,12 @@ def main(argv=None) -> int:
     if not a.runs.is_dir():
         print(f"replay_all: {a.runs} not found (the paper's hardware data is not present)", file=sys.stderr)
         return 2
+    import jax.numpy as jnp
     from tqdm import tqdm
 
     from cupjax.cli.replay import load_cup
-    import jax.numpy as jnp
-
-    from cupjax.replay import cup_wrench, load_bag_run, replay_run
-    from cupjax.task import load_task_file
+    from cupjax.core.task import load_task_file
+    from cupjax.experiments.replay import cup_wrench, load_bag_run, replay_run
 
     cup = load_cup(a.calibration, a.k)
     bags = sorted(a.runs.glob("*.bag"))

@@ -123,7 +123,7 @@ class Context:
     """Runs (memoised by configuration), the cup model, the progress bar, output places."""
 
     def __init__(self, quick: bool, figures: Path, results: Path, bar=None):
-        from cupjax.experiment import TiltConfig, load_cup_model
+        from cupjax.experiments.config import TiltConfig, load_cup_model
 
         self.quick = quick
         self.figures = figures
@@ -142,8 +142,8 @@ class Context:
         key = (kind, cfg)
         if key in self.memo:
             return self.memo[key]
-        from cupjax.baseline import run_open_loop
-        from cupjax.experiment import run_tilt
+        from cupjax.experiments.baseline import run_open_loop
+        from cupjax.experiments.tilt import run_tilt
 
         if self.bar is not None:
             self.bar.set_postfix_str(f"{kind} {describe(cfg)}"[:60])
@@ -167,7 +167,7 @@ class Context:
 
 def describe(cfg) -> str:
     """Short label of a configuration's non-default fields."""
-    from cupjax.experiment import TiltConfig
+    from cupjax.experiments.config import TiltConfig
 
     d0 = dataclasses.asdict(TiltConfig())
     parts = [f"{k}={v}" for k, v in dataclasses.asdict(cfg).items() if d0[k] != v and k not in ("goal_deg", "settle_steps")]
@@ -241,7 +241,7 @@ def configs_1(ctx):
 
 
 def report_1(ctx, runs):
-    from cupjax.experiment import plot_tilt_seeds
+    from cupjax.experiments.tilt import plot_tilt_seeds
 
     rows, finals, above = [], [], []
     for label, res in runs.items():
@@ -278,7 +278,7 @@ def configs_2(ctx):
 
 
 def report_2(ctx, runs):
-    from cupjax.experiment import plot_tilt
+    from cupjax.experiments.tilt import plot_tilt
 
     rows, finals = [], []
     for label, res in runs.items():
@@ -291,7 +291,7 @@ def report_2(ctx, runs):
     first = tilt_of(next(iter(runs.values()))) if runs else None
     figs = ctx.link(plot_tilt(first, ctx.fig("paper_metal_seed0.png"))) if first is not None and len(first.true_tilt) else ""
     try:
-        from cupjax.experiment import controller_seal
+        from cupjax.experiments.config import controller_seal
 
         seal = f" Controller seal model: `{controller_seal(ctx.cfg(block='metal'))}` (`TiltConfig.seal = {ctx.base.seal!r}`)."
     except ImportError:
@@ -319,7 +319,7 @@ def configs_3(ctx):
 
 
 def report_3(ctx, runs):
-    from cupjax.experiment import WRENCH_LABELS, plot_wrench_conditions
+    from cupjax.experiments.tilt import WRENCH_LABELS, plot_wrench_conditions
 
     rows, finals = [], []
     for label, res in runs.items():
@@ -371,7 +371,7 @@ def configs_4(ctx):
 
 
 def report_4(ctx, runs):
-    from cupjax.experiment import plot_wrench_conditions
+    from cupjax.experiments.tilt import plot_wrench_conditions
 
     goal = ctx.base.goal_deg
     rows, met = [], []
@@ -394,7 +394,7 @@ def report_4(ctx, runs):
                      f"{'yes' if c.get('seal_lost') else 'no'} / {'yes' if op.get('seal_lost') else 'no'}",
                      f2(op.get("offline_s"), " s"), paper])
     lines = [
-        f"Goal {goal:.0f}°, the same plant errors for both; open loop = `cupjax.baseline.run_open_loop`"
+        f"Goal {goal:.0f}°, the same plant errors for both; open loop = `cupjax.experiments.baseline.run_open_loop`"
         " (max-margin wrench plan + cup inversion offline, executed without feedback). Paper (hardware,"
         f" +1 mm world-frame error, the block lifted): closed loop **{PAPER_OPEN['closed']:.0f}°**, open loop"
         f" **{PAPER_OPEN['open']:.0f}°**, put beside our −1 mm (table lower than planned: the direction in which the"
@@ -437,8 +437,8 @@ def configs_5(ctx):
 
 def _paper_logged_final(task_path: Path) -> float | None:
     """The paper's own recorded final estimate (deg) in the matching hardware bag, if present."""
-    from cupjax.replay import load_run, paper_tilt
-    from cupjax.task import load_task_file
+    from cupjax.core.task import load_task_file
+    from cupjax.experiments.replay import load_run, paper_tilt
 
     bag = HW / "runs" / (task_path.stem.replace("task_", "") + ".bag")
     if not bag.exists():
@@ -506,17 +506,17 @@ def point_finger_feasibility(cfgs, cases, cup) -> list[list[dict]]:
     import jax
     import jax.numpy as jnp
 
-    from cupjax import control as Ct
-    from cupjax import qp as Q
-    from cupjax import spatial as sp
-    from cupjax import system as S
-    from cupjax.baseline import object_trajectory
-    from cupjax.experiment import make_controller, make_scenario
-    from cupjax.plan import TiltPlan, tilt_goal
+    from cupjax.core import control as Ct
+    from cupjax.core import qp as Q
+    from cupjax.core import spatial as sp
+    from cupjax.core import system as S
+    from cupjax.core.plan import TiltPlan, tilt_goal
+    from cupjax.experiments.baseline import object_trajectory
+    from cupjax.experiments.config import make_controller, make_scenario
 
     params = [make_controller(dataclasses.replace(c, finger="point"), make_scenario(c), cup=cup) for c in cfgs]
     p0 = params[0]
-    names = ("UNSOLVED", "SOLVED", "DUAL_INFEASIBLE", "PRIMAL_INFEASIBLE", "INVALID")  # cupjax.qp status codes
+    names = ("UNSOLVED", "SOLVED", "DUAL_INFEASIBLE", "PRIMAL_INFEASIBLE", "INVALID")  # cupjax.core.qp status codes
 
     @jax.jit
     def solve(task, weights, phi, press_m):
@@ -553,9 +553,9 @@ def lift_check(cfg, steps: int = 30, dz: float = 2e-3) -> dict:
     up ``dz`` per control period for ``steps`` periods, no feedback."""
     import jax.numpy as jnp
 
-    from cupjax import seal as SE
-    from cupjax import system as S
-    from cupjax.experiment import make_scenario, make_task
+    from cupjax.core import seal as SE
+    from cupjax.core import system as S
+    from cupjax.experiments.config import make_scenario, make_task
     from cupjax.sim import MujocoPlant
 
     sc = make_scenario(cfg)
@@ -746,7 +746,9 @@ def main(argv=None) -> int:
 
     from tqdm import tqdm
 
-    import cupjax  # noqa: F401  (float64)
+    import cupjax
+
+    cupjax.configure()  # float64
 
     ctx = Context(args.quick, args.figures, args.results)
     plans = {n: EXPERIMENTS[n][0](ctx) for n in only}

@@ -1,6 +1,7 @@
 """Test-suite settings: float64, persistent compile cache, low-latency CPU flags.
 
-These must be applied before JAX starts its backend, hence at conftest import.
+These must be applied before JAX starts its backend, hence at conftest import
+(:func:`cupjax.configure`: importing cupjax itself changes no JAX setting).
 """
 
 import os
@@ -13,8 +14,9 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
-import cupjax  # noqa: E402,F401  (applies x64 and the compile cache)
+import cupjax  # noqa: E402
 
+cupjax.configure()  # float64 and the compile cache (CUPJAX_CACHE_DIR above)
 jax.config.update("jax_cpu_enable_async_dispatch", False)
 
 REPO = Path(__file__).resolve().parents[1]

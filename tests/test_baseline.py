@@ -6,13 +6,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cupjax import baseline as B
-from cupjax import qp as Q
-from cupjax import seal as _seal
-from cupjax import spatial as sp
-from cupjax import system as S
-from cupjax.plan import TiltPlan
-from cupjax.task import box_task
+from cupjax.core import qp as Q
+from cupjax.core import seal as _seal
+from cupjax.core import spatial as sp
+from cupjax.core import system as S
+from cupjax.core.plan import TiltPlan
+from cupjax.core.task import box_task
+from cupjax.experiments import baseline as B
 
 OPTS = {"show_progress": False, "abstol": 1e-9, "reltol": 1e-9, "feastol": 1e-9}
 
@@ -142,7 +142,7 @@ def test_object_trajectory_rotates_about_the_pivot_edge():
 
 
 def test_short_open_loop_run_on_the_plant():
-    from cupjax.experiment import TiltConfig
+    from cupjax.experiments.config import TiltConfig
 
     res = B.run_open_loop(TiltConfig(goal_deg=10.0, rate_deg=2.0, settle_steps=0), cup=CUP, n_steps=3)
     s = res.summary()

@@ -6,11 +6,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cupjax import calibrate as CAL
-from cupjax import rollout as R
-from cupjax import spatial
-from cupjax.sim.sensor import NOISE_STD
+from cupjax.core import spatial
+from cupjax.experiments import calibrate as CAL
+from cupjax.experiments import rollout as R
 from cupjax.sim.scene import pivot_tilt_commands
+from cupjax.sim.sensor import NOISE_STD
 
 # the main job's plant (sticky contact, 10 Hz F/T filter), short: 2 ms physics, 20 ms control
 SC = R.main_job_scenario(physics_dt=0.002, control_dt=0.02, sensor_dt=0.002, robot_dt=0.002)

@@ -8,11 +8,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cupjax.cup import CupDataset
-from cupjax.seal import RingSeal
+from cupjax.core.cup import CupDataset
+from cupjax.core.seal import RingSeal
+from cupjax.io.datasets import load_dataset, save_dataset
+from cupjax.paths import shipped_dataset
 from cupjax.sim import cup_truth as ct
-from cupjax.sim import default_dataset_path
-from cupjax.sim.collect import SLIP_THRESHOLDS, CollectConfig, collect_dataset, sample_deformations
+from cupjax.sim.collect import (
+    SLIP_THRESHOLDS,
+    CollectConfig,
+    collect_dataset,
+    sample_deformations,
+)
 from cupjax.sim.scene import Scenario
 from cupjax.sim.sensor import NOISE_STD
 
@@ -51,7 +57,7 @@ def test_slips_are_detected_and_discarded():
 def test_interrupted_collection_writes_nothing(tmp_path):
     out = tmp_path / "ds"
     old = CupDataset(np.array([[0.0, 0, -0.01, 0, 0, 0]] * 3), np.array([[0.0, 0, -1.0, 0, 0, 0]] * 3))
-    old.save(out)
+    save_dataset(old, out)
 
     def boom(i, X, W):
         if i == 3:
@@ -59,8 +65,8 @@ def test_interrupted_collection_writes_nothing(tmp_path):
 
     with pytest.raises(KeyboardInterrupt):
         ds, _ = collect_dataset(CollectConfig(samples=50, seed=0), progress=False, on_sample=boom)
-        ds.save(out)  # never reached
-    again = CupDataset.load(out)  # the previous checkpoint is untouched
+        save_dataset(ds, out)  # never reached
+    again = load_dataset(out)  # the previous checkpoint is untouched
     np.testing.assert_array_equal(np.asarray(again.X), np.asarray(old.X))
 
 
@@ -71,7 +77,7 @@ def test_cli_collect_json(tmp_path, capsys):
     assert main(samples=4, out=str(out), seed=2, json=True) == 0
     rep = json.loads(capsys.readouterr().out)
     assert rep["accepted"] == 4 and rep["out"] == str(out)
-    assert CupDataset.load(out).n == 4
+    assert load_dataset(out).n == 4
     assert main(samples=4, out=str(out), seed=2, json=True) == 2  # exists, no --overwrite
     assert main(samples=4, out=str(tmp_path / "x"), block="plastic", json=True) == 2
 
@@ -140,10 +146,10 @@ def test_parallel_collection_is_the_serial_runs_concatenated():
 
 
 def test_shipped_dataset():
-    path = default_dataset_path()
+    path = shipped_dataset()
     if not path.exists():
         pytest.skip(f"{path} not collected yet")
-    ds = CupDataset.load(path)
+    ds = load_dataset(path)
     assert 2000 <= ds.n <= 10000
     X = np.asarray(ds.X)
     assert np.linalg.norm(X[:, 3:5], axis=1).max() > np.radians(40)

@@ -15,12 +15,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cupjax import controller as C
-from cupjax import qp as Q
-from cupjax import spatial as sp
-from cupjax import system as S
-from cupjax.plan import TiltPlan
-from cupjax.task import box_task
+from cupjax.core import controller as C
+from cupjax.core import qp as Q
+from cupjax.core import spatial as sp
+from cupjax.core import system as S
+from cupjax.core.plan import TiltPlan
+from cupjax.core.task import box_task
 
 TASK = box_task(0.108, (0.0384,) * 3, (0.02304, 0.0, 0.0384))
 CUP = S.LinearCup.default()
@@ -255,7 +255,7 @@ def _main():  # pragma: no cover - measurement script: `python tests/test_contro
     import time
 
     if "--bench" in sys.argv:
-        from cupjax.cup import CupDataset, LocalLinearCup
+        from cupjax.core.cup import CupDataset, LocalLinearCup
 
         rng = np.random.default_rng(0)
         N = 10000
@@ -301,9 +301,9 @@ METAL = box_task(0.978, (0.02725, 0.031, 0.025), (0.013625, 0.0, 0.025))
 
 
 def test_preload_equilibrium_balances_the_object_within_margins():
-    from cupjax import contacts as CN
-    from cupjax import control as CT
-    from cupjax import seal as SE
+    from cupjax.core import contacts as CN
+    from cupjax.core import control as CT
+    from cupjax.core import seal as SE
 
     w = CT.ControlWeights()
     lam = C.preload_equilibrium(METAL, w, margin=0.8)

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from jax.test_util import check_grads
 
 from cupjax import CupDataset, LocalLinearCup
-from cupjax.cup import GlobalLinearCup, safe_eigh, spd_geometric_fit
+from cupjax.core.cup import GlobalLinearCup, safe_eigh, spd_geometric_fit
 
 XS = np.r_[[0.003] * 3, [0.1] * 3]  # typical deformation scale (m, rad)
 
@@ -278,7 +278,7 @@ def test_model_is_a_pytree_jit_argument_without_recompiling():
 
 
 def test_blocked_knn_matches_top_k():
-    from cupjax.cup import smallest_k
+    from cupjax.core.cup import smallest_k
 
     rng = np.random.default_rng(12)
     for n, chunk in ((50, None), (3000, None), (3000, 64), (10_000, None)):  # below / above the tournament
@@ -305,7 +305,7 @@ def test_blocked_knn_matches_top_k():
 def test_blocked_knn_order_equals_a_stable_argsort_with_ties():
     """Exact order, not just the set: the first k of a stable argsort (ties by lowest index),
     on random data with and without ties, +inf entries, padded last chunks, and under vmap."""
-    from cupjax.cup import smallest_k
+    from cupjax.core.cup import smallest_k
 
     rng = np.random.default_rng(7)
     for trial in range(12):
@@ -326,7 +326,7 @@ def test_conjugate_coordinates_recover_the_energy_hessian():
     """Data from a quadratic strain energy E = ½ XᵀHX, sampled as the *physical* wrench
     W = Γ(X)⁻¹ ∂E/∂X: the conjugate-coordinate fit returns H and X' (the physical one
     cannot, since dW/dX is not symmetric)."""
-    from cupjax.spatial import deformation_conjugate_map
+    from cupjax.core.spatial import deformation_conjugate_map
 
     rng = np.random.default_rng(3)
     A = rng.normal(size=(6, 6))

@@ -9,8 +9,14 @@ import numpy as np
 import pytest
 
 from cupjax import CupDataset, LocalLinearCup
-from cupjax.checkpoint import save_arrays
-from cupjax.cup import GlobalLinearCup
+from cupjax.core.cup import GlobalLinearCup
+from cupjax.io.checkpoint import save_arrays
+from cupjax.io.datasets import (
+    load_dataset,
+    read_calibration_bags,
+    read_paper_json,
+    save_dataset,
+)
 
 
 def good_arrays(n=40, seed=0):
@@ -56,33 +62,33 @@ def test_malformed_arrays_are_rejected_with_a_precise_message(mutate, message):
 def test_orbax_round_trip_is_exact(tmp_path):
     X, W = good_arrays()
     ds = CupDataset(X, W, {"source": "unit test", "seed": 3})
-    p = ds.save(tmp_path / "ds")
-    back = CupDataset.load(p)
+    p = save_dataset(ds, tmp_path / "ds")
+    back = load_dataset(p)
     np.testing.assert_array_equal(back.X, X)
     np.testing.assert_array_equal(back.W, W)
     assert back.meta["source"] == "unit test" and back.meta["seed"] == 3
     # overwrite in place, nothing left behind
-    CupDataset(X[:10], W[:10]).save(p)
-    assert CupDataset.load(p).n == 10
+    save_dataset(CupDataset(X[:10], W[:10]), p)
+    assert load_dataset(p).n == 10
     assert sorted(os.listdir(tmp_path)) == ["ds"]
     with pytest.raises(FileExistsError):
-        ds.save(p, overwrite=False)
+        save_dataset(ds, p, overwrite=False)
 
 
 def test_interrupted_save_leaves_the_old_checkpoint(tmp_path, monkeypatch):
     import orbax.checkpoint as ocp
 
     X, W = good_arrays()
-    p = CupDataset(X, W).save(tmp_path / "ds")
+    p = save_dataset(CupDataset(X, W), tmp_path / "ds")
 
     def boom(self, *a, **k):
         raise KeyboardInterrupt("interrupted")
 
     monkeypatch.setattr(ocp.StandardCheckpointer, "save", boom)
     with pytest.raises(KeyboardInterrupt):
-        CupDataset(X[:5], W[:5]).save(p)
+        save_dataset(CupDataset(X[:5], W[:5]), p)
     assert sorted(os.listdir(tmp_path)) == ["ds"]  # no temporary directory left either
-    assert CupDataset.load(p).n == 40
+    assert load_dataset(p).n == 40
 
 
 @pytest.mark.parametrize(
@@ -105,17 +111,17 @@ def test_malformed_checkpoints_are_rejected_at_load(tmp_path, make, message):
     p = tmp_path / "bad"
     make(p, X, W)
     with pytest.raises(ValueError, match=message):
-        CupDataset.load(p)
+        load_dataset(p)
 
 
 def test_garbled_header_and_missing_path(tmp_path):
     X, W = good_arrays()
-    p = CupDataset(X, W).save(tmp_path / "ds")
+    p = save_dataset(CupDataset(X, W), tmp_path / "ds")
     (p / "cupjax.json").write_text("{not json")
     with pytest.raises(ValueError, match="unreadable cupjax.json"):
-        CupDataset.load(p)
+        load_dataset(p)
     with pytest.raises(FileNotFoundError):
-        CupDataset.load(tmp_path / "nowhere")
+        load_dataset(tmp_path / "nowhere")
 
 
 # --- the paper's calibration JSON -------------------------------------------------------------
@@ -123,16 +129,16 @@ def test_malformed_paper_json(tmp_path):
     p = tmp_path / "cal.json"
     p.write_text(json.dumps({"ref_cartesians": [[0.0]] * 7, "ref_wrenches": [[0.0]] * 6}))
     with pytest.raises(ValueError, match=r"missing key\(s\) \['ref_contact_wrenches'\]"):
-        CupDataset.from_paper_json(p)
+        read_paper_json(p)
     p.write_text(json.dumps({"ref_cartesians": [[0.0]] * 6, "ref_wrenches": [[0.0]] * 6, "ref_contact_wrenches": [[0.0]] * 6}))
     with pytest.raises(ValueError, match=r"'ref_cartesians' must have 7 rows"):
-        CupDataset.from_paper_json(p)
+        read_paper_json(p)
 
 
 @pytest.mark.hardware_data
 def test_paper_json_convention(hardware_dir):
     path = hardware_dir / "calibration" / "cup_calibration.json"
-    ds = CupDataset.from_paper_json(path)
+    ds = read_paper_json(path)
     assert ds.n == 1357
     X, W = np.asarray(ds.X), np.asarray(ds.W)
     # compression p_z < 0 everywhere (7 … 22 mm), torsion within 2°, bending up to ~30°
@@ -144,13 +150,13 @@ def test_paper_json_convention(hardware_dir):
     light = X[:, 2] > -0.0085
     assert W[light, 2].mean() > 3.0 and W[X[:, 2] < -0.018, 2].mean() < -5.0
     # the contact-frame wrench maps back onto the same W (the exact rigid transform)
-    alt = CupDataset.from_paper_json(path, wrench="contact")
+    alt = read_paper_json(path, wrench="contact")
     np.testing.assert_allclose(alt.W, W, atol=1e-7)
 
 
 @pytest.mark.hardware_data
 def test_local_model_beats_global_linear_on_held_out_paper_data(hardware_dir):
-    ds = CupDataset.from_paper_json(hardware_dir / "calibration" / "cup_calibration.json")
+    ds = read_paper_json(hardware_dir / "calibration" / "cup_calibration.json")
     el, eg = [], []
     for tr, te in ds.folds(3, seed=1):
         train, test = ds.subset(tr), ds.subset(te)
@@ -164,7 +170,7 @@ def test_local_model_beats_global_linear_on_held_out_paper_data(hardware_dir):
 # --- bags ---------------------------------------------------------------------------------
 @pytest.mark.hardware_data
 def test_read_sensor_noise_bag(hardware_dir):
-    from cupjax.bags import list_topics, read_bag
+    from cupjax.io.bags import list_topics, read_bag
 
     bag = hardware_dir / "calibration" / "sensorNoise.bag"
     assert list_topics(bag) == {"/netft/data": ("geometry_msgs/msg/WrenchStamped", 9751)}
@@ -179,7 +185,7 @@ def test_read_sensor_noise_bag(hardware_dir):
 
 @pytest.mark.hardware_data
 def test_read_calibration_bag_and_pair(hardware_dir):
-    from cupjax.bags import read_bag
+    from cupjax.io.bags import read_bag
 
     bag = hardware_dir / "calibration" / "suctioncup_cal_translation_seed0.bag"
     tr = read_bag(bag)
@@ -187,7 +193,7 @@ def test_read_calibration_bag_and_pair(hardware_dir):
     assert P.position.shape == (61, 3) and P.quat.shape == (61, 4) and Wt.wrench.shape == (61, 6)
     # ROS (x, y, z, w) = (0, ±1, 0, 0) → w-first (0, 0, ±1, 0): flange turned 180° about y
     np.testing.assert_allclose(np.abs(P.quat), np.tile([0.0, 0.0, 1.0, 0.0], (61, 1)), atol=1e-9)
-    ds = CupDataset.from_bags([bag])
+    ds = read_calibration_bags([bag])
     assert ds.n == 61
     np.testing.assert_allclose(ds.X[0], 0.0, atol=1e-12)  # relative to the first pose
     # pressing down (the flange moves down, +z of the flange) compresses the cup: p_z < 0,
@@ -196,7 +202,7 @@ def test_read_calibration_bag_and_pair(hardware_dir):
 
 
 def test_pair_by_time():
-    from cupjax.bags import pair_by_time
+    from cupjax.io.bags import pair_by_time
 
     ia, ib = pair_by_time(np.array([0.0, 1.0, 2.0, 3.0]), np.array([0.01, 1.5, 2.02, 9.0]), max_dt=0.05)
     np.testing.assert_array_equal(ia, [0, 2])
@@ -211,7 +217,7 @@ def test_cli_fit_on_a_checkpoint_json_and_table(tmp_path, capsys):
     X = np.c_[rng.normal(size=(120, 3)) * 0.003, rng.normal(size=(120, 3)) * 0.1]
     A = np.diag([800.0, 800, 600, 0.3, 0.3, 0.5])
     W = X @ A + 0.3 * np.sin(X @ rng.normal(size=(6, 6)) * 50) * np.r_[1, 1, 1, 0.01, 0.01, 0.01]
-    p = CupDataset(X, W).save(tmp_path / "ds")
+    p = save_dataset(CupDataset(X, W), tmp_path / "ds")
     assert main(data=[str(p)], folds=3, k=10, json=True) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["n"] == 120 and set(out["rmse_local"]) == {"x", "y", "z", "rx", "ry", "rz"}
@@ -226,7 +232,7 @@ def test_cli_fit_rejects_bad_input(tmp_path, capsys):
     from cupjax.cli.fit import main
 
     X, W = good_arrays(10)
-    p = CupDataset(X, W).save(tmp_path / "ds")
+    p = save_dataset(CupDataset(X, W), tmp_path / "ds")
     assert main(data=[str(p)], folds=2, k=30, json=True) == 2
     assert "k = 30 neighbours but the dataset has only N = 5 samples" in capsys.readouterr().err
     assert main(data=[str(tmp_path / "nothing.txt")]) == 2

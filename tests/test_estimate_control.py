@@ -3,16 +3,16 @@
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
-from cupjax import control as Ct
-from cupjax import estimate as E
-from cupjax import qp as Q
-from cupjax import spatial as sp
-from cupjax import system as S
-from cupjax.plan import TiltPlan, tilt_goal
-from cupjax.task import box_task
 from test_controller import CUP, TASK, plant, start_hand, tilted_pose
 from test_qp import cvx_solve
+
+from cupjax.core import control as Ct
+from cupjax.core import estimate as E
+from cupjax.core import qp as Q
+from cupjax.core import spatial as sp
+from cupjax.core import system as S
+from cupjax.core.plan import TiltPlan, tilt_goal
+from cupjax.core.task import box_task
 
 BACKENDS = [Q.BoxOSQPBackend(tol=1e-9, maxiter=20000), Q.InteriorPointBackend(iters=30)]
 ENV_RANK = 5
@@ -150,7 +150,7 @@ def test_point_finger_only_pushes():
 
 def test_closed_form_maps_match_autodiff():
     """The closed-form J_X, gravity gradient and cup-wrench maps used by both QPs equal the
-    forward-mode-AD maps of cupjax.system at random poses (off the rest pose, large θ)."""
+    forward-mode-AD maps of cupjax.core.system at random poses (off the rest pose, large θ)."""
     rng = np.random.default_rng(3)
     for _ in range(4):
         g_o = sp.retract(TASK.initial_object_pose(), jnp.asarray(rng.normal(size=6) * np.r_[[0.01] * 3, [0.4] * 3]))
@@ -162,7 +162,7 @@ def test_closed_form_maps_match_autodiff():
         W = jnp.asarray(rng.normal(size=6))
         M = rng.normal(size=(6, 6))
         K = jnp.asarray(M @ M.T)
-        T_c, Kl = Ct._cup_wrench_maps(X, W, K)
+        T_c, Kl = Ct.cup_wrench_maps(X, W, K)
         np.testing.assert_allclose(T_c, S.cup_wrench_map(X), atol=1e-13)
         np.testing.assert_allclose(Kl, S.contact_wrench_stiffness(X, W, K), atol=1e-11)
 

@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from cupjax.experiment import TiltConfig, make_scenario, make_task, plot_tilt, run_tilt
+from cupjax.experiments.config import TiltConfig, make_scenario, make_task
+from cupjax.experiments.tilt import plot_tilt, run_tilt
 
 
 @pytest.fixture(scope="module")
@@ -56,13 +57,12 @@ def test_metal_preload_target_is_a_recorded_sample_that_tips_the_block():
     """The metal block's preload target (controller.preload_target) is a sample of the shipped
     dataset whose wrench tips the block about its pivot inside the controller's seal; the
     paper's box admits no such sample (see docs/results.md §Metal block)."""
-    import jax.numpy as jnp
 
-    from cupjax import controller as C
-    from cupjax import seal as SE
-    from cupjax import system as S
-    from cupjax.control import ControlWeights
-    from cupjax.experiment import controller_seal, load_cup_model
+    from cupjax.core import controller as C
+    from cupjax.core import seal as SE
+    from cupjax.core import system as S
+    from cupjax.core.control import ControlWeights
+    from cupjax.experiments.config import controller_seal, load_cup_model
 
     cfg = TiltConfig(block="metal")
     assert controller_seal(cfg) == "ring" and controller_seal(TiltConfig()) == "box"
@@ -106,7 +106,7 @@ def test_metal_block_tips_inside_the_seal_and_reaches_a_short_goal():
 def test_height_prior_mm_is_checked_in_mm():
     """The tilt's height-observer prior (mm, mm/N) is refused, naming the option, unless it holds
     two to four positive std devs; four is the default (δ, ε, ξ, κ)."""
-    from cupjax.experiment import TiltConfig, make_controller, make_scenario
+    from cupjax.experiments.config import TiltConfig, make_controller, make_scenario
 
     for bad in ((2.0,), (2.0, -1.0, 0.5), (1.0, 2.0, 3.0, 4.0, 5.0), (2.0, 0.0), (2.0, 4.0, 0.5, float("nan"))):
         cfg = TiltConfig(height_prior_mm=bad)

@@ -8,8 +8,14 @@ pytest.importorskip("abb_robot_client")
 from abb_robot_client._egm_protobuf import egm_pb2  # noqa: E402
 from abb_robot_client.egm import EGM  # noqa: E402
 
-from cupjax.hw.egm import EGMRobot, decode_feedback, decode_reference, encode_feedback, encode_reference  # noqa: E402
-from cupjax.hw.fakes import FakeEGMController  # noqa: E402
+from cupjax.hw.egm import (  # noqa: E402
+    EGMRobot,
+    decode_feedback,
+    decode_reference,
+    encode_feedback,
+    encode_reference,
+)
+from cupjax.hw.testing import FakeEGMController  # noqa: E402
 
 T = 1.0 / 250.0
 Q_DOWN = np.array([0.0, 1.0, 0.0, 0.0])

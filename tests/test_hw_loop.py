@@ -10,7 +10,6 @@ import dataclasses
 import numpy as np
 import pytest
 
-from cupjax.hw.fakes import LinkFaults, LoopbackRig
 from cupjax.hw.log import load_log
 from cupjax.hw.loop import (
     LoopConfig,
@@ -21,8 +20,8 @@ from cupjax.hw.loop import (
     make_hold_policy,
     run_loop,
 )
-from cupjax.hw.protocols import WrenchSample
 from cupjax.hw.safety import FAULTS, SafetyLimits, State, validate_command
+from cupjax.hw.testing import LinkFaults, LoopbackRig
 
 Q_DOWN = np.array([0.0, 1.0, 0.0, 0.0])
 
@@ -487,7 +486,7 @@ def test_validate_command_closed_form():
 
 
 def test_tool_axis_matches_spatial():
-    from cupjax import spatial
+    from cupjax.core import spatial
     from cupjax.hw.safety import tool_axis
 
     rng = np.random.default_rng(0)
@@ -629,7 +628,7 @@ def test_counters_run_excludes_what_came_before_the_loop(rigs):
 
 def test_plant_arm_sets_the_same_hand_target_as_the_plant_command():
     pytest.importorskip("cupjax.sim.plant")
-    from cupjax.hw.fakes import PlantArm
+    from cupjax.hw.testing import PlantArm
     from cupjax.sim import MujocoPlant, Scenario
 
     pl = MujocoPlant(Scenario.wood())

@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 
-from cupjax.hw.fakes import FakeNetFT
 from cupjax.hw.netft import (
     NetFT,
     TareRefused,
@@ -12,6 +11,7 @@ from cupjax.hw.netft import (
     unpack_records,
     unpack_request,
 )
+from cupjax.hw.testing import FakeNetFT
 
 T = 1.0 / 250.0
 

@@ -7,14 +7,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cupjax import spatial
-from cupjax.hw.protocols import Robot, VacuumSensor, WrenchSensor
+from cupjax.core import spatial
+from cupjax.experiments.rollout import main_job_scenario
 from cupjax.sim import cup_truth as ct
 from cupjax.sim import mjx_plant as M
 from cupjax.sim import sensor as S
 from cupjax.sim.plant import MujocoPlant
-from cupjax.rollout import main_job_scenario
 from cupjax.sim.scene import Scenario, pivot_tilt_commands
+from cupjax.types import Robot, VacuumSensor, WrenchSensor
 
 P = ct.CupTruthParams()
 _E = jax.jit(ct.energy)

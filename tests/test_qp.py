@@ -1,4 +1,4 @@
-"""cupjax.qp against CVXOPT; infeasibility; independent validation; jit/vmap/grad."""
+"""cupjax.core.qp against CVXOPT; infeasibility; independent validation; jit/vmap/grad."""
 
 from dataclasses import dataclass
 
@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cupjax import qp as Q
+from cupjax.core import linalg as LA
+from cupjax.core import qp as Q
 
 cvxopt = pytest.importorskip("cvxopt")
 cvxopt.solvers.options["show_progress"] = False
@@ -216,8 +217,8 @@ def test_gpu_linear_algebra_paths_match_lapack():
         if r < me:  # dependent rows: combinations of the first r
             A[r:] = rng.normal(size=(me - r, r)) @ A[:r]
         A /= np.linalg.norm(A, axis=1, keepdims=True)
-        Ql, pl = Q._pivoted_basis_lapack(jnp.asarray(A.T), r)
-        Qh, ph = jax.jit(Q._pivoted_basis_householder, static_argnums=1)(jnp.asarray(A.T), r)
+        Ql, pl = LA.pivoted_basis_lapack(jnp.asarray(A.T), r)
+        Qh, ph = jax.jit(LA.pivoted_basis_householder, static_argnums=1)(jnp.asarray(A.T), r)
         Ql, Qh = np.asarray(Ql), np.asarray(Qh)
         np.testing.assert_allclose(Qh.T @ Qh, np.eye(n), atol=1e-13)
         np.testing.assert_allclose(Qh[:, :r] @ Qh[:, :r].T, Ql[:, :r] @ Ql[:, :r].T, atol=1e-12)
@@ -231,10 +232,10 @@ def test_gpu_linear_algebra_paths_match_lapack():
         M = Mh @ Mh.T + 0.1 * np.eye(n)
         Bm = rng.normal(size=(n, 30))
         L = np.linalg.cholesky(M)
-        np.testing.assert_allclose(Q._cholesky_unrolled(jnp.asarray(M)), L, atol=1e-13)
-        np.testing.assert_allclose(Q._lower_solve_unrolled(jnp.asarray(L), jnp.asarray(Bm)),
+        np.testing.assert_allclose(LA.cholesky_unrolled(jnp.asarray(M)), L, atol=1e-13)
+        np.testing.assert_allclose(LA.lower_solve_unrolled(jnp.asarray(L), jnp.asarray(Bm)),
                                    np.linalg.solve(L, Bm), rtol=1e-11, atol=1e-12)
-    assert np.all(np.isnan(np.asarray(Q._cholesky_unrolled(-jnp.eye(3)))[:, 0]))  # not PD: NaN, as LAPACK
+    assert np.all(np.isnan(np.asarray(LA.cholesky_unrolled(-jnp.eye(3)))[:, 0]))  # not PD: NaN, as LAPACK
 
 
 def test_gpu_path_solves_the_same_qps(monkeypatch):
@@ -243,9 +244,9 @@ def test_gpu_path_solves_the_same_qps(monkeypatch):
     qps = [random_qp(s) for s in (0, 1, 2)]
     backend = Q.InteriorPointBackend(iters=30)
     ref = [np.asarray(jax.jit(Q.solve, static_argnums=1)(qp, backend).x) for qp, _, _ in qps]
-    monkeypatch.setattr(Q, "_pivoted_basis", Q._pivoted_basis_householder)
-    monkeypatch.setattr(Q, "_lower_solve", Q._lower_solve_unrolled)
-    monkeypatch.setattr(Q, "_cholesky_solve_factor", lambda M, Bm: Q._lower_solve_unrolled(Q._cholesky_unrolled(M), Bm))
+    monkeypatch.setattr(LA, "pivoted_basis", LA.pivoted_basis_householder)
+    monkeypatch.setattr(LA, "lower_solve", LA.lower_solve_unrolled)
+    monkeypatch.setattr(LA, "cholesky_solve_factor", lambda M, Bm: LA.lower_solve_unrolled(LA.cholesky_unrolled(M), Bm))
     batch = jax.tree.map(lambda *a: jnp.stack(a), *[qp for qp, _, _ in qps])
     sol = jax.jit(jax.vmap(lambda qp: Q.solve(qp, backend)))(batch)
     assert np.all(np.asarray(sol.status) == Q.SOLVED)

@@ -10,13 +10,13 @@ import jax
 import numpy as np
 import pytest
 
-from cupjax import controller as C
-from cupjax import spatial as sp
-from cupjax import system as S
 from cupjax.cli import bench as B
+from cupjax.core import controller as C
+from cupjax.core import spatial as sp
+from cupjax.core import system as S
 
 pytest.importorskip("cvxopt")
-from cupjax import reference as R  # noqa: E402
+from cupjax.experiments import reference as R  # noqa: E402
 
 
 @pytest.fixture(scope="module")

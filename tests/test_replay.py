@@ -1,4 +1,4 @@
-"""Replay of recorded runs through the estimator (cupjax.replay, cupjax replay).
+"""Replay of recorded runs through the estimator (cupjax.experiments.replay, cupjax replay).
 
 Independent references: a geometrically constructed tilt (hand poses built from a known
 object rotation about the pivot and a known cup deformation, wrenches from a linear cup
@@ -9,16 +9,15 @@ quaternion order), and the paper's own recorded estimate on the real hardware lo
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cupjax import replay as R
-from cupjax import spatial as sp
-from cupjax import system as S
-from cupjax.task import box_task, load_task_file
+from cupjax.core import spatial as sp
+from cupjax.core import system as S
+from cupjax.core.task import box_task, load_task_file
+from cupjax.experiments import replay as R
 
 N_STEPS = 15
 L_MM = 124.0

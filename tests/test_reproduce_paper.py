@@ -87,7 +87,7 @@ def test_wrench_figure_takes_runs_of_unequal_length(tmp_path):
     """Figs. 4/5 helper: a stopped (shorter) run and a full one on the same axes."""
     from types import SimpleNamespace
 
-    from cupjax.experiment import plot_wrench_conditions
+    from cupjax.experiments.tilt import plot_wrench_conditions
 
     rng = np.random.default_rng(0)
     runs = {"long": SimpleNamespace(cup_wrench=rng.normal(size=(70, 6)), pred_cup_wrench=rng.normal(size=(70, 6))),

@@ -8,7 +8,6 @@ Compile budget: one batched function (``rollout_batch``) and one single-episode 
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import subprocess
 import sys
@@ -19,11 +18,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cupjax import rollout as R
-from cupjax import system as S
-from cupjax.controller import ControllerParams
-from cupjax.experiment import make_task
-from cupjax.plan import TiltPlan
+from cupjax.core import system as S
+from cupjax.core.controller import ControllerParams
+from cupjax.core.plan import TiltPlan
+from cupjax.experiments import rollout as R
+from cupjax.experiments.config import make_task
+from cupjax.io.datasets import load_dataset, save_dataset
 
 # short, fast episodes on the main job's plant (sticky contact): 2 ms physics, 20 ms control
 # period, a 4° plan; the F/T low-pass scaled with the period (50 Hz: τ = 3.2 ms of 20 ms, as
@@ -148,6 +148,7 @@ _SHARD = textwrap.dedent("""
     os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
     import jax, numpy as np
     import cupjax
+    cupjax.configure()
     from tests import test_rollout as T
     assert len(jax.devices()) == 2, jax.devices()
     params, ep = T._setup()
@@ -230,15 +231,14 @@ def test_mjx_solver_settings():
 
 
 def test_default_cup_model_follows_the_main_jobs_coordinates(tmp_path):
-    from cupjax.cup import CupDataset
-    from cupjax.experiment import TiltConfig
+    from cupjax.experiments.config import TiltConfig
 
     ds = R.synthetic_cup_dataset(n=200, seed=1)
     path = tmp_path / "ds"
-    ds.save(path)
+    save_dataset(ds, path)
     assert R.default_cup_model(path).coords == TiltConfig().cup_coords == "conjugate"
     m = R.default_cup_model(path, coords="physical")
     assert m.coords == "physical" and m.Wfit is None
-    assert CupDataset.load(path).n == 200
+    assert load_dataset(path).n == 200
     with pytest.raises(ValueError, match="coords"):
         R.default_cup_model(path, coords="body")

@@ -38,7 +38,7 @@ def _tilt_from_quats(q):
 
 
 def test_cli_tilt_on_the_mujoco_plant_progresses_and_logs_for_replay(tmp_path, capsys):
-    from cupjax.replay import load_log_run
+    from cupjax.experiments.replay import load_log_run
 
     rc, out = _run_cli(capsys, robot="sim", sensor="sim", cycles=250, log=tmp_path / "tilt.npz")
     assert rc == 0 and out["final_state"] == "RUNNING" and out["fault_counts"] == {}
@@ -101,7 +101,7 @@ def test_cli_tilt_rejects_bad_input(capsys):
 
 
 def test_task_file_origin_and_frame_mapping(hardware_dir):
-    from cupjax.task import load_task_file
+    from cupjax.core.task import load_task_file
 
     tf = load_task_file(hardware_dir / "tasks" / "task_normal.json")
     np.testing.assert_allclose(tf.origin, [0.04922, 0.40022, 0.2622])
@@ -113,7 +113,7 @@ def test_task_file_origin_and_frame_mapping(hardware_dir):
             self.sent = None
 
         def read(self):
-            from cupjax.hw.protocols import RobotState
+            from cupjax.types import RobotState
 
             return RobotState(tf.start_p, tf.start_q, 0.0, 1)
 
@@ -151,11 +151,11 @@ class Poisoned:
 
 
 def test_a_nan_from_the_tilt_policy_never_reaches_the_robot():
-    from cupjax.controller import HOLD
-    from cupjax.experiment import make_scenario
-    from cupjax.hw.fakes import LoopbackRig
+    from cupjax.core.controller import HOLD
+    from cupjax.experiments.config import make_scenario
+    from cupjax.experiments.live import make_tilt_policy, tilt_config
     from cupjax.hw.loop import LoopConfig, SimClock, run_loop
-    from cupjax.hw.tilt import make_tilt_policy, tilt_config
+    from cupjax.hw.testing import LoopbackRig
     from cupjax.sim.plant import MujocoPlant
 
     cfg = tilt_config(rate_hz=RATE_HZ, goal_deg=GOAL, tilt_rate_deg_s=RATE_DEG_S)

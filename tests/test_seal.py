@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cupjax import seal
+from cupjax.core import seal
 
 RING = seal.RingSeal(mu=0.6, vacuum_force=12.0, radius=0.01245, kappa=4.0, length_scale=0.01245)
 

@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from cupjax import spatial as sp
+from cupjax.core import spatial as sp
 
 vec3 = arrays(np.float64, 3, elements=st.floats(-3.0, 3.0))
 

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from cupjax import sweep as SW
+from cupjax.experiments import sweep as SW
 
 
 def test_parse_range():

@@ -7,9 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cupjax import spatial as sp
-from cupjax import system as S
-from cupjax.task import box_task, load_task, load_task_file
+from cupjax.core import spatial as sp
+from cupjax.core import system as S
+from cupjax.core.task import box_task, load_task, load_task_file
 
 WOOD = dict(mass=0.108, half_sizes=(0.0384,) * 3, cup_position=(0.02304, 0.0, 0.0384))
 

@@ -2,13 +2,19 @@
 
 Each verb lives in its own module ``cupjax.cli.<verb>`` exposing ``main`` (a
 function whose annotated, documented parameters tyro turns into options) and a
-one-line ``SUMMARY``.  Verbs are imported lazily so ``cupjax --help`` is fast.
+one-line ``SUMMARY``.  Verbs are imported when
+run (``importlib``), not at start-up, so ``cupjax --help`` does not import JAX's solvers or MuJoCo.
 """
 
 from __future__ import annotations
 
 import importlib
 import sys
+
+import tyro
+
+from cupjax._version import __version__
+from cupjax.config import configure, low_latency_cpu
 
 # verb -> (module, one-line summary shown by `cupjax --help`)
 VERBS: dict[str, tuple[str, str]] = {
@@ -39,19 +45,15 @@ def main(argv: list[str] | None = None) -> int:
         print(_usage())
         return 0
     if argv[0] in {"-V", "--version"}:
-        from cupjax import __version__
-
         print(__version__)
         return 0
     verb, rest = argv[0], argv[1:]
     if verb not in VERBS:
         print(f"cupjax: unknown verb {verb!r}\n\n{_usage()}", file=sys.stderr)
         return 2
-    # low-latency CPU settings must precede the first JAX computation
-    from cupjax._jaxconfig import low_latency_cpu
-
+    # float64, the compile cache and the low-latency CPU settings precede the first JAX computation
+    configure()
     low_latency_cpu()
-    import tyro
 
     module = importlib.import_module(VERBS[verb][0])
     result = tyro.cli(module.main, args=rest, prog=f"cupjax {verb}", description=VERBS[verb][1])

@@ -6,7 +6,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
 
+import numpy as np
 import tyro
+
+from cupjax.core.task import load_task_file
+from cupjax.experiments.config import TiltConfig
+from cupjax.sim.scene import WOOD_CONTACT_X
 
 
 @dataclass(frozen=True)
@@ -32,8 +37,7 @@ class ScenarioArgs:
     seal: Annotated[Literal["auto", "box", "ring"], tyro.conf.arg(help="controller's seal limits: box = the paper's bounds (N, N·m), ring = Dex-Net ring with this cup's identified μ, V (N), r (m), κ (N); auto = box for wood, ring for metal")] = "auto"
 
     def config(self, **extra):
-        """The :class:`cupjax.experiment.TiltConfig` of these options (+ verb-specific fields)."""
-        from cupjax.experiment import TiltConfig
+        """The :class:`cupjax.experiments.config.TiltConfig` of these options (+ verb-specific fields)."""
 
         block, contact = (self.block, self.contact) if self.task is None else preset_from_task(self.task)
         return TiltConfig(block=block, contact=contact, goal_deg=self.goal_deg, rate_deg=self.rate_deg,
@@ -49,10 +53,7 @@ Scenario = Annotated[ScenarioArgs, tyro.conf.OmitArgPrefixes, tyro.conf.arg(name
 
 def preset_from_task(path: Path) -> tuple[str, int]:
     """Map a paper task file onto the plant's presets (block and cup position)."""
-    import numpy as np
 
-    from cupjax.sim.scene import WOOD_CONTACT_X
-    from cupjax.task import load_task_file
 
     t = load_task_file(path).task
     if abs(float(t.mass) - 0.978) < 0.05:

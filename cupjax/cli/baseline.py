@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated
 
+import jax.numpy as jnp
 import tyro
 
 from cupjax.cli._scenario import Scenario, ScenarioArgs
+from cupjax.experiments.baseline import BaselineWeights, plot_open_loop, run_open_loop
 
 SUMMARY = "open-loop baseline: max-margin wrench plan + cup inversion offline, executed without feedback; angle (deg), forces (N), offline (s)"
 
@@ -22,9 +24,7 @@ def main(
 ) -> int:
     """Plan the whole tilt offline (max-margin wrenches + cup inversion), then execute it on the
     MuJoCo plant with no feedback (the paper's §7.4 open-loop baseline)."""
-    import jax.numpy as jnp
 
-    from cupjax.baseline import BaselineWeights, plot_open_loop, run_open_loop
 
     cfg = scenario.config(settle_steps=settle_steps)
     res = run_open_loop(cfg, progress=not json_out, weights=BaselineWeights(s_cap=jnp.asarray(float(s_cap))))

@@ -2,11 +2,27 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import sys
+import time
 from pathlib import Path
 from typing import Annotated, Literal
 
+import jax.numpy as jnp
+import numpy as np
 import tyro
+
+from cupjax.core import spatial
+from cupjax.experiments.calibrate import (
+    CalibrationLog,
+    calibrate_scenario,
+    save_calibration,
+    simulate_log,
+    simulate_log_c,
+)
+from cupjax.experiments.rollout import episode_scenario, main_job_scenario, make_episode
+from cupjax.sim.scene import pivot_tilt_commands
 
 SUMMARY = "recover table offset (mm) and cup stiffness scale from logged poses + wrenches (Gauss-Newton/optax through the MJX plant)"
 
@@ -31,20 +47,11 @@ def main(
     json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the result as JSON")] = False,
 ) -> int:
     """Fit the unknown table offset (m) and cup stiffness scale (–) to a log's wrenches."""
-    import contextlib
-    import sys
 
     with contextlib.redirect_stdout(sys.stderr):  # mujoco.mjx prints warp import failures on stdout
         import mujoco.mjx  # noqa: F401
-    import time
 
-    import jax.numpy as jnp
-    import numpy as np
 
-    from cupjax import spatial
-    from cupjax.calibrate import CalibrationLog, calibrate_scenario, save_calibration, simulate_log, simulate_log_c
-    from cupjax.rollout import episode_scenario, main_job_scenario, make_episode
-    from cupjax.sim.scene import pivot_tilt_commands
 
     base = main_job_scenario(block, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz)
     truth = None

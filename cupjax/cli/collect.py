@@ -10,6 +10,10 @@ from typing import Annotated
 import numpy as np
 import tyro
 
+from cupjax.io.datasets import save_dataset
+from cupjax.sim.collect import CollectConfig, collect_parallel
+from cupjax.sim.scene import Scenario
+
 SUMMARY = "self-supervised cup dataset collection on the simulated plant; slips detected and discarded"
 
 
@@ -41,8 +45,6 @@ def main(
     record the sensed wrench, detect slips from the neutral-pose wrench before/after each
     sample (0.35, 0.35, 1.0 N; 0.035, 0.035, 0.02 N·m), re-engage after a slip, discard
     slipped samples, and save a CupDataset checkpoint (written only when complete)."""
-    from cupjax.sim.collect import CollectConfig, collect_parallel
-    from cupjax.sim.scene import Scenario
 
     outp = Path(out)
     if outp.exists() and not overwrite:
@@ -72,7 +74,7 @@ def main(
     except KeyboardInterrupt:
         print(f"cupjax collect: interrupted; nothing written to {outp}", file=sys.stderr)
         return 130
-    ds.save(outp, overwrite=True)
+    save_dataset(ds, outp, overwrite=True)
     rep = dict(rep, out=str(outp), seed=seed, block=block)
     if json:
         print(_json.dumps(rep, indent=1))

@@ -8,42 +8,43 @@ import time
 from pathlib import Path
 from typing import Annotated
 
+import jax
 import numpy as np
 import tyro
+from tqdm import tqdm
+
+from cupjax.core.cup import GlobalLinearCup, LocalLinearCup
+from cupjax.io.checkpoint import is_checkpoint
+from cupjax.io.datasets import load_dataset, read_calibration_bags, read_paper_json
+from cupjax.paths import paper_hardware, shipped_dataset
 
 SUMMARY = "fit the local cup model on a dataset; cross-validated errors (mm, deg)"
 
-REPO = Path(__file__).resolve().parents[2]
-DEFAULT_DATA = REPO / "data" / "cup_dataset"
-PAPER_JSON = REPO.parent / "shared" / "data" / "paper-hardware" / "calibration" / "cup_calibration.json"
+DEFAULT_DATA = shipped_dataset()
+PAPER_JSON = paper_hardware("calibration", "cup_calibration.json")
 AXES = ("x", "y", "z", "rx", "ry", "rz")
 UNITS = (1e3, 1e3, 1e3, 180 / np.pi, 180 / np.pi, 180 / np.pi)  # m → mm, rad → deg
 
 
 def load_any(data: list[str]):
     """A CupDataset from a paper JSON, an orbax CupDataset checkpoint, or a list of bags."""
-    from cupjax.checkpoint import is_checkpoint
-    from cupjax.cup import CupDataset
 
     paths = [Path(d) for d in data]
     if all(p.suffix == ".bag" for p in paths):
-        return CupDataset.from_bags(paths)
+        return read_calibration_bags(paths)
     if len(paths) != 1:
         raise ValueError(f"--data takes one JSON file or checkpoint, or a list of .bag files; got {data}")
     p = paths[0]
     if p.suffix == ".json":
-        return CupDataset.from_paper_json(p)
+        return read_paper_json(p)
     if is_checkpoint(p):
-        return CupDataset.load(p)
+        return load_dataset(p)
     raise ValueError(f"--data {p}: not a .json file, a .bag list, or a CupDataset checkpoint directory")
 
 
 def cross_validate(ds, *, folds: int, k: int, seed: int = 0, progress: bool = True, **model_kw) -> dict:
     """Held-out RMSE per axis (mm, deg) of the local model and the global linear fit."""
-    import jax
-    from tqdm import tqdm
 
-    from cupjax.cup import GlobalLinearCup, LocalLinearCup
 
     predict = jax.jit(lambda m, w: m.predict(w))
     err_l, err_g, n_extrap = [], [], 0

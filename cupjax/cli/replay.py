@@ -9,16 +9,24 @@ from typing import Annotated, Literal
 
 import tyro
 
+from cupjax.cli.fit import load_any
+from cupjax.core.cup import LocalLinearCup
+from cupjax.core.task import load_task_file
+from cupjax.experiments.replay import (
+    load_bag_run,
+    load_log_run,
+    plot_replay,
+    replay_run,
+)
+from cupjax.paths import paper_hardware
+
 SUMMARY = "replay a recorded run (paper hardware bag or cupjax run log) through the estimator; tilt (deg) vs the paper's"
 
-REPO = Path(__file__).resolve().parents[2]
-PAPER_CALIBRATION = REPO.parent / "shared" / "data" / "paper-hardware" / "calibration" / "cup_calibration.json"
+PAPER_CALIBRATION = paper_hardware("calibration", "cup_calibration.json")
 
 
 def load_cup(calibration: Path | None, k: int = 20):
     """LocalLinearCup fitted on the paper's calibration JSON (mm, N·mm) or an orbax CupDataset (SI)."""
-    from cupjax.cli.fit import load_any
-    from cupjax.cup import LocalLinearCup
 
     path = PAPER_CALIBRATION if calibration is None else Path(calibration)
     if not path.exists():
@@ -40,8 +48,6 @@ def main(
 ) -> int:
     """Feed the recorded flange poses and wrenches through one estimation QP per step (from the
     object at rest on the table) and compare the estimated tilt with the paper's recorded one."""
-    from cupjax.replay import load_bag_run, load_log_run, plot_replay, replay_run
-    from cupjax.task import load_task_file
 
     if (bag is None) == (log is None):
         print("cupjax replay: pass exactly one of --bag PATH or --log PATH", file=sys.stderr)

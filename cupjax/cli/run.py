@@ -4,11 +4,24 @@ from __future__ import annotations
 
 import json as _json
 import sys
+import time
 from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
 import tyro
+
+from cupjax.core.controller import MODE_NAMES
+from cupjax.hw.frames import TaskFrameRobot, parse_origin_mm
+from cupjax.hw.loop import (
+    LoopConfig,
+    RealClock,
+    SimClock,
+    circle_policy,
+    make_hold_policy,
+    run_loop,
+)
+from cupjax.hw.safety import SafetyLimits
 
 SUMMARY = "run the real-time loop (EGM robot + Net F/T sensor, the MuJoCo plant, or loopback fakes); timing, faults, run log"
 
@@ -60,9 +73,6 @@ def main(
     """Run the fixed-rate host loop with its safety state machine and report timing
     (p50/p99/max compute and lateness in ms, deadline misses), packet counters, the
     faults raised and the final state (RUNNING, HOLD, BACKOFF or STOP)."""
-    from cupjax.hw.frames import TaskFrameRobot, parse_origin_mm
-    from cupjax.hw.loop import LoopConfig, RealClock, SimClock, circle_policy, make_hold_policy, run_loop
-    from cupjax.hw.safety import SafetyLimits
 
     closers, rig = [], None
     clock, plant, vacuum, counter, tilt_policy, truth_of = RealClock(rt_priority=rt_priority or None), None, None, None, None, None
@@ -80,7 +90,7 @@ def main(
             raise ValueError("--robot sim and --sensor sim go together (the plant provides both)")
         origin, origin_src = np.zeros(3), "default"
         if task_file is not None:
-            from cupjax.task import load_task_file
+            from cupjax.core.task import load_task_file
 
             origin, origin_src = np.asarray(load_task_file(task_file).origin, float), f"task file {task_file}"
         if task_origin_mm is not None:
@@ -89,7 +99,7 @@ def main(
             raise ValueError("--task-origin-mm / --task-file do not apply to --robot sim: the plant's world is the task frame")
         tcfg = None
         if policy == "tilt":
-            from cupjax.hw.tilt import tilt_config
+            from cupjax.experiments.live import tilt_config
 
             pairs = {("sim", "sim"), ("egm", "netft"), ("fake-egm", "fake-netft")}
             if (robot, sensor) not in pairs:
@@ -103,7 +113,7 @@ def main(
                                dataset=None if dataset is None else str(dataset), k=k)
         scenario = None
         if tcfg is not None and robot != "egm":
-            from cupjax.experiment import make_scenario
+            from cupjax.experiments.config import make_scenario
 
             scenario = make_scenario(tcfg)
         if robot == "sim":
@@ -117,7 +127,13 @@ def main(
             rob, sen, vacuum, clock = plant.robot, (plant.ft if sensor == "sim" else None), plant.vacuum, SimClock()
             truth_of = plant.truth
         else:
-            from cupjax.hw.fakes import FakeEGMController, FakeNetFT, FakeProcess, LinkFaults, LoopbackRig
+            from cupjax.hw.testing import (
+                FakeEGMController,
+                FakeNetFT,
+                FakeProcess,
+                LinkFaults,
+                LoopbackRig,
+            )
 
             faults = LinkFaults(fake_drop, fake_duplicate, fake_reorder, fake_corrupt, fake_delay_ms / 1e3)
             from cupjax.hw.egm import EGMRobot
@@ -176,8 +192,8 @@ def main(
                 sen.tare()
             rob = TaskFrameRobot(rob, origin)
         if tcfg is not None:
+            from cupjax.experiments.live import make_tilt_policy
             from cupjax.hw.loop import JaxCompileCounter
-            from cupjax.hw.tilt import make_tilt_policy
 
             if not json:
                 print("compiling the controller step (tens of seconds the first time) ...", file=sys.stderr)
@@ -195,7 +211,7 @@ def main(
             pol = (make_hold_policy(p0, q0) if policy == "hold"
                    else circle_policy(p0, q0, circle_radius_mm / 1e3, circle_period_s))
         if not clock.simulated and tcfg is not None:  # drop what queued up while the controller compiled
-            from cupjax.hw.tilt import flush_links
+            from cupjax.experiments.live import flush_links
 
             flush_links(rob, sen)
         from tqdm import tqdm
@@ -252,7 +268,6 @@ def main(
 def _tilt_summary(tcfg, pol, true_tilt_deg) -> dict:
     """The controller's side of a tilt run (angles deg, times ms / s)."""
     modes: dict[str, int] = {}
-    from cupjax.controller import MODE_NAMES
 
     for rec in pol.infos:
         name = MODE_NAMES.get(int(rec["mode"]), str(int(rec["mode"])))
@@ -272,7 +287,6 @@ def _tilt_summary(tcfg, pol, true_tilt_deg) -> dict:
 
 def _first_pose(rob, plant, cfg):
     """The first robot pose (m, w-first), to anchor the policy (the loop then waits for the next one)."""
-    import time
 
     t_end = time.monotonic() + cfg.start_timeout_s
     while time.monotonic() < t_end:

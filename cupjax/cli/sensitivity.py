@@ -2,10 +2,24 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import sys
 from typing import Annotated, Literal
 
+import numpy as np
 import tyro
+
+from cupjax.core.controller import ControllerParams
+from cupjax.core.plan import TiltPlan
+from cupjax.experiments.config import make_task
+from cupjax.experiments.rollout import (
+    SWEPT,
+    default_cup_model,
+    main_job_scenario,
+    make_episode,
+)
+from cupjax.experiments.sensitivity import OUTCOMES, sensitivities
 
 SUMMARY = "d(final tilt, peak forces)/d(table offset, pad, mass, stiffness, friction) by jacfwd through the closed loop, vs finite differences"
 
@@ -32,18 +46,10 @@ def main(
     """Jacobian of the final tilt (rad) and peak cup / table forces (N) w.r.t. the scenario (SI units), vs
     central differences at local steps (10 µm, 5 µm, 0.1 %, 0.1 %, 0.2 %: the derivative's check) and at
     coarse ones (0.1 mm, 0.5 mm, 1 %, 1 %, 2 %: is the closed loop smooth at the scale of the errors)."""
-    import contextlib
-    import sys
 
     with contextlib.redirect_stdout(sys.stderr):  # mujoco.mjx prints warp import failures on stdout
         import mujoco.mjx  # noqa: F401
-    import numpy as np
 
-    from cupjax.controller import ControllerParams
-    from cupjax.experiment import make_task
-    from cupjax.plan import TiltPlan
-    from cupjax.rollout import SWEPT, default_cup_model, main_job_scenario, make_episode
-    from cupjax.sensitivity import OUTCOMES, sensitivities
 
     base = main_job_scenario(block, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz)
     params = ControllerParams.make(make_task(base), default_cup_model(coords=cup_coords), TiltPlan.make(goal_deg=goal_deg, rate_deg=rate_deg),

@@ -2,11 +2,25 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import sys
 from pathlib import Path
 from typing import Annotated, Literal
 
+import numpy as np
 import tyro
+
+from cupjax.core.controller import ControllerParams
+from cupjax.core.plan import TiltPlan
+from cupjax.experiments import sweep as SW
+from cupjax.experiments.config import TiltConfig, height_prior_si, make_task
+from cupjax.experiments.rollout import (
+    default_cup_model,
+    main_job_scenario,
+    make_episode,
+)
+from cupjax.sim.mjx_plant import MjxSolver
 
 SUMMARY = "robustness sweep of closed-loop tilts on the MJX plant (vmap over scenarios); success fraction, scenarios/s"
 
@@ -55,18 +69,10 @@ def main(
     json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the summary as JSON")] = False,
 ) -> int:
     """Run closed-loop tilts over a grid (or a random set) of plant errors the controller is not told."""
-    import contextlib
-    import sys
 
     with contextlib.redirect_stdout(sys.stderr):  # mujoco.mjx prints warp import failures on stdout
         import mujoco.mjx  # noqa: F401
-    import numpy as np
 
-    from cupjax import sweep as SW
-    from cupjax.controller import ControllerParams
-    from cupjax.experiment import TiltConfig, height_prior_si, make_task
-    from cupjax.plan import TiltPlan
-    from cupjax.rollout import default_cup_model, main_job_scenario, make_episode
 
     given = dict(table_offset=(table_offset_mm, 1e-3), pad=(pad_mm, 1e-3), mass_scale=(mass_scale, 1.0),
                  stiffness_scale=(stiffness_scale, 1.0), friction=(friction, 1.0))
@@ -87,7 +93,6 @@ def main(
     hp = TiltConfig().height_prior_mm if height_prior_mm is None else tuple(height_prior_mm)
     params = ControllerParams.make(make_task(base), cup, plan, estimator=estimator, backend=backend,
                                     init_height=init_height, height_prior=height_prior_si(hp))
-    from cupjax.sim.mjx_plant import MjxSolver
 
     solver = MjxSolver(mjx_iterations, mjx_ls_iterations, mjx_tolerance)
     episode = make_episode(base, params=params, settle_steps=settle_steps, solver=solver)

@@ -9,6 +9,7 @@ from typing import Annotated, Literal
 import tyro
 
 from cupjax.cli._scenario import Scenario, ScenarioArgs
+from cupjax.experiments.tilt import plot_tilt, run_tilt
 
 SUMMARY = "closed-loop block tilt on the simulated plant (paper §7); prints final angle (deg), errors, forces"
 
@@ -23,7 +24,6 @@ def main(
     json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the summary as JSON")] = False,
 ) -> int:
     """Tilt a block about its bottom edge with the suction cup, in closed loop, on the MuJoCo plant."""
-    from cupjax.experiment import plot_tilt, run_tilt
 
     cfg = scenario.config(estimator=estimator, backend=backend, finger=finger, cup_coords=cup_coords)
     res = run_tilt(cfg, progress=not json_out)

@@ -64,7 +64,7 @@ def seq_delta(new: int, old: int) -> int:
 
 
 class SequenceTracker:
-    """Newest-wins sequence accounting into a :class:`~cupjax.hw.protocols.LinkCounters`.
+    """Newest-wins sequence accounting into a :class:`~cupjax.types.LinkCounters`.
 
     A message is accepted only if its sequence number is newer than the last
     accepted one; gaps count as ``lost``, equal numbers as ``duplicate``, older ones

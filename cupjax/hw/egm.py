@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cupjax.hw._udp import DatagramQueue, SequenceTracker, seq_delta
-from cupjax.hw.protocols import LinkCounters, RobotState
+from cupjax.types import LinkCounters, RobotState
 
 __all__ = [
     "EGM_DEFAULT_PORT",
@@ -161,7 +161,7 @@ def decode_reference(buf: bytes) -> EgmReference:
 
 
 class EGMRobot:
-    """ABB EGM client implementing :class:`~cupjax.hw.protocols.Robot` (pose references only).
+    """ABB EGM client implementing :class:`~cupjax.types.Robot` (pose references only).
 
     port: the local UDP port the robot controller sends to (its ``UDPUC`` remote
         port; 6510 by default, 0 = ephemeral, for tests).

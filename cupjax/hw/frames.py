@@ -1,14 +1,14 @@
 """The robot base frame ↔ task frame edge of the hardware shell.
 
-The controller (``cupjax.controller``) works in the **task frame** of
+The controller (``cupjax.core.controller``) works in the **task frame** of
 ``docs/conventions.md``: z up, the table top at z = 0, the block initially centred
 above the origin.  A robot reports and accepts flange poses in its **base frame**.
-The paper's set-up (and ``cupjax.task.TaskFile.origin``) has the two frames
+The paper's set-up (and ``cupjax.core.task.TaskFile.origin``) has the two frames
 axis-aligned, the task origin at ``origin`` (m) in the base frame::
 
     p_base = origin + p_task        q_base = q_task        (w-first, same axes)
 
-:class:`TaskFrameRobot` wraps any :class:`~cupjax.hw.protocols.Robot` so that
+:class:`TaskFrameRobot` wraps any :class:`~cupjax.types.Robot` so that
 everything above it (the loop, its workspace box, the policy, the run log) sees the
 task frame; ``origin = 0`` is the identity (the MuJoCo plant's world *is* the task frame).
 """
@@ -20,7 +20,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from cupjax.hw.protocols import Robot, RobotState
+from cupjax.types import Robot, RobotState
 
 __all__ = ["TaskFrameRobot", "parse_origin_mm"]
 

@@ -28,16 +28,18 @@ The policy is any callable ``policy(robot, wrench, vacuum, now) -> PolicyOutput`
 
 from __future__ import annotations
 
+import gc
 import math
+import os
 import threading
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Callable, Protocol
+from typing import Callable
 
+import jax.monitoring
 import numpy as np
 
 from cupjax.hw.log import RunLog, timing_summary
-from cupjax.hw.protocols import Robot, RobotState, VacuumSample, VacuumSensor, WrenchSample, WrenchSensor
 from cupjax.hw.safety import (
     FAULT_CODES,
     FAULTS,
@@ -47,6 +49,17 @@ from cupjax.hw.safety import (
     limit_step,
     quat_angle,
     validate_command,
+)
+from cupjax.types import (
+    Plant,
+    Policy,
+    PolicyOutput,
+    Robot,
+    RobotState,
+    VacuumSample,
+    VacuumSensor,
+    WrenchSample,
+    WrenchSensor,
 )
 
 __all__ = [
@@ -62,33 +75,6 @@ __all__ = [
     "circle_policy",
     "JaxCompileCounter",
 ]
-
-
-@dataclass(frozen=True)
-class PolicyOutput:
-    """A policy's answer for one cycle.
-
-    pose_p: commanded flange position in world (m), (3,).
-    pose_q: commanded flange orientation, w-first unit quaternion, (4,).
-    ok: False when the step failed (infeasible / unconverged QP): never sent.
-    mode: free-form label (logged in the summary counts).
-    info: anything else; an integer ``info["compiles"]`` is treated as a compile counter.
-    """
-
-    pose_p: np.ndarray
-    pose_q: np.ndarray
-    ok: bool = True
-    mode: str = ""
-    info: dict = field(default_factory=dict)
-
-
-Policy = Callable[[RobotState, "WrenchSample | None", "VacuumSample | None", float], PolicyOutput]
-
-
-class Plant(Protocol):
-    """Anything that advances its own time (simulated plant, lock-step loopback rig)."""
-
-    def advance(self, dt: float) -> None: ...
 
 
 class RealClock:
@@ -114,7 +100,6 @@ class RealClock:
     def begin(self) -> None:
         if self.rt_priority is None:
             return
-        import os
 
         self._saved = (os.sched_getscheduler(0), os.sched_getparam(0))
         try:
@@ -136,7 +121,6 @@ class RealClock:
                     pass
 
     def end(self) -> None:
-        import os
 
         for tid, saved in self._saved_threads.items():
             try:
@@ -193,7 +177,6 @@ class JaxCompileCounter:
     EVENT = "/jax/core/compile/jaxpr_trace_duration"
 
     def __init__(self) -> None:
-        import jax.monitoring
 
         self.count = 0
         self._mon = jax.monitoring
@@ -370,7 +353,6 @@ def run_loop(
     clock = clock or RealClock()
     if clock.simulated and plant is None:
         raise ValueError("a SimClock needs a plant to advance (plant=...)")
-    import gc
 
     gc_was_enabled = gc.isenabled()
     if cfg.pause_gc:

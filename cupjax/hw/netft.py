@@ -25,7 +25,7 @@ counts are converted.
 The driver (:class:`NetFT`) is a non-blocking client: :meth:`NetFT.read` drains
 every datagram waiting in the socket and returns the newest record (newest
 packet wins), counting lost / duplicate / out-of-order / corrupt records in
-:class:`~cupjax.hw.protocols.LinkCounters`.  It optionally maps the wrench from
+:class:`~cupjax.types.LinkCounters`.  It optionally maps the wrench from
 the sensor frame to the flange frame (``sensor_in_flange``), and applies a software
 bias (:meth:`NetFT.tare`) that refuses to tare while something pushes on the tool.
 
@@ -45,8 +45,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cupjax.core import spatial
 from cupjax.hw._udp import DatagramQueue, SequenceTracker
-from cupjax.hw.protocols import LinkCounters, WrenchSample
+from cupjax.types import LinkCounters, WrenchSample
 
 __all__ = [
     "RDT_PORT",
@@ -134,7 +135,7 @@ def unpack_records(buf: bytes) -> list[RdtRecord]:
 
 
 class NetFT:
-    """Non-blocking ATI Net F/T RDT client implementing :class:`~cupjax.hw.protocols.WrenchSensor`.
+    """Non-blocking ATI Net F/T RDT client implementing :class:`~cupjax.types.WrenchSensor`.
 
     host, port: the sensor's address (UDP 49152 on real sensors).
     counts_per_force: counts per N (sensor calibration ``cfgcpf``).
@@ -300,10 +301,9 @@ class NetFT:
 
 
 def _sensor_to_flange(sensor_in_flange) -> np.ndarray | None:
-    """6×6 numpy wrench map sensor → flange, built once with :func:`cupjax.spatial.wrench_adjoint`."""
+    """6×6 numpy wrench map sensor → flange, built once with :func:`cupjax.core.spatial.wrench_adjoint`."""
     if sensor_in_flange is None:
         return None
-    from cupjax import spatial
 
     p, q = sensor_in_flange
     p = np.asarray(p, dtype=np.float64)

@@ -128,7 +128,7 @@ def tool_axis(q: np.ndarray) -> np.ndarray:
     """The flange z axis in world (third column of R(q)) for a w-first unit quaternion.
 
     Plain numpy on purpose: the loop must never dispatch JAX work (a first call
-    compiles for hundreds of ms).  Equals ``cupjax.spatial.quat_to_matrix(q)[:, 2]``.
+    compiles for hundreds of ms).  Equals ``cupjax.core.spatial.quat_to_matrix(q)[:, 2]``.
     """
     w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
     return np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])

@@ -9,7 +9,7 @@
 * :func:`mjx_rollout` (``mjx_plant``) — the same plant on MJX: pure, jit/vmap-able,
   differentiable in forward mode.
 * ``cup_truth`` — the ground-truth nonlinear cup energy (never read by the controller).
-* ``collect`` — self-supervised collection of a cup dataset; :func:`default_dataset_path`.
+* ``collect`` — self-supervised collection of a cup dataset (the shipped one: :func:`cupjax.paths.shipped_dataset`).
 
 Usage (closed loop, from a host loop)::
 
@@ -39,45 +39,33 @@ Rates (defaults): physics 1 ms, control period 0.1 s, F/T sensor 1 kHz, robot fe
 
 from __future__ import annotations
 
-import importlib
-from pathlib import Path
-from typing import Any
+from cupjax.sim.collect import CollectConfig, collect_dataset
+from cupjax.sim.cup_truth import CupTruthParams
+from cupjax.sim.mjx_plant import (
+    Commands,
+    Trajectory,
+    commands_from_poses,
+    make_mjx_model,
+    mjx_rollout,
+    scenario_arrays,
+)
+from cupjax.sim.plant import MujocoPlant, Truth
+from cupjax.sim.scene import Scenario, build_mjcf, build_model, pivot_tilt_commands
 
-_EXPORTS = {
-    "Scenario": "cupjax.sim.scene",
-    "build_mjcf": "cupjax.sim.scene",
-    "build_model": "cupjax.sim.scene",
-    "pivot_tilt_commands": "cupjax.sim.scene",
-    "CupTruthParams": "cupjax.sim.cup_truth",
-    "MujocoPlant": "cupjax.sim.plant",
-    "Truth": "cupjax.sim.plant",
-    "make_mjx_model": "cupjax.sim.mjx_plant",
-    "scenario_arrays": "cupjax.sim.mjx_plant",
-    "commands_from_poses": "cupjax.sim.mjx_plant",
-    "mjx_rollout": "cupjax.sim.mjx_plant",
-    "Commands": "cupjax.sim.mjx_plant",
-    "Trajectory": "cupjax.sim.mjx_plant",
-    "collect_dataset": "cupjax.sim.collect",
-    "CollectConfig": "cupjax.sim.collect",
-}
-
-__all__ = sorted(_EXPORTS) + ["default_dataset_path"]
-
-
-def default_dataset_path() -> Path:
-    """The cup dataset shipped with the repository: ``<repo>/data/cup_dataset`` (an orbax
-    ``CupDataset`` checkpoint collected from this plant; see ``data/README.md``)."""
-    return Path(__file__).resolve().parents[2] / "data" / "cup_dataset"
-
-
-def __getattr__(name: str) -> Any:
-    mod = _EXPORTS.get(name)
-    if mod is None:
-        raise AttributeError(f"module 'cupjax.sim' has no attribute {name!r}")
-    value = getattr(importlib.import_module(mod), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return __all__
+__all__ = [
+    "Scenario",
+    "build_mjcf",
+    "build_model",
+    "pivot_tilt_commands",
+    "CupTruthParams",
+    "MujocoPlant",
+    "Truth",
+    "make_mjx_model",
+    "scenario_arrays",
+    "commands_from_poses",
+    "mjx_rollout",
+    "Commands",
+    "Trajectory",
+    "collect_dataset",
+    "CollectConfig",
+]

@@ -22,12 +22,17 @@ checkpoint.
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing as mp
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from cupjax import spatial
+from cupjax.core import spatial
+from cupjax.core.cup import CupDataset
 from cupjax.sim.plant import MujocoPlant
 from cupjax.sim.scene import Scenario
 
@@ -164,8 +169,6 @@ class _Rig:
 
     @staticmethod
     def _make_pose_fn(g_c1, L):
-        import jax
-        import jax.numpy as jnp
 
         def f(X):
             g_c = spatial.pose_compose(g_c1, spatial.pose_inverse(spatial.deformation_pose(X)))
@@ -211,7 +214,6 @@ def collect_dataset(cfg: CollectConfig, progress: bool = True, on_sample=None):
     false_alarms, sim_time_s, wall_s.  ``on_sample(i, X_cmd, W)`` is called after each
     attempt (for logging; an exception there aborts without saving anything).
     """
-    from cupjax.cup import CupDataset
 
     t0 = time.perf_counter()
     sc = dataclasses.replace(cfg.scenario, sensor_seed=int(cfg.seed), hand_tau=float(cfg.hand_tau))
@@ -303,10 +305,7 @@ def collect_parallel(cfg: CollectConfig, workers: int, progress: bool = True):
     :func:`worker_seeds`, ``samples`` shared out as evenly as possible); returns
     ``(CupDataset, report)`` with the samples concatenated in worker order and the reports
     summed (``wall_s`` is the elapsed time).  Deterministic for a given (seed, workers)."""
-    from concurrent.futures import ProcessPoolExecutor
-    import multiprocessing as mp
 
-    from cupjax.cup import CupDataset
 
     seeds = worker_seeds(cfg.seed, workers)
     if len(seeds) == 1:

@@ -34,12 +34,13 @@ velocity of the two frames (:func:`damping_wrench_world`).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 
 import jax
 import jax.numpy as jnp
 
-from cupjax import spatial
+from cupjax.core import spatial
 
 __all__ = [
     "CupTruthParams",
@@ -87,7 +88,6 @@ class CupTruthParams:
 
     def validate(self) -> "CupTruthParams":
         """Raise ValueError naming the first bad parameter (non-finite, non-positive, non-convex)."""
-        import math
 
         for f in fields(self):
             v = getattr(self, f.name)

@@ -7,7 +7,7 @@ Each physics step, before the engine integrates:
    ABB-style position-controlled robot (the engine's mocap body is set to it).
 2. :func:`coupling` evaluates the ground-truth cup (``cup_truth``) between the hand's
    cup frame C and the block's contact frame C', adds viscous damping on their relative
-   velocity, checks the true ring seal (``cupjax.seal``) and latches a break, and returns
+   velocity, checks the true ring seal (``cupjax.core.seal``) and latches a break, and returns
    the wrench to apply to the block (world axes, about its centre of mass — MuJoCo's
    ``xfrc_applied``) and the wrench the cup exerts on the flange (flange axes, at the
    flange origin — the wrist sensor's quantity before noise).
@@ -25,9 +25,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cupjax import seal as seal_mod
-from cupjax import spatial
-from cupjax.seal import RingSeal
+from cupjax.core import seal as seal_mod
+from cupjax.core import spatial
+from cupjax.core.seal import RingSeal
 from cupjax.sim.cup_truth import CupTruthParams, damping_wrench_world, object_wrench
 
 __all__ = ["KernelParams", "kernel_params", "hand_step", "coupling", "substep", "Coupling"]

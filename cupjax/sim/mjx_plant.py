@@ -26,16 +26,16 @@ Elliptic friction cones (the main job's sticky contact) are supported by MJX as 
 (same MJCF options, ``opt.cone``, ``opt.impratio``, per-geom solimp).  Their line search
 takes ``sqrt(|u_T|²)`` of every contact's tangential row, which is exactly 0 on contacts
 that are idle (the block's box–plane contacts not touching): the forward derivative of
-``sqrt`` there is ∞ · 0 = NaN and poisons every tangent.  :func:`make_mjx_model` therefore
-gives MJX's solver module a ``sqrt`` whose derivative is 0 at 0 (values unchanged; the
-tangent it multiplies is 0 there anyway) — ``_safe_solver_sqrt``.
+``sqrt`` there is ∞ · 0 = NaN and poisons every tangent.  The rollouts therefore trace MJX's
+solver with a ``sqrt`` whose derivative is 0 at 0 (values unchanged; the tangent it multiplies
+is 0 there anyway), scoped by :func:`differentiable_solver`: nothing is patched on import.
 
 Speed under ``vmap``: MJX runs its line search as a ``scan`` of ``ls_iterations`` steps
 whose early exit is a ``lax.cond``; batched, the cond becomes a select and every scenario
 pays all 20 iterations on every Newton iteration, although on this scene 99 % of the line
 searches need none (measured on scripted 60° tilts; Newton needs 1 iteration on 97–99 %
-of the steps, at most 5).  :func:`make_mjx_model` replaces that loop by a ``while_loop``
-with the same cap (``_while_loop_early``): identical values (C vs MJX unchanged to 1e-12°),
+of the steps, at most 5).  :func:`differentiable_solver` also replaces that loop by a
+``while_loop`` with the same cap (``_while_loop_early``): identical values (C vs MJX unchanged to 1e-12°),
 and a batch stops once all its members are done.  The caps themselves stay the C plant's:
 on this stiff sticky contact some line searches need 12–20 iterations, and a cap of 8
 made the scripted tilt diverge.  :class:`MjxSolver` overrides them explicitly.
@@ -43,20 +43,30 @@ made the scripted tilt diverge.  :class:`MjxSolver` overrides them explicitly.
 
 from __future__ import annotations
 
+import contextlib
+import sys
 import types
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from cupjax import spatial
+from cupjax.core import spatial
 from cupjax.sim import kernel
 from cupjax.sim.scene import Scenario, build_model
 
+# mujoco.mjx reports its missing optional backends (warp) on stdout when first imported; stdout
+# carries results (``cupjax tilt --json``), so the report goes to stderr
+with contextlib.redirect_stdout(sys.stderr):
+    from mujoco import mjx
+    from mujoco.mjx._src import (
+        solver,  # the module patched (scoped) by differentiable_solver
+    )
+
 __all__ = ["MjxModel", "MjxSolver", "ScenarioArrays", "Commands", "Trajectory", "make_mjx_model", "scenario_arrays",
-           "mjx_rollout", "commands_from_poses"]
+           "mjx_rollout", "commands_from_poses", "physics_step", "forward", "differentiable_solver"]
 
 
 @dataclass(frozen=True)
@@ -145,13 +155,7 @@ class _JnpSqrt0(types.ModuleType):
         return getattr(jnp, name)
 
 
-def _safe_solver_sqrt() -> None:
-    """Make MJX's solver use :func:`_sqrt0` (idempotent).  Forward values are unchanged;
-    only the derivative at an exact 0 (idle elliptic contacts) goes from NaN to 0."""
-    from mujoco.mjx._src import solver
-
-    if not isinstance(solver.jp, _JnpSqrt0):
-        solver.jp = _JnpSqrt0("jax.numpy (cupjax: sqrt with derivative 0 at 0)")
+_JNP_SQRT0 = _JnpSqrt0("jax.numpy (cupjax: sqrt with derivative 0 at 0)")
 
 
 @dataclass(frozen=True)
@@ -195,12 +199,27 @@ def _while_loop_early(cond_fun, body_fun, init_val, max_iter):
     return jax.lax.while_loop(cond, body, (init_val, jnp.asarray(0, jnp.int32)))[0]
 
 
-def _early_exit_line_search() -> None:
-    """Make MJX's line search exit early under ``vmap`` (:func:`_while_loop_early`; idempotent)."""
-    from mujoco.mjx._src import solver
+@contextlib.contextmanager
+def differentiable_solver() -> Iterator[None]:
+    """Within this block, MJX's solver module (``mujoco.mjx._src.solver``) traces with
+    :func:`_sqrt0` as its ``sqrt`` (forward values unchanged; the derivative at an exact 0,
+    idle elliptic contacts, goes from NaN to 0) and :func:`_while_loop_early` as its line
+    search loop (same values; a batch stops once all its members are done).  Both are read
+    when MJX's solver is *traced*, so the block wraps the traced calls (:func:`physics_step`,
+    :func:`forward`); on exit the module's own functions are back, for every other user of
+    MJX in the process.  Not thread-safe while tracing (docs/plant.md, the upstream note)."""
+    saved = solver.jp, solver._while_loop_scan
+    solver.jp, solver._while_loop_scan = _JNP_SQRT0, _while_loop_early
+    try:
+        yield
+    finally:
+        solver.jp, solver._while_loop_scan = saved
 
-    if solver._while_loop_scan is not _while_loop_early:
-        solver._while_loop_scan = _while_loop_early
+
+def forward(m, d):
+    """``mjx.forward`` under :func:`differentiable_solver`."""
+    with differentiable_solver():
+        return mjx.forward(m, d)
 
 
 def make_mjx_model(sc: Scenario, settle: float = 0.3, solver: MjxSolver | None = None) -> MjxModel:
@@ -208,11 +227,8 @@ def make_mjx_model(sc: Scenario, settle: float = 0.3, solver: MjxSolver | None =
     ``solver``: :class:`MjxSolver` overrides of the scene's solver settings (None: the C plant's).
 
     The contact model (friction cone, impratio, solimp) is the scenario's; MJX supports
-    both cones.  Also makes the solver's ``sqrt`` forward-differentiable at 0 (module doc)."""
-    from mujoco import mjx
+    both cones.  The rollouts trace MJX's solver under :func:`differentiable_solver` (module doc)."""
 
-    _safe_solver_sqrt()
-    _early_exit_line_search()
     mm = build_model(sc)
     if solver is not None:
         solver.apply(mm)
@@ -236,21 +252,23 @@ def commands_from_poses(p, q) -> Commands:
     return Commands(jnp.asarray(p, jnp.float64), spatial.quat_to_matrix(jnp.asarray(q, jnp.float64)))
 
 
-def _physics(model: MjxModel, m, kp, carry, target):
-    from mujoco import mjx
-
+def physics_step(model: MjxModel, m, kp, carry, target):
+    """One physics step (``model`` static sizes, ``m`` the traced mjx.Model, ``kp`` the kernel's
+    parameters): the hand lag, cup and seal of ``kernel.substep`` towards the flange target
+    ``target = (p (3,) m, R (3, 3))``, then ``mjx.step`` under :func:`differentiable_solver`.
+    ``carry = (mjx.Data, hand p (3,), hand R (3, 3), sealed 1/0)``; returns ``(carry, coupling)``."""
     d, p_h, R_h, sealed = carry
     p_t, R_t = target
     p2, R2, q2, c = kernel.substep(kp, p_h, R_h, p_t, R_t, d.qpos[:7], d.qvel[:6], sealed)
     xfrc = d.xfrc_applied.at[model.block_bid].set(c.xfrc)
     d = d.replace(mocap_pos=p2[None], mocap_quat=q2[None], xfrc_applied=xfrc)
-    d = mjx.step(m, d)
+    with differentiable_solver():
+        d = mjx.step(m, d)
     return (d, p2, R2, c.sealed), c
 
 
 def mjx_rollout(model: MjxModel, scen: ScenarioArrays, commands: Commands) -> Trajectory:
     """Roll the plant out under ``commands`` (pure; jit/vmap/jvp-able).  See the module doc."""
-    from mujoco import mjx
 
     m = model.m
     m = m.replace(
@@ -263,20 +281,20 @@ def mjx_rollout(model: MjxModel, scen: ScenarioArrays, commands: Commands) -> Tr
     d = d.replace(qpos=qpos0.astype(d.qpos.dtype),
                   mocap_pos=scen.hand_p0[None].astype(d.mocap_pos.dtype),
                   mocap_quat=spatial.matrix_to_quat(scen.hand_R0)[None].astype(d.mocap_quat.dtype))
-    d = mjx.forward(m, d)
+    d = forward(m, d)
     # one step outside the scan fixes every carried dtype (MJX contact ids can change dtype)
     carry = (d, scen.hand_p0, scen.hand_R0, jnp.asarray(1.0, jnp.float64))
-    carry, _ = _physics(model, m, kp, carry, (scen.hand_p0, scen.hand_R0))
+    carry, _ = physics_step(model, m, kp, carry, (scen.hand_p0, scen.hand_R0))
 
     def settle_body(carry, _):
-        carry, _ = _physics(model, m, kp, carry, (scen.hand_p0, scen.hand_R0))
+        carry, _ = physics_step(model, m, kp, carry, (scen.hand_p0, scen.hand_R0))
         return carry, None
 
     carry, _ = jax.lax.scan(settle_body, carry, None, length=model.settle_steps - 1)
 
     def period(carry, target):
         def sub(carry, _):
-            carry, c = _physics(model, m, kp, carry, target)
+            carry, c = physics_step(model, m, kp, carry, target)
             return carry, c.margin
 
         carry, margins = jax.lax.scan(sub, carry, None, length=model.substeps)

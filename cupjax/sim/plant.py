@@ -3,11 +3,11 @@
 :class:`MujocoPlant` owns a MuJoCo model built from a :class:`~cupjax.sim.scene.Scenario`
 and a simulated clock.  A host loop talks to it exactly as to hardware:
 
-* ``plant.robot``   — :class:`cupjax.hw.protocols.Robot` (flange pose feedback at the
+* ``plant.robot``   — :class:`cupjax.types.Robot` (flange pose feedback at the
   robot rate, pose references, stop),
-* ``plant.ft``      — :class:`cupjax.hw.protocols.WrenchSensor` (noisy wrist wrench at the
+* ``plant.ft``      — :class:`cupjax.types.WrenchSensor` (noisy wrist wrench at the
   sensor rate, tare),
-* ``plant.vacuum``  — :class:`cupjax.hw.protocols.VacuumSensor` (pressure, sealed flag),
+* ``plant.vacuum``  — :class:`cupjax.types.VacuumSensor` (pressure, sealed flag),
 
 and advances time explicitly with :meth:`MujocoPlant.advance` (faster than real time).
 Ground truth — block pose, tilt, table contact forces, the cup's true deformation and
@@ -27,13 +27,14 @@ from functools import lru_cache
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 
-from cupjax import spatial
-from cupjax.hw.protocols import RobotState, VacuumSample, WrenchSample
+from cupjax.core import spatial
 from cupjax.sim import kernel
 from cupjax.sim.scene import Scenario, build_model
 from cupjax.sim.sensor import FTSensorModel
+from cupjax.types import RobotState, VacuumSample, WrenchSample
 
 __all__ = ["MujocoPlant", "Truth", "packed_substep"]
 
@@ -157,7 +158,7 @@ class _FT:
         return s
 
     def tare(self) -> None:
-        self._p._sensor.tare(self._p._ft_raw)
+        self._p.sensor_model.tare(self._p._ft_raw)
 
 
 class _Vacuum:
@@ -182,7 +183,6 @@ class MujocoPlant:
     """
 
     def __init__(self, scenario: Scenario, hand_pose=None, settle: float = 0.3, fixture: bool = False):
-        import mujoco
 
         if not isinstance(scenario, Scenario):
             raise TypeError(f"scenario must be a cupjax.sim.Scenario, got {type(scenario).__name__}")
@@ -210,7 +210,7 @@ class MujocoPlant:
         self._last: np.ndarray | None = None
         self._k = 0  # physics steps since t = 0
         self._t0_steps = 0
-        self._sensor = FTSensorModel(seed=int(sc.sensor_seed))
+        self.sensor_model = FTSensorModel(seed=int(sc.sensor_seed))
         self._vac_rng = np.random.default_rng(int(sc.sensor_seed) + 7919)
         r = float(sc.seal.radius)
         self.nominal_pressure = float(sc.seal.vacuum_force) / (math.pi * r * r)  # Pa
@@ -230,7 +230,7 @@ class MujocoPlant:
             self._fix_qpos = np.concatenate([self.data.xpos[self.model.body("fixture").id],
                                              self.data.xquat[self.model.body("fixture").id]])
         # tare the sensor with the cup free of load (as on hardware, before contact)
-        self._sensor.tare(np.mean([self._sensor.raw(np.zeros(6))[0] for _ in range(200)], axis=0))
+        self.sensor_model.tare(np.mean([self.sensor_model.raw(np.zeros(6))[0] for _ in range(200)], axis=0))
         n_settle = int(round(settle / sc.physics_dt))
         for _ in range(n_settle):
             self._physics_step()
@@ -298,7 +298,7 @@ class MujocoPlant:
 
     def _emit_ft(self) -> None:
         flange = self._last[36:42] if self._last is not None else np.zeros(6)
-        raw, sat = self._sensor.raw(flange)
+        raw, sat = self.sensor_model.raw(flange)
         fc = float(self.scenario.ft_lowpass_hz)
         if fc > 0:  # the sensor's on-board first-order low-pass (exact discretisation)
             a = 1.0 - math.exp(-2.0 * math.pi * fc * float(self.scenario.sensor_dt))
@@ -306,7 +306,7 @@ class MujocoPlant:
             raw = self._ft_lp
         self._ft_raw = raw
         self._ft_seq += 1
-        self._ft_sample = WrenchSample(wrench=raw - self._sensor.offset, stamp=self.time, seq=self._ft_seq,
+        self._ft_sample = WrenchSample(wrench=raw - self.sensor_model.offset, stamp=self.time, seq=self._ft_seq,
                                        status=0, saturated=sat)
 
     def _emit_robot(self) -> None:

@@ -24,9 +24,11 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
+import mujoco
 import numpy as np
 
-from cupjax.seal import RingSeal
+from cupjax.core.seal import RingSeal
+from cupjax.core.spatial import matrix_to_quat, quat_to_matrix, so3_exp
 from cupjax.sim.cup_truth import CupTruthParams
 
 __all__ = [
@@ -269,7 +271,6 @@ class Scenario:
         pC = pc1 + Rc1 @ np.array([0.0, 0.0, self.start_compression])
         RC = Rc1
         ph = pC - RC @ np.array([0.0, 0.0, self.gripper_length])
-        from cupjax.spatial import matrix_to_quat
 
         return ph, np.asarray(matrix_to_quat(RC))
 
@@ -283,7 +284,6 @@ def build_mjcf(sc: Scenario, fixture: bool = False) -> str:
     carrying the contact site (the calibrated point of the self-supervised collection)."""
     lx, ly, lz = sc.true_half_size
     R_oc, p_oc = sc.true_contact_in_object()
-    from cupjax.spatial import matrix_to_quat
 
     q_oc = np.asarray(matrix_to_quat(R_oc))
     mu = float(sc.friction)
@@ -329,7 +329,6 @@ def build_mjcf(sc: Scenario, fixture: bool = False) -> str:
 
 def build_model(sc: Scenario, fixture: bool = False):
     """Compile the scene into a ``mujoco.MjModel``."""
-    import mujoco
 
     return mujoco.MjModel.from_xml_string(build_mjcf(sc, fixture))
 
@@ -342,7 +341,6 @@ def pivot_tilt_commands(sc: Scenario, final_angle: float, steps: int) -> tuple[n
     nominal pivot edge ``(l_x, 0, 0)``.  Returns positions (steps, 3) m and w-first
     quaternions (steps, 4).
     """
-    from cupjax.spatial import matrix_to_quat, quat_to_matrix, so3_exp
 
     p0, q0 = sc.start_hand_pose()
     R0 = np.asarray(quat_to_matrix(q0))

@@ -1,7 +1,7 @@
 """Wrist force–torque sensor model: an ATI Mini40 (SI-40-2) as the plant's sensor.
 
 The reading is the wrench the cup exerts on the flange, at the flange origin, in flange
-axes (``cupjax.hw.protocols.WrenchSample``), plus
+axes (``cupjax.types.WrenchSample``), plus
 
 * a constant **bias** (the un-tared offset; removed by :meth:`F_TSensorModel.tare`),
 * **noise**: per-axis MA(1) Gaussian noise ``n_t = σ_e (e_t + θ e_{t−1})`` whose standard
@@ -20,6 +20,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from cupjax.io.bags import read_bag
 
 __all__ = ["NOISE_STD", "NOISE_RHO1", "BAG_MEAN", "SATURATION", "FTSensorModel", "noise_stats_from_bag", "ma1_theta"]
 
@@ -44,7 +46,6 @@ def ma1_theta(rho: np.ndarray) -> np.ndarray:
 
 def noise_stats_from_bag(path) -> dict:
     """Measure (mean, std, lag-1 autocorrelation, rate) of ``/netft/data`` in a rest bag (N, N·m)."""
-    from cupjax.bags import read_bag
 
     tr = read_bag(path, ["/netft/data"])["/netft/data"]
     W = np.asarray(tr.wrench, float)

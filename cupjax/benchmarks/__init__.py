@@ -1,0 +1,1 @@
+"""Benchmark suites (``cupjax bench`` runs :mod:`cupjax.benchmarks.controller`)."""

@@ -1,0 +1,74 @@
+"""JAX settings cupjax relies on, applied only when asked: ``import cupjax`` changes nothing.
+
+:func:`configure` is called by the command line (:func:`cupjax.cli.main`) and the test suite
+(``tests/conftest.py``); library users call it themselves, before their first computation:
+
+* float64 (``jax_enable_x64``): the QPs are poorly scaled in float32 (N vs N·m vs m vs rad)
+  and BoxOSQP needs thousands of iterations there.  ``CUPJAX_X64=0`` keeps JAX's float32
+  default (the library then runs in float32 with looser tolerances; the entry points that
+  need float64 refuse with :func:`require_x64`'s message).
+* A persistent compilation cache under ``~/.cache/cupjax/jax`` (or ``$CUPJAX_CACHE_DIR``) so
+  that CI and repeated command-line runs do not pay for XLA compilation twice;
+  ``CUPJAX_CACHE_DIR=""`` (or ``cache_dir=""``) disables it.
+
+:func:`low_latency_cpu` (no async dispatch, the non-concurrent scheduler) is separate because
+``XLA_FLAGS`` must be set before the backend starts and is the caller's choice.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import jax
+
+__all__ = ["configure", "low_latency_cpu", "require_x64", "default_cache_dir"]
+
+
+def default_cache_dir() -> str:
+    """``$CUPJAX_CACHE_DIR`` if set (empty: no cache), else ``~/.cache/cupjax/jax``."""
+    return os.environ.get("CUPJAX_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "cupjax", "jax"))
+
+
+def configure(*, x64: bool | None = None, cache_dir: str | Path | None = None) -> None:
+    """Apply cupjax's JAX settings to this process.
+
+    x64: enable float64 (default: on unless the environment sets ``CUPJAX_X64=0``).
+    cache_dir: persistent compilation cache directory (default :func:`default_cache_dir`;
+        ``""`` disables it).  A directory that cannot be created leaves the cache off.
+    """
+    if x64 is None:
+        x64 = os.environ.get("CUPJAX_X64", "1") != "0"
+    if x64:
+        jax.config.update("jax_enable_x64", True)
+    cache = default_cache_dir() if cache_dir is None else str(cache_dir)
+    if cache:
+        try:
+            os.makedirs(cache, exist_ok=True)
+            jax.config.update("jax_compilation_cache_dir", cache)
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+            jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+        except Exception:  # a read-only home must not break the command line
+            pass
+
+
+def require_x64(what: str) -> None:
+    """RuntimeError unless float64 is on: ``what`` (e.g. ``"cupjax tilt"``) needs it."""
+    if not jax.config.read("jax_enable_x64"):
+        raise RuntimeError(f"{what} needs float64: call cupjax.configure() (or jax.config.update('jax_enable_x64', True)) "
+                           "before the first computation; CUPJAX_X64=0 turns it off")
+
+
+def low_latency_cpu() -> None:
+    """Settings that cut small-kernel latency 2–8× on few-core CPUs.
+
+    Call before the first JAX computation.  ``XLA_FLAGS`` only takes effect if
+    the CPU backend has not started yet.
+    """
+    flag = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+    if flag not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
+    try:
+        jax.config.update("jax_cpu_enable_async_dispatch", False)
+    except Exception:
+        pass

@@ -1,0 +1,249 @@
+"""What every experiment shares: the tilt's configuration (:class:`TiltConfig`), the plant's
+scenario and the controller's nominal task built from it, the cup model, and the jitted
+controller as the host loop's policy (:class:`ControllerPolicy`).
+
+The closed-loop tilt (:mod:`cupjax.experiments.tilt`), the MJX rollouts, the open-loop
+baseline and the live hardware policy (:mod:`cupjax.experiments.live`) all build on these, so
+no experiment imports another's shell.
+
+The cup model is loaded by one function, :func:`load_cup_model`, with one documented default of
+its wrench coordinates per use:
+
+* :data:`CUP_COORDS_SIMULATED` (``"conjugate"``) for the simulated plant (``TiltConfig``, the
+  MJX rollouts): on the simulated datasets the conjugate fit is 1.8–2.7× more accurate held
+  out and keeps the metal block's estimate within ≈ 1° (docs/cup_model.md, docs/results.md);
+* :data:`CUP_COORDS_HARDWARE` (``"physical"``) for the hardware loop
+  (:func:`cupjax.experiments.live.tilt_config`): on the paper's real-cup calibration data the
+  physical fit (the paper's) stays the better one (docs/cup_model.md), and a real cup is
+  calibrated like the paper's.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import jax
+import numpy as np
+
+from cupjax.core import controller as C
+from cupjax.core.controller import ControllerParams
+from cupjax.core.cup import LocalLinearCup
+from cupjax.core.plan import TiltPlan
+from cupjax.core.task import box_task
+from cupjax.io.datasets import load_dataset
+from cupjax.paths import shipped_dataset
+from cupjax.sim.scene import Scenario
+from cupjax.types import PolicyOutput
+
+__all__ = ["TiltConfig", "ControllerPolicy", "make_scenario", "make_task", "make_controller", "height_prior_si",
+           "controller_seal", "load_cup_model", "CUP_COORDS_SIMULATED", "CUP_COORDS_HARDWARE"]
+
+CUP_COORDS_SIMULATED = "conjugate"
+CUP_COORDS_HARDWARE = "physical"
+
+
+@dataclass(frozen=True)
+class TiltConfig:
+    """One simulated tilt (SI inside; the ``*_mm`` / ``*_deg`` fields are converted here).
+
+    block: "wood" (76.8 mm, 108 g cube) or "metal" (54.5 × 62 × 50 mm, 0.978 kg).
+    contact: cup position preset for the wooden cube (0 = task_normal, 1..6 = task_normal_contact1..6).
+    goal_deg: final tilt angle (deg). rate_deg: tilt per control step (deg/step).
+    table_offset_mm, pad_mm, mass_scale, stiffness_scale, friction: plant errors the
+        controller is not told (mm, mm, –, –, –; friction None = nominal 1.0).
+    seed: sensor-noise seed. estimator: "energy" | "paper" | "fit". backend: QP backend.
+    finger: "cup" or "point". dataset: cup dataset checkpoint (default: the shipped one).
+    k: neighbours of the local cup model. settle_steps: extra control steps after the plan.
+    ft_lowpass_hz: the wrist sensor's on-board low-pass filter (Hz; 0 = raw samples).
+    cup_coords: wrench coordinates of the cup model's SPD fit: "conjugate" (default: each
+        sample's W mapped to the force conjugate to X, whose Jacobian is the symmetric strain-
+        energy Hessian, so the SPD fit has no symmetry bias; on the simulated datasets it is
+        2–3× more accurate held out, and it is what tilts the metal block within 1°,
+        docs/results.md) or "physical" (the paper's fit on the measured W; better on the
+        paper's hardware calibration data, docs/cup_model.md).
+    seal: the controller's seal constraints: "box" (the paper's published bounds), "ring"
+        (Dex-Net ring model with the plant cup's identified parameters) or "auto" (box for the
+        wooden cube; ring for the metal block, which only the ring's push-for-shear allowance
+        can tilt: see docs/results.md §Metal block).
+    init_height: what the controller does with height errors: "observe" (default: the
+        online height observer, ``controller.height_update``: table height, contact offset and
+        compliance along the face normal, block offset across the pivot edge), "off" (the paper's method),
+        or the first wrench's height error (``controller.initial_height``) taken as "table"
+        (a table-height calibration) or "pad" (the cup sits that much above the top face).
+    height_prior_mm: the observer's prior std devs of (δ, ε, ξ, κ) (mm, mm, mm, mm/N); fewer
+        entries drop the last unknowns (two: (δ, ε) only).
+    plant_contact: the plant's block–table contact model: "sticky" (elliptic friction cones,
+        impratio 10, stiff solimp: the pivot edge creeps 0.2 mm over a 60° tilt) or "soft"
+        (MuJoCo's pyramidal default of the original plant: 4.7 mm of creep).
+    """
+
+    block: Literal["wood", "metal"] = "wood"
+    contact: int = 0
+    goal_deg: float = 60.0
+    rate_deg: float = 1.0
+    table_offset_mm: float = 0.0
+    pad_mm: float = 0.0
+    mass_scale: float = 1.0
+    stiffness_scale: float = 1.0
+    friction: float | None = None
+    seed: int = 0
+    estimator: str = "energy"
+    backend: str = "boxosqp"
+    finger: str = "cup"
+    dataset: str | None = None
+    k: int = 20
+    settle_steps: int = 10
+    ft_lowpass_hz: float = 10.0
+    cup_coords: str = CUP_COORDS_SIMULATED
+    plant_contact: str = "sticky"
+    seal: str = "auto"
+    init_height: str = "observe"
+    height_prior_mm: tuple = (2.0, 4.0, 0.5, 0.5)
+
+
+def make_scenario(cfg: TiltConfig):
+    """The plant's scenario: the nominal block plus the errors of ``cfg`` (mm → m here)."""
+    kw: dict[str, Any] = dict(
+        table_offset=float(cfg.table_offset_mm) * 1e-3,
+        pad_thickness=float(cfg.pad_mm) * 1e-3,
+        mass_scale=float(cfg.mass_scale),
+        cup_stiffness_scale=float(cfg.stiffness_scale),
+        sensor_seed=int(cfg.seed),
+        ft_lowpass_hz=float(cfg.ft_lowpass_hz),
+    )
+    if cfg.plant_contact == "sticky":
+        kw.update(contact_cone="elliptic", contact_impratio=10.0, contact_solimp=(0.99, 0.9999, 0.001))
+    elif cfg.plant_contact != "soft":
+        raise ValueError(f"plant_contact must be 'sticky' or 'soft', got {cfg.plant_contact!r}")
+    if cfg.friction is not None:
+        kw["friction"] = float(cfg.friction)
+    if cfg.block == "wood":
+        return Scenario.wood(contact=int(cfg.contact), **kw)
+    if cfg.block == "metal":
+        if cfg.contact != 0:
+            raise ValueError("contact presets exist only for the wooden cube (block='wood')")
+        return Scenario.metal(**kw)
+    raise ValueError(f"block must be 'wood' or 'metal', got {cfg.block!r}")
+
+
+def make_task(scenario, seal: str = "box"):
+    """The controller's task: the scenario's *nominal* values only (no errors).
+
+    seal: "box" (the paper's bounds, :data:`cupjax.core.seal.PAPER_BOX`) or "ring" (the ring model
+    with the scenario cup's seal parameters, i.e. a seal identified on this cup)."""
+    if seal not in ("box", "ring"):
+        raise ValueError(f"seal must be 'box' or 'ring', got {seal!r}")
+    return box_task(
+        seal=scenario.seal if seal == "ring" else None,
+        mass=float(scenario.mass),
+        half_sizes=tuple(float(x) for x in scenario.half_size),
+        cup_position=tuple(float(x) for x in scenario.contact_position),
+        gripper_length=float(scenario.gripper_length),
+        table_z=0.0,
+        mu=1.0,
+    )
+
+
+def load_cup_model(dataset: str | Path | None = None, k: int = 20, coords: str = CUP_COORDS_HARDWARE) -> LocalLinearCup:
+    """The local cup model (``k`` neighbours, wrench coordinates ``coords``) fitted on a dataset
+    checkpoint (default: the shipped one, :func:`cupjax.paths.shipped_dataset`).  ``coords``
+    defaults to :data:`CUP_COORDS_HARDWARE`; the simulated tilt passes ``TiltConfig.cup_coords``
+    (:data:`CUP_COORDS_SIMULATED`).  FileNotFoundError naming the path when it is missing."""
+    path = Path(dataset) if dataset else shipped_dataset()
+    if not path.exists():
+        raise FileNotFoundError(
+            f"cup dataset {path} not found; collect one with `cupjax collect --out {path}` or pass --dataset")
+    return LocalLinearCup.fit(load_dataset(path), k=int(k), coords=coords)
+
+
+def controller_seal(cfg: TiltConfig) -> str:
+    """The seal model the controller uses for ``cfg`` ("auto" resolved)."""
+    if cfg.seal == "auto":
+        return "ring" if cfg.block == "metal" else "box"
+    if cfg.seal not in ("box", "ring"):
+        raise ValueError(f"seal must be 'auto', 'box' or 'ring', got {cfg.seal!r}")
+    return cfg.seal
+
+
+def height_prior_si(prior_mm) -> tuple[float, ...]:
+    """The height observer's prior std devs in SI (m, m, m, m/N) from mm (mm, mm, mm, mm/N),
+    refused with a message naming the option unless two to four positive values."""
+    hp = tuple(float(x) for x in prior_mm)
+    if len(hp) not in (2, 3, 4) or not all(x > 0 for x in hp):
+        raise ValueError(f"height_prior_mm (--height-prior-mm) must be two to four positive std devs (table height "
+                         f"mm, contact offset mm[, block offset across the edge mm[, contact compliance mm/N]]); "
+                         f"got {tuple(prior_mm)}")
+    return tuple(x * 1e-3 for x in hp)
+
+
+def make_controller(cfg: TiltConfig, scenario, cup=None):
+    """ControllerParams for the scenario's nominal task and the configured plan."""
+    task = make_task(scenario, controller_seal(cfg))
+    cup = load_cup_model(cfg.dataset, cfg.k, coords=cfg.cup_coords) if cup is None else cup
+    plan = TiltPlan.make(goal_deg=float(cfg.goal_deg), rate_deg=float(cfg.rate_deg))
+    return ControllerParams.make(task, cup, plan, estimator=cfg.estimator, finger=cfg.finger, backend=cfg.backend,
+                                 init_height=cfg.init_height,
+                                 height_prior=height_prior_si(cfg.height_prior_mm))
+
+
+class ControllerPolicy:
+    """The host loop's policy around the jitted step (compiled once in ``__init__``).
+
+    Converts protocol samples to an :class:`~cupjax.core.controller.Observation`, carries the
+    controller state between cycles, and records each cycle's info (host-side numpy).
+    ``specialize``: compile the step with ``params`` baked in (:func:`cupjax.core.controller.specialize`:
+    ≈ 15 % less per call, one compile per controller) — the live loop's choice; the default
+    ``jax.jit(step)`` compiles once for every run of the same shapes (experiments, tests).
+    """
+
+    def __init__(self, params, robot0, wrench0, vacuum0=None, specialize: bool = False):
+        self._C = C
+        self.params = params
+        self._x64 = bool(jax.config.read("jax_enable_x64"))
+        if specialize:
+            fixed = C.specialize(params)
+            self._step = lambda _params, state, obs: fixed(state, obs)
+        else:
+            self._step = jax.jit(C.step)
+        self._init = jax.jit(C.init)
+        obs0 = self._obs(robot0, wrench0, vacuum0)
+        self.state = self._init(params, obs0)
+        t0 = time.perf_counter()
+        out = self._step(params, self.state, obs0)  # compile (the result is discarded: the step is pure)
+        jax.block_until_ready(out)
+        self.compile_s = time.perf_counter() - t0
+        self._last_wrench = wrench0
+        self.infos: list[dict] = []
+        self.step_ms: list[float] = []
+
+    def _obs(self, robot, wrench, vacuum):
+        w = np.zeros(6) if wrench is None else np.asarray(wrench.wrench, float)
+        valid = wrench is not None and not wrench.saturated and wrench.status == 0
+        sealed = True if vacuum is None else bool(vacuum.sealed)
+        # host numpy with the dtypes of Observation.make (float64 / bool): the jitted step takes
+        # them as they are, without the five eager device transfers of jnp.asarray (≈ 1 ms/cycle)
+        f = np.float64 if self._x64 else np.float32
+        return self._C.Observation(np.asarray(robot.pose_p, f), np.asarray(robot.pose_q, f), np.asarray(w, f),
+                                   np.asarray(bool(valid)), np.asarray(bool(sealed)))
+
+    def __call__(self, robot, wrench, vacuum, now):
+        if wrench is None:  # no new sample this cycle: the step treats it as invalid
+            wrench_use = self._last_wrench
+            obs = self._obs(robot, wrench_use, vacuum)._replace(wrench_valid=np.asarray(False))
+        else:
+            self._last_wrench = wrench
+            obs = self._obs(robot, wrench, vacuum)
+        t0 = time.perf_counter()
+        state, cmd, info = self._step(self.params, self.state, obs)
+        cmd = [np.asarray(x) for x in cmd]
+        self.step_ms.append((time.perf_counter() - t0) * 1e3)
+        self.state = state
+        rec = {k: np.asarray(v) for k, v in info._asdict().items()}
+        rec["mode"] = int(cmd[3])
+        rec["cmd_p"], rec["cmd_q"] = cmd[0], cmd[1]
+        self.infos.append(rec)
+        mode = self._C.MODE_NAMES.get(int(cmd[3]), str(int(cmd[3])))
+        return PolicyOutput(pose_p=cmd[0], pose_q=cmd[1], ok=bool(cmd[2]) and mode != "STOP", mode=mode)

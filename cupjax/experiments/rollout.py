@@ -1,0 +1,524 @@
+"""Whole closed-loop episodes (MJX plant + compiled controller) as one pure function.
+
+``rollout(params, model, scen, n_steps)`` runs one tilt: an outer ``lax.scan`` over
+control steps, each one
+
+1. builds the controller's :class:`~cupjax.core.controller.Observation` from the plant state
+   at the end of the previous period: the flange pose (robot feedback), the wrist
+   wrench (the last physics substep's flange wrench — through the sensor's on-board
+   first-order low-pass when ``Scenario.ft_lowpass_hz > 0``, exactly as the C plant
+   filters its samples — tared, plus the sensor noise of ``cupjax.sim.sensor`` drawn
+   from the scenario's PRNG key with the std of one (filtered) reading; saturated →
+   invalid) and the vacuum flag (the plant's latched seal state);
+2. runs :func:`cupjax.core.controller.step` → the flange target (a STOP holds the hand);
+3. runs an inner ``lax.scan`` over the period's physics substeps with the same
+   per-substep kernel as the MJX plant (``cupjax.sim.mjx_plant.physics_step`` →
+   ``kernel.substep`` → ``mjx.step``).
+
+Everything is pure, so ``jax.vmap(rollout, (None, None, 0, None))`` runs a batch of
+scenarios, :func:`rollout_batch` shards the batch over every local device, and
+``jax.jvp`` / ``jax.jacfwd`` differentiate an episode w.r.t. its scenario parameters
+(forward mode only: MJX's solver loop is a ``while_loop``).
+
+The plant's contact model (friction cone, impratio, solimp) and the sensor filter are
+those of the episode's nominal ``Scenario`` (static); by default the main job's
+(:func:`main_job_scenario`: elliptic cones, impratio 10, solimp (0.99, 0.9999, 0.001),
+10 Hz filter), which MJX supports as is.
+
+The scenario values that vary are a :class:`EpisodeScenario` (traced arrays):
+table offset (m), pad thickness (m), mass scale, cup stiffness scale, friction and the
+noise key.  :func:`episode_scenario` builds one from the swept numbers *differentiably*
+(``scene.Scenario.true_cup`` / ``true_contact_in_object`` reimplemented in jnp: the
+Scenario methods use Python floats).  The mass enters by scaling the block's
+``body_mass`` and ``body_inertia`` in the MJX model (MuJoCo's constraint
+``invweight0`` is left at the nominal mass: a small change of contact softness only).
+
+SI units throughout (m, rad, N, N·m, kg, s).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+from mujoco import mjx
+
+from cupjax.core import controller as C
+from cupjax.core import spatial
+from cupjax.core.cup import CupDataset, LocalLinearCup
+from cupjax.experiments.config import (
+    CUP_COORDS_SIMULATED,
+    TiltConfig,
+    load_cup_model,
+    make_scenario,
+)
+from cupjax.paths import shipped_dataset
+from cupjax.sim import kernel, mjx_plant
+from cupjax.sim import sensor as _sensor
+from cupjax.sim.collect import CollectConfig, sample_deformations
+from cupjax.sim.cup_truth import CupTruthParams, tip_wrench
+from cupjax.sim.scene import Scenario
+
+__all__ = ["EpisodeScenario", "EpisodeTrajectory", "Episode", "make_episode", "episode_scenario",
+           "stack_scenarios", "rollout", "rollout_batch", "place_batch", "summary_batch_fn", "summarize", "synthetic_cup_dataset",
+           "default_cup_model", "replay_open_loop", "reading_noise_std", "main_job_scenario", "SWEPT"]
+
+#: the swept scenario parameters (names of :class:`EpisodeScenario` fields; SI)
+SWEPT = ("table_offset", "pad", "mass_scale", "stiffness_scale", "friction")
+
+
+@dataclass(frozen=True)
+class EpisodeScenario:
+    """The traced per-episode values (one scenario; stack them for a batch).
+
+    table_offset (m): true table height − nominal; pad (m): foam pad thickness;
+    mass_scale, stiffness_scale, friction (–); key: (2,) uint32 PRNG key of the sensor noise.
+    """
+
+    table_offset: jnp.ndarray
+    pad: jnp.ndarray
+    mass_scale: jnp.ndarray
+    stiffness_scale: jnp.ndarray
+    friction: jnp.ndarray
+    key: jnp.ndarray
+
+
+jax.tree_util.register_dataclass(EpisodeScenario, data_fields=list(SWEPT) + ["key"], meta_fields=[])
+
+
+def episode_scenario(table_offset=0.0, pad=0.0, mass_scale=1.0, stiffness_scale=1.0, friction=1.0,
+                     seed: int | jnp.ndarray = 0) -> EpisodeScenario:
+    """One scenario from the swept numbers (SI: m, m, –, –, –) and a noise seed."""
+    f = lambda x: jnp.asarray(x, jnp.float64)  # noqa: E731
+    key = jax.random.key_data(jax.random.PRNGKey(seed)) if not isinstance(seed, jax.Array) or seed.ndim == 0 \
+        else seed
+    return EpisodeScenario(f(table_offset), f(pad), f(mass_scale), f(stiffness_scale), f(friction), key)
+
+
+def stack_scenarios(items) -> EpisodeScenario:
+    """Stack a sequence of :class:`EpisodeScenario` along a new leading batch axis."""
+    return jax.tree.map(lambda *x: jnp.stack(x), *items)
+
+
+class Episode(NamedTuple):
+    """Static pieces of an episode: the nominal Scenario (Python), its MJX model and the
+    number of control steps."""
+
+    base: Scenario
+    model: mjx_plant.MjxModel
+    n_steps: int
+    arrays: mjx_plant.ScenarioArrays  # the nominal scenario's traced values (built outside jit)
+
+
+def main_job_scenario(block: str = "wood", plant_contact: str | None = None, ft_lowpass_hz: float | None = None,
+                      **overrides) -> Scenario:
+    """The plant of the main job (``cupjax tilt``'s defaults, ``experiment.make_scenario(TiltConfig())``):
+    the nominal ``block`` ("wood" | "metal") on the sticking pivot contact (elliptic cones,
+    impratio 10, solimp (0.99, 0.9999, 0.001)) with the wrist sensor's 10 Hz low-pass.
+    ``plant_contact`` ("sticky" | "soft") and ``ft_lowpass_hz`` (Hz) as ``TiltConfig``
+    (None: its default); ``overrides`` (``Scenario`` fields, SI) on top."""
+
+    kw = {k: v for k, v in dict(plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz).items() if v is not None}
+    return make_scenario(TiltConfig(block=block, **kw)).replace(**overrides)
+
+
+def make_episode(base: Scenario | None = None, n_steps: int | None = None, params=None,
+                 settle_steps: int = 10, settle: float = 0.3, solver: mjx_plant.MjxSolver | None = None) -> Episode:
+    """Build the nominal MJX model once (outside jit).  ``base`` default: the main job's
+    plant (:func:`main_job_scenario`: sticky contact, 10 Hz F/T filter).  ``n_steps``
+    default: the plan's steps + ``settle_steps`` (as ``experiment.run_tilt``); ``settle``
+    (s) before the loop.  The plant's contact model (cone, impratio, solimp) and the
+    sensor's low-pass come from ``base``; ``solver``: MJX solver overrides
+    (:class:`~cupjax.sim.mjx_plant.MjxSolver`; None: the scene's, as the C plant)."""
+    base = main_job_scenario() if base is None else base
+    if base.pad_thickness != 0 or base.mass_scale != 1 or base.cup_stiffness_scale != 1:
+        raise ValueError("make_episode: the base scenario must be nominal (no pad, scales 1); "
+                         "put errors in the EpisodeScenario")
+    if n_steps is None:
+        if params is None:
+            raise ValueError("make_episode: give n_steps or params (to take the plan's length)")
+        n_steps = int(params.plan.n_steps) + int(settle_steps)
+    if int(n_steps) < 1:
+        raise ValueError(f"n_steps must be ≥ 1, got {n_steps}")
+    _lowpass_weights(base, base.substeps)  # checks the sensor rate against the control period
+    return Episode(base, mjx_plant.make_mjx_model(base, settle=settle, solver=solver), int(n_steps),
+                   mjx_plant.scenario_arrays(base))
+
+
+# ----------------------------------------------------------------------------- scenario → plant arrays
+def plant_arrays(episode: Episode, es: EpisodeScenario) -> mjx_plant.ScenarioArrays:
+    """``mjx_plant.ScenarioArrays`` of the episode's nominal scenario with the errors of
+    ``es`` (differentiable in every float field; mirrors ``Scenario.true_cup`` and
+    ``true_contact_in_object``)."""
+    base, sa = episode.base, episode.arrays
+    kp = sa.kernel
+    cup0 = kp.cup
+    s = cup0.stiffness_scale * es.stiffness_scale
+    kpad = jnp.asarray(base.pad_stiffness, jnp.float64)
+    r = jnp.asarray(base.seal.radius, jnp.float64)
+    kz, kb = cup0.k_axial * s, cup0.k_bend * s
+    kpb = kpad * r**2 / 4.0
+    has_pad = es.pad > 0
+    # the pad spring in series (Scenario.true_cup), switched on for pad > 0 only
+    fz = jnp.where(has_pad, kpad / (kz + kpad), 1.0)
+    fb = jnp.where(has_pad, kpb / (kb + kpb), 1.0)
+    cup = dataclasses.replace(cup0, stiffness_scale=s, k_axial=cup0.k_axial * fz, k_bend=cup0.k_bend * fb,
+                              k_couple=cup0.k_couple * jnp.sqrt(fb))
+    p_oc = kp.p_oc.at[2].add(es.pad)
+    kp = dataclasses.replace(kp, cup=cup, p_oc=p_oc)
+    return dataclasses.replace(sa, table_offset=es.table_offset, friction=es.friction, kernel=kp)
+
+
+def _plant_model(model: mjx_plant.MjxModel, sa: mjx_plant.ScenarioArrays, mass_scale):
+    m = model.m
+    b = model.block_bid
+    return m.replace(
+        geom_pos=m.geom_pos.at[model.table_gid, 2].set(sa.table_offset),
+        geom_friction=m.geom_friction.at[:, 0].set(sa.friction),
+        body_mass=m.body_mass.at[b].multiply(mass_scale),
+        body_inertia=m.body_inertia.at[b].multiply(mass_scale),
+    )
+
+
+def _plant_init(model: mjx_plant.MjxModel, m, sa: mjx_plant.ScenarioArrays):
+    """Carry after the settle period: (mjx.Data, p_h, R_h, sealed), and the last coupling.
+
+    Same as the start of ``mjx_plant.mjx_rollout`` (which does not expose it)."""
+
+    kp = sa.kernel
+    qpos0 = sa.block_qpos0.at[2].add(sa.table_offset)
+    d = mjx.make_data(m, impl="jax")
+    d = d.replace(qpos=qpos0.astype(d.qpos.dtype), mocap_pos=sa.hand_p0[None].astype(d.mocap_pos.dtype),
+                  mocap_quat=spatial.matrix_to_quat(sa.hand_R0)[None].astype(d.mocap_quat.dtype))
+    d = mjx_plant.forward(m, d)
+    carry = (d, sa.hand_p0, sa.hand_R0, jnp.asarray(1.0, jnp.float64))
+    # one step outside any scan fixes every carried dtype (MJX contact ids change dtype)
+    carry, c = mjx_plant.physics_step(model, m, kp, carry, (sa.hand_p0, sa.hand_R0))
+
+    def body(carry, _):
+        carry, c = mjx_plant.physics_step(model, m, kp, carry, (sa.hand_p0, sa.hand_R0))
+        return carry, c.flange
+
+    carry, fl = jax.lax.scan(body, carry, None, length=model.settle_steps - 1)
+    return carry, fl[-1] if model.settle_steps > 1 else c.flange
+
+
+def _lowpass_weights(base: Scenario, substeps: int):
+    """The F/T's on-board first-order low-pass over one control period, in closed form.
+
+    The C plant updates ``y ← y + a (x − y)``, ``a = 1 − exp(−2π f_c Δt_s)``, at every
+    sensor sample (every ``sensor_dt / physics_dt`` physics steps, on the last physics
+    step's flange wrench x).  Over a period with n samples at substeps i_0 < … < i_{n−1}:
+    ``y' = b^n y + Σ_r a b^{n−1−r} x_{i_r}`` (b = 1 − a).  Returns ``(b^n, w)``: the factor
+    b^n and the (substeps,) weights (zero off the sample instants); ``None`` when the filter
+    is off (``ft_lowpass_hz = 0``: the reading is the last sample)."""
+    fc = float(base.ft_lowpass_hz)
+    if fc <= 0:
+        return None
+    every = int(round(base.sensor_dt / base.physics_dt))
+    if substeps % every:
+        raise ValueError(f"ft_lowpass_hz > 0 needs control_dt a multiple of sensor_dt "
+                         f"({base.control_dt} vs {base.sensor_dt})")
+    a = 1.0 - np.exp(-2.0 * np.pi * fc * float(base.sensor_dt))
+    idx = np.arange(every - 1, substeps, every)
+    n = len(idx)
+    w = np.zeros(substeps)
+    w[idx] = a * (1.0 - a) ** (n - 1 - np.arange(n))
+    return (1.0 - a) ** n, w
+
+
+def reading_noise_std(base: Scenario) -> np.ndarray:
+    """Per-axis std (N, N·m) of one control-rate wrench reading of the simulated sensor.
+
+    Raw samples: the MA(1) noise's std σ (``sensor.NOISE_STD``).  Through the on-board
+    first-order low-pass (coefficient a, b = 1 − a) the stationary std of
+    ``y = a Σ_k b^k n_{t−k}`` with lag-1 autocorrelation ρ is
+    ``σ · a · sqrt((1 + 2ρb) / (1 − b²))``.  Readings one control period apart (100 samples,
+    weight b^100 ≈ 2e-3 at 10 Hz) are independent to that accuracy."""
+    sd = np.asarray(_sensor.NOISE_STD, float)
+    fc = float(base.ft_lowpass_hz)
+    if fc <= 0:
+        return sd
+    th = _sensor.ma1_theta(_sensor.NOISE_RHO1)
+    rho = th / (1.0 + th**2)
+    a = 1.0 - np.exp(-2.0 * np.pi * fc * float(base.sensor_dt))
+    b = 1.0 - a
+    return sd * a * np.sqrt((1.0 + 2.0 * rho * b) / (1.0 - b * b))
+
+
+def _period(model, m, kp, carry, target, y=None, lp=None):
+    """One control period: ``model.substeps`` physics steps holding ``target``.
+
+    ``y``: the sensor's low-pass state (6,) before the period, ``lp``: ``_lowpass_weights``
+    (None: no filter).  ``out["reading"]`` is the noise-free reading at the period's end
+    (the filter state, or the last substep's flange wrench)."""
+
+    def sub(carry, _):
+        carry, c = mjx_plant.physics_step(model, m, kp, carry, target)
+        return carry, (c.margin, c.flange, c.lam, c.X)
+
+    carry, (margins, fl, lam, X) = jax.lax.scan(sub, carry, None, length=model.substeps)
+    reading = fl[-1] if lp is None else lp[0] * y + jnp.asarray(lp[1]) @ fl
+    return carry, dict(min_margin=jnp.min(margins), flange=fl[-1], reading=reading, cup_wrench=lam[-1], X=X[-1],
+                       peak_cup_force=jnp.max(jnp.linalg.norm(lam[:, :3], axis=-1)))
+
+
+def _table_normal(m, d):
+    """Total normal force (N) of the block–table contacts (condim 3).  Pyramidal cones: a
+    contact's 4 edge forces sum to its normal force; elliptic cones: a contact's first
+    constraint row is its normal force (then the 2 friction rows)."""
+
+    # mujoco-mjx 4.2 has no public accessor of the contacts' constraint forces (the C API's
+    # mj_contactForce); they live in the JAX implementation's data, d._impl
+    con = d._impl.contact
+    a = jnp.clip(con.efc_address, 0)
+    if m.opt.cone == mjx.ConeType.ELLIPTIC:
+        f = d._impl.efc_force[a]
+    else:
+        f = jnp.sum(d._impl.efc_force[a[:, None] + jnp.arange(4)[None]], axis=1)
+    return jnp.sum(jnp.where((con.efc_address >= 0) & (con.dim == 3), f, 0.0))
+
+
+# ----------------------------------------------------------------------------- sensor
+def _sensor_noise(key, k):
+    """MA(1) noise of one reading (N, N·m): consecutive control-rate readings are 100
+    sensor samples apart, so each is an independent draw with the real std."""
+    return jnp.asarray(_sensor.NOISE_STD) * jax.random.normal(jax.random.fold_in(key, k), (6,))
+
+
+def _tare_error(key):
+    """Error of the tare: the mean of 200 MA(1) samples at rest (N, N·m)."""
+    th = _sensor.ma1_theta(_sensor.NOISE_RHO1)
+    sig_e = _sensor.NOISE_STD / np.sqrt(1.0 + th**2)
+    sd = sig_e * np.abs(1.0 + th) / np.sqrt(200.0)
+    return jnp.asarray(sd) * jax.random.normal(jax.random.fold_in(key, 2**31), (6,))
+
+
+def _reading(flange, key, k, tare_err, std=None):
+    """Tared reading of the noise-free (filtered) wrench ``flange``: + bias + noise of
+    ``std`` (default the raw std), clipped at the ranges (saturated → invalid; checked on
+    the reading itself — the C plant checks the raw sample before its filter)."""
+    bias = jnp.asarray(_sensor.BAG_MEAN)
+    sat = jnp.asarray(_sensor.SATURATION)
+    noise = _sensor_noise(key, k) if std is None else \
+        jnp.asarray(std) * jax.random.normal(jax.random.fold_in(key, k), (6,))
+    raw = flange + bias + noise
+    saturated = jnp.any(jnp.abs(raw) > sat)
+    return jnp.clip(raw, -sat, sat) - (bias + tare_err), ~saturated
+
+
+# ----------------------------------------------------------------------------- the episode
+class EpisodeTrajectory(NamedTuple):
+    """Per control step (leading axis T = n_steps), SI; the plant state after step k's command.
+
+    tilt (rad, truth); est_tilt (rad, the controller's estimate made at step k);
+    mode (RUN/HOLD/STOP/BACKOFF); good (step good); sealed (1/0, truth after the period);
+    min_margin (N, smallest true seal margin in the period); cup_wrench (6,) true λ_c on
+    the object (C' axes) at the period's last substep; peak_cup_force (N, max |f_c| in
+    the period); table_normal (N, total block–table normal force at the period's end);
+    wrench (6,) what the controller read (flange axes); hand_p (3,) m; X (6,) true
+    deformation.
+    """
+
+    tilt: jnp.ndarray
+    est_tilt: jnp.ndarray
+    mode: jnp.ndarray
+    good: jnp.ndarray
+    sealed: jnp.ndarray
+    min_margin: jnp.ndarray
+    cup_wrench: jnp.ndarray
+    peak_cup_force: jnp.ndarray
+    table_normal: jnp.ndarray
+    wrench: jnp.ndarray
+    hand_p: jnp.ndarray
+    X: jnp.ndarray
+
+
+def rollout(params, episode: Episode, es: EpisodeScenario, noise: bool = True) -> EpisodeTrajectory:
+    """One closed-loop episode (pure; jit/vmap/jvp-able over ``es`` and ``params``).
+
+    params: :class:`cupjax.core.controller.ControllerParams` (the controller knows only the
+    nominal task).  episode: :func:`make_episode` (static).  es: :class:`EpisodeScenario`.
+    noise: add sensor noise (static; off for smooth derivatives).
+    """
+
+    model = episode.model
+    sa = plant_arrays(episode, es)
+    m = _plant_model(model, sa, es.mass_scale)
+    kp = sa.kernel
+    carry, flange = _plant_init(model, m, sa)
+    key = es.key
+    tare = _tare_error(key) if noise else jnp.zeros(6)
+    # the sensor's on-board low-pass (Scenario.ft_lowpass_hz): started on the first sample
+    # at the end of the settle period, as the C plant; its reading's noise std is smaller
+    lp = _lowpass_weights(episode.base, model.substeps)
+    std_f = reading_noise_std(episode.base)
+
+    def observe(carry, w_clean, k, std):
+        d, p_h, R_h, sealed = carry
+        if noise:
+            w, valid = _reading(w_clean, key, k, tare, std)
+        else:
+            w, valid = w_clean, jnp.asarray(True)
+        return C.Observation(p_h, spatial.matrix_to_quat(R_h), w, valid, sealed > 0.5)
+
+    obs0 = observe(carry, flange, 0, np.asarray(_sensor.NOISE_STD))  # the filter's first (raw) sample
+    state = C.init(params, obs0)
+
+    def control_step(c, k):
+        carry, reading, state = c
+        obs = observe(carry, reading, k + 1, std_f)
+        state, cmd, info = C.step(params, state, obs)
+        R_cmd = spatial.quat_to_matrix(cmd.q)
+        p_t = jnp.where(cmd.valid, cmd.p, carry[1])
+        R_t = jnp.where(cmd.valid, R_cmd, carry[2])
+        carry, out = _period(model, m, kp, carry, (p_t, R_t), reading, lp)
+        d, p_h, R_h, sealed = carry
+        R_o = spatial.quat_to_matrix(d.qpos[3:7])
+        tr = EpisodeTrajectory(
+            tilt=kernel.tilt_angle(R_o), est_tilt=info.tilt, mode=cmd.mode, good=info.good, sealed=sealed,
+            min_margin=out["min_margin"], cup_wrench=out["cup_wrench"], peak_cup_force=out["peak_cup_force"],
+            table_normal=_table_normal(m, d), wrench=obs.wrench, hand_p=p_h, X=out["X"])
+        return (carry, out["reading"], state), tr
+
+    _, traj = jax.lax.scan(control_step, (carry, flange, state), jnp.arange(episode.n_steps))
+    return traj
+
+
+def summarize(traj: EpisodeTrajectory, goal: float, tol: float = np.radians(1.0)) -> dict:
+    """Per-episode numbers (arrays; works batched): final tilt (rad), error (rad), seal
+    lost, success (|final − goal| ≤ tol and sealed throughout), peaks (N), and the final
+    estimation error ``est_error`` (rad): the estimate made at the last control step minus
+    the true tilt it observed (the plant after the step before; 0 for a 1-step episode)."""
+    final = traj.tilt[..., -1]
+    err = final - goal
+    lost = jnp.any(traj.sealed < 0.5, axis=-1)
+    est_err = (traj.est_tilt[..., -1] - traj.tilt[..., -2]) if traj.tilt.shape[-1] > 1 else jnp.zeros_like(final)
+    return dict(final_tilt=final, error=err, seal_lost=lost, success=(jnp.abs(err) <= tol) & ~lost,
+                est_error=est_err,
+                peak_cup_force=jnp.max(traj.peak_cup_force, axis=-1),
+                peak_table_normal=jnp.max(traj.table_normal, axis=-1),
+                min_margin=jnp.min(traj.min_margin, axis=-1),
+                stopped=jnp.any(traj.mode == 2, axis=-1))
+
+
+# ----------------------------------------------------------------------------- batches and devices
+def _mesh():
+
+    return Mesh(np.array(jax.devices()), ("batch",))
+
+
+def place_batch(params, es: EpisodeScenario, shard: bool | None = None):
+    """Put a batch on the devices: with several local devices (or ``shard=True``) ``es`` is
+    split over a 1-D mesh of ``jax.devices()`` (NamedSharding, axis "batch"; padded with
+    repeats of its last row to a multiple of the device count) and ``params`` replicated.
+    Returns ``(params, es, n)``, n the batch size before padding."""
+    n = int(jax.tree.leaves(es)[0].shape[0])
+    ndev = len(jax.devices())
+    shard = ndev > 1 if shard is None else shard
+    if not shard:
+        return params, es, n
+
+    pad = (-n) % ndev
+    if pad:
+        es = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), es)
+    mesh = _mesh()
+    return jax.device_put(params, NamedSharding(mesh, P())), jax.device_put(es, NamedSharding(mesh, P("batch"))), n
+
+
+def rollout_batch(params, episode: Episode, es: EpisodeScenario, noise: bool = True, shard: bool | None = None):
+    """``vmap`` of :func:`rollout` over the leading axis of ``es``, jitted; with several
+    local devices (or ``shard=True``) the batch is split over a 1-D mesh of
+    ``jax.devices()`` (:func:`place_batch`; the padding dropped from the result).  Returns
+    an :class:`EpisodeTrajectory` with a leading batch axis."""
+    params, es, n = place_batch(params, es, shard)
+    out = _batched_fn(episode, noise)(params, es)
+    return jax.tree.map(lambda x: x[:n], out) if int(out.tilt.shape[0]) != n else out
+
+
+def summary_batch_fn(episode: Episode, noise: bool, goal: float, tol: float):
+    """``jit`` of :func:`summarize` ∘ ``vmap(rollout)``: ``fn(params, es) -> dict`` of
+    per-episode numbers (:func:`summarize`), so only those leave the device (a sweep
+    needs no trajectories).  Built once per (episode, noise, goal, tol); place the batch
+    with :func:`place_batch` first; ``fn.lower(params, es).compile()`` separates the
+    compilation from the runs."""
+    return episode_fn("summary_batch", episode, (bool(noise), float(goal), float(tol)),
+                      lambda: jax.jit(lambda p, e: summarize(
+                          jax.vmap(lambda x: rollout(p, episode, x, noise))(e), goal, tol)))
+
+
+_FN_CACHE: dict = {}
+
+
+def episode_fn(kind: str, episode: Episode, extra, build):
+    """A jitted function of ``episode`` built once by ``build()`` and reused while the same
+    episode object (and ``extra``, hashable) is asked for again: rebuilding a closure over
+    the episode would recompile it.  One entry per ``kind``; the entry holds the episode,
+    so its identity cannot be reused by another object while cached."""
+    hit = _FN_CACHE.get(kind)
+    if hit is not None and hit[0] is episode and hit[1] == extra:
+        return hit[2]
+    fn = build()
+    _FN_CACHE[kind] = (episode, extra, fn)
+    return fn
+
+
+def _batched_fn(episode: Episode, noise: bool):
+    return episode_fn("rollout_batch", episode, bool(noise),
+                      lambda: jax.jit(jax.vmap(lambda p, e: rollout(p, episode, e, noise), in_axes=(None, 0))))
+
+
+# ----------------------------------------------------------------------------- open-loop replay (calibration)
+def replay_open_loop(episode: Episode, es: EpisodeScenario, p_cmd, R_cmd):
+    """Replay logged flange targets (T, 3) m / (T, 3, 3) open loop on the plant of ``es``;
+    returns the noise-free flange wrenches (T, 6) (flange axes, N, N·m) the sensor would
+    read at each step's start (the last substep of the previous period, through the
+    sensor's low-pass when ``episode.base.ft_lowpass_hz > 0``) and the tilt (T,) rad."""
+    model = episode.model
+    sa = plant_arrays(episode, es)
+    m = _plant_model(model, sa, es.mass_scale)
+    carry, flange0 = _plant_init(model, m, sa)
+    lp = _lowpass_weights(episode.base, model.substeps)
+
+    def body(c, tgt):
+        carry, reading = c
+        carry, out = _period(model, m, sa.kernel, carry, tgt, reading, lp)
+        R_o = spatial.quat_to_matrix(carry[0].qpos[3:7])
+        return (carry, out["reading"]), (reading, kernel.tilt_angle(R_o))
+
+    _, (W, tilt) = jax.lax.scan(body, (carry, flange0), (jnp.asarray(p_cmd), jnp.asarray(R_cmd)))
+    return W, tilt
+
+
+# ----------------------------------------------------------------------------- the controller's cup model
+def synthetic_cup_dataset(n: int = 3000, seed: int = 0, noise: bool = True, cup=None):
+    """A :class:`cupjax.core.cup.CupDataset` sampled from the *nominal* true cup law: the
+    deformations of ``sim.collect.sample_deformations`` (default collection box) and the
+    tip wrench ``cup_truth.tip_wrench`` (C axes, N, N·m), plus sensor noise — a fast
+    stand-in for ``cupjax collect`` (no slips, no plant) when no dataset is shipped."""
+
+    rng = np.random.default_rng(int(seed))
+    X = sample_deformations(CollectConfig(), int(n), rng)
+    cup = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), CupTruthParams() if cup is None else cup)
+    W = np.asarray(jax.jit(jax.vmap(lambda x: tip_wrench(cup, x)))(jnp.asarray(X)))
+    if noise:
+        W = W + rng.standard_normal(W.shape) * _sensor.NOISE_STD / np.sqrt(20.0)  # 20 ms averages
+    return CupDataset(X, W, meta=dict(source="cupjax.experiments.rollout.synthetic_cup_dataset (nominal cup_truth law)",
+                                      seed=str(seed)))
+
+
+def default_cup_model(dataset=None, k: int = 20, coords: str | None = None):
+    """The controller's cup model: the shipped/given dataset if present, else a
+    :class:`LocalLinearCup` on :func:`synthetic_cup_dataset` (3000 samples).  ``coords``:
+    the SPD fit's wrench coordinates ("conjugate" or "physical"; default: the main job's,
+    ``TiltConfig().cup_coords``, :data:`~cupjax.experiments.config.CUP_COORDS_SIMULATED`)."""
+    coords = CUP_COORDS_SIMULATED if coords is None else coords
+    if dataset is not None or shipped_dataset().exists():
+        return load_cup_model(dataset, k=int(k), coords=coords)
+    return LocalLinearCup.fit(synthetic_cup_dataset(), k=int(k), coords=coords)
