@@ -18,20 +18,18 @@ import os
 import platform
 import sys
 import time
-from pathlib import Path
 
-from cupjax.config import low_latency_cpu
+import jax
+import numpy as np
 
-low_latency_cpu()
-
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-
-from cupjax import CupDataset, LocalLinearCup  # noqa: E402
-from cupjax.config import configure
+from cupjax import CupDataset, LocalLinearCup
+from cupjax.config import configure, low_latency_cpu
 from cupjax.io.datasets import read_paper_json
+from cupjax.paths import paper_hardware
 
-PAPER = Path(__file__).resolve().parents[1].parent / "shared/data/paper-hardware/calibration/cup_calibration.json"
+low_latency_cpu()  # before the first computation (importing cupjax starts no backend)
+
+PAPER = paper_hardware("calibration", "cup_calibration.json")
 
 
 def dataset(n: int, seed: int = 0) -> tuple[CupDataset, str]:

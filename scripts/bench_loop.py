@@ -114,7 +114,6 @@ class _NaNSensor:
 
 
 def fault_runs(cycles: int = 300) -> list[dict]:
-    T = 1 / 250.0
     rows = []
 
     def scenario(name, expect, inject, *, policy_hook=None, limits=None, sensor_wrap=None, rig_kw=None,

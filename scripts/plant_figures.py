@@ -17,29 +17,28 @@ import json
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
+import matplotlib
+import numpy as np
+
+import cupjax
 from cupjax.config import low_latency_cpu
-
-low_latency_cpu()
-
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import matplotlib  # noqa: E402
+from cupjax.io.datasets import read_paper_json
+from cupjax.paths import paper_hardware
+from cupjax.sim import cup_truth as ct
+from cupjax.sim import mjx_plant as M
+from cupjax.sim.plant import MujocoPlant
+from cupjax.sim.scene import Scenario, pivot_tilt_commands
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt  # noqa: E402  (after the backend choice)
 
-import cupjax  # noqa: E402
-
+low_latency_cpu()  # before the first computation (importing cupjax starts no backend)
 cupjax.configure()  # float64
-from cupjax.io.datasets import read_paper_json
-from cupjax.sim import cup_truth as ct  # noqa: E402
-from cupjax.sim import mjx_plant as M  # noqa: E402
-from cupjax.sim.plant import MujocoPlant  # noqa: E402
-from cupjax.sim.scene import Scenario, pivot_tilt_commands  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-PAPER = REPO.parent / "shared/data/paper-hardware/calibration/cup_calibration.json"
+PAPER = paper_hardware("calibration", "cup_calibration.json")
 FIG = REPO / "docs" / "figures"
 
 

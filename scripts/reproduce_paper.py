@@ -460,7 +460,7 @@ def report_5(ctx, runs):
         return (f"Skipped: the paper's task files `{HW / 'tasks'}/task_normal_contact1..6.json` are not here"
                 " (the hardware data is not shipped with the repository).")
     rows, finals = [], []
-    for p, block, contact in tasks:
+    for p, _block, contact in tasks:
         s = summary(runs[p.name])
         finals.append(final(s))
         rows.append([f"`{p.name}`", f"{WOOD_CONTACT_X[contact] * 1e3:+.2f}", f"seed {ctx.base.seed}", f2(final(s)),
@@ -624,7 +624,7 @@ def report_6(ctx, runs):
         "",
     ]
     rr = []
-    for lab, block, c in _point_runs(ctx):
+    for lab, _block, _c in _point_runs(ctx):
         for finger in ("cup", "point"):
             s = summary(runs[f"{finger}: {lab}"])
             rr.append([lab, finger, f2(final(s)), f2(s.get("max_abs_estimation_error_deg"))] + status_cells(s))
@@ -717,7 +717,7 @@ def parse_only(text: str | None) -> list[int]:
     try:
         want = {int(x) for x in text.split(",") if x.strip()}
     except ValueError:
-        raise SystemExit(f"--only: expected experiment numbers 1..7 separated by commas, got {text!r}")
+        raise SystemExit(f"--only: expected experiment numbers 1..7 separated by commas, got {text!r}") from None
     bad = sorted(want - set(ORDER))
     if bad or not want:
         raise SystemExit(f"--only: no experiment {bad or text!r}; choose from 1..7")
@@ -761,7 +761,7 @@ def main(argv=None) -> int:
         runs = {label: ctx.run(kind, cfg) for label, (kind, cfg) in plans[n].items()}
         body = EXPERIMENTS[n][1](ctx, runs)
         wall = time.perf_counter() - t0
-        stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+        stamp = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
         mode = "**quick mode (smoke test, not a result)**" if args.quick else "full"
         cmd = f"python scripts/reproduce_paper.py --only {n}" + (" --quick" if args.quick else "")
         block = (f"### {n}. {TITLES[n]}\n\n_Measured {stamp} at commit {_commit()}, {mode}, {len(runs)} runs"

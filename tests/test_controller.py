@@ -232,7 +232,7 @@ def test_vmap_over_states_and_grad_against_fd(params_ip):
     f = jax.jit(jax.vmap(C.step, in_axes=(None, 0, 0)))
     _, cmd_b, info_b = f(params_ip, st_b, obs_b)
     for i in range(3):
-        _, c_i, _ = JSTEP(params_ip, state, jax.tree.map(lambda a: a[i], obs_b))
+        _, c_i, _ = JSTEP(params_ip, state, jax.tree.map(lambda a: a[i], obs_b))  # noqa: B023  (used at once)
         np.testing.assert_allclose(cmd_b.p[i], c_i.p, atol=1e-10)
     assert np.all(np.asarray(info_b.good))
 

@@ -284,7 +284,7 @@ def test_blocked_knn_matches_top_k():
     for n, chunk in ((50, None), (3000, None), (3000, 64), (10_000, None)):  # below / above the tournament
         d = jnp.asarray(rng.exponential(size=n))                           # threshold; 64: a padded last chunk
         ref = np.sort(np.asarray(jax.lax.top_k(-d, 20)[1]))
-        got = np.asarray(jax.jit(lambda x: smallest_k(x, 20, chunk))(d))
+        got = np.asarray(jax.jit(lambda x: smallest_k(x, 20, chunk))(d))  # noqa: B023  (used at once)
         np.testing.assert_array_equal(np.sort(got), ref)
         assert np.all(np.diff(np.asarray(d)[got]) >= 0)  # ascending
     # ties and several of the k smallest in one chunk: the values are the k smallest, no index twice
@@ -315,7 +315,7 @@ def test_blocked_knn_order_equals_a_stable_argsort_with_ties():
         if trial % 5 == 0:
             d[rng.integers(0, n, 40)] = np.inf
         for chunk in (None, 64):
-            got = np.asarray(jax.jit(lambda x: smallest_k(x, 20, chunk))(jnp.asarray(d)))
+            got = np.asarray(jax.jit(lambda x: smallest_k(x, 20, chunk))(jnp.asarray(d)))  # noqa: B023  (used at once)
             np.testing.assert_array_equal(got, np.argsort(d, kind="stable")[:20])
     D = np.round(rng.exponential(size=(3, 3000)), 1)
     got = np.asarray(jax.jit(jax.vmap(lambda x: smallest_k(x, 20)))(jnp.asarray(D)))

@@ -24,9 +24,11 @@ def cvx_solve(P, q, A, b, C, l, u):
     rows, h = [], []
     for i in range(C.shape[0]):
         if np.isfinite(u[i]):
-            rows.append(C[i]); h.append(u[i])
+            rows.append(C[i])
+            h.append(u[i])
         if np.isfinite(l[i]):
-            rows.append(-C[i]); h.append(-l[i])
+            rows.append(-C[i])
+            h.append(-l[i])
     G = np.array(rows)
     h = np.array(h)
     m = cvxopt.matrix
@@ -132,7 +134,7 @@ def test_vmap_and_warm_start():
     qps = [random_qp(s, redundant=False)[0] for s in range(3)]
     batch = jax.tree.map(lambda *a: jnp.stack(a), *qps)
     for backend in BACKENDS:
-        sols = jax.jit(jax.vmap(lambda p: Q.solve(p, backend)))(batch)
+        sols = jax.jit(jax.vmap(lambda p: Q.solve(p, backend)))(batch)  # noqa: B023  (used at once)
         assert np.all(np.asarray(sols.status) == Q.SOLVED)
         for i, p in enumerate(qps):
             np.testing.assert_allclose(sols.x[i], Q.solve(p, backend).x, atol=1e-7)
@@ -250,7 +252,7 @@ def test_gpu_path_solves_the_same_qps(monkeypatch):
     batch = jax.tree.map(lambda *a: jnp.stack(a), *[qp for qp, _, _ in qps])
     sol = jax.jit(jax.vmap(lambda qp: Q.solve(qp, backend)))(batch)
     assert np.all(np.asarray(sol.status) == Q.SOLVED)
-    for i, (qp, data, scale) in enumerate(qps):
+    for i, (_, data, scale) in enumerate(qps):
         x = np.asarray(sol.x[i])
         np.testing.assert_allclose(x / scale, ref[i] / scale, atol=1e-7)
         np.testing.assert_allclose(x / scale, cvx_solve(*data) / scale, atol=1e-4)

@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import tyro
+from tqdm import tqdm
 
 from cupjax.core import control as CT
 from cupjax.core import controller as C
@@ -46,6 +47,7 @@ from cupjax.core.cup import CupDataset, LocalLinearCup, smallest_k
 from cupjax.core.plan import TiltPlan, tilt_goal
 from cupjax.core.task import box_task
 from cupjax.experiments.config import TiltConfig, make_scenario, make_task
+from cupjax.experiments.reference import ReferenceController
 from cupjax.io.datasets import load_dataset, read_paper_json
 from cupjax.paths import paper_hardware, shipped_dataset
 from cupjax.sim import MujocoPlant
@@ -65,7 +67,7 @@ def _pack_inputs(inputs: dict, states: list, obss: list) -> dict:
 
     flat = [jax.tree_util.tree_flatten_with_path(s)[0] for s in states]
     names = [jax.tree_util.keystr(path) for path, _ in flat[0]]
-    for i, name in enumerate(names):
+    for i in range(len(names)):
         inputs[f"state_{i}"] = np.stack([np.asarray(f[i][1]) for f in flat])
     inputs["n_state_leaves"] = len(names)
     inputs["state_names"] = np.asarray(names)  # leaf key paths: replay survives new State fields
@@ -160,7 +162,6 @@ def record_inputs(n_steps: int, n_samples: int, k: int, jitter: float = 0.02, pr
     states, obss = [], []
     it = range(n_steps)
     if progress:
-        from tqdm import tqdm
 
         it = tqdm(it, desc="record tilt (MuJoCo)", unit="step", leave=False)
     for _ in it:
@@ -299,7 +300,6 @@ def time_calls(fn, args_list: list, n: int, warmup: int = 20, desc: str | None =
     out = np.empty(n)
     it = range(n)
     if progress:
-        from tqdm import tqdm
 
         it = tqdm(it, desc=desc, unit="call", leave=False, mininterval=0.5)
     tick = time.perf_counter
@@ -636,7 +636,6 @@ def run_bench(inputs: dict, *, n_steps: int = 1000, backends=("interior", "boxos
                                                    or fb["compiles_during_timing"] > 0))
     # ---- the numpy + CVXOPT reference -----------------------------------------------
     if not skip_reference:
-        from cupjax.experiments.reference import ReferenceController
 
         ref = ReferenceController(params)
         T = len(states)
@@ -653,7 +652,6 @@ def run_bench(inputs: dict, *, n_steps: int = 1000, backends=("interior", "boxos
             ref.step(sn[i % T], on[i % T])
         it = range(n_ref)
         if progress:
-            from tqdm import tqdm
 
             it = tqdm(it, desc="reference (numpy+CVXOPT)", unit="step", leave=False, mininterval=0.5)
         for i in it:

@@ -16,7 +16,7 @@ SUMMARY = "open-loop baseline: max-margin wrench plan + cup inversion offline, e
 
 
 def main(
-    scenario: Scenario = ScenarioArgs(),
+    scenario: Scenario = ScenarioArgs(),  # noqa: B008  (tyro reads the frozen default's fields)
     settle_steps: Annotated[int, tyro.conf.arg(help="control periods (0.1 s each) the last pose is held after the plan")] = 10,
     s_cap: Annotated[float, tyro.conf.arg(help="robustness margin asked of the plan (N); beyond it the plan minimises the cup's elastic energy")] = 0.25,
     plot: Annotated[Path | None, tyro.conf.arg(help="write a PNG: tilt true/planned per step and the cup wrench per axis (true vs planned)")] = None,

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
-import sys
 import time
 from pathlib import Path
 from typing import Annotated, Literal
@@ -47,11 +45,6 @@ def main(
     json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the result as JSON")] = False,
 ) -> int:
     """Fit the unknown table offset (m) and cup stiffness scale (–) to a log's wrenches."""
-
-    with contextlib.redirect_stdout(sys.stderr):  # mujoco.mjx prints warp import failures on stdout
-        import mujoco.mjx  # noqa: F401
-
-
 
     base = main_job_scenario(block, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz)
     truth = None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json as _json
 import sys
 import time
@@ -10,10 +11,16 @@ from typing import Annotated, Literal
 
 import numpy as np
 import tyro
+from tqdm import tqdm
 
 from cupjax.core.controller import MODE_NAMES
+from cupjax.core.task import load_task_file
+from cupjax.experiments.config import make_scenario
+from cupjax.experiments.live import flush_links, make_tilt_policy, tilt_config
+from cupjax.hw.egm import EGMRobot
 from cupjax.hw.frames import TaskFrameRobot, parse_origin_mm
 from cupjax.hw.loop import (
+    JaxCompileCounter,
     LoopConfig,
     RealClock,
     SimClock,
@@ -21,7 +28,11 @@ from cupjax.hw.loop import (
     make_hold_policy,
     run_loop,
 )
+from cupjax.hw.netft import NetFT
 from cupjax.hw.safety import SafetyLimits
+from cupjax.hw.testing import FakeEGMController, FakeNetFT, FakeProcess, LinkFaults, LoopbackRig
+from cupjax.sim.plant import MujocoPlant
+from cupjax.sim.scene import Scenario
 
 SUMMARY = "run the real-time loop (EGM robot + Net F/T sensor, the MuJoCo plant, or loopback fakes); timing, faults, run log"
 
@@ -90,8 +101,6 @@ def main(
             raise ValueError("--robot sim and --sensor sim go together (the plant provides both)")
         origin, origin_src = np.zeros(3), "default"
         if task_file is not None:
-            from cupjax.core.task import load_task_file
-
             origin, origin_src = np.asarray(load_task_file(task_file).origin, float), f"task file {task_file}"
         if task_origin_mm is not None:
             origin, origin_src = parse_origin_mm(task_origin_mm), "--task-origin-mm"
@@ -99,8 +108,6 @@ def main(
             raise ValueError("--task-origin-mm / --task-file do not apply to --robot sim: the plant's world is the task frame")
         tcfg = None
         if policy == "tilt":
-            from cupjax.experiments.live import tilt_config
-
             pairs = {("sim", "sim"), ("egm", "netft"), ("fake-egm", "fake-netft")}
             if (robot, sensor) not in pairs:
                 raise ValueError(f"--policy tilt runs on --robot sim --sensor sim, --robot egm --sensor netft or "
@@ -113,39 +120,19 @@ def main(
                                dataset=None if dataset is None else str(dataset), k=k)
         scenario = None
         if tcfg is not None and robot != "egm":
-            from cupjax.experiments.config import make_scenario
-
             scenario = make_scenario(tcfg)
         if robot == "sim":
-            try:
-                from cupjax.sim.plant import MujocoPlant
-                from cupjax.sim.scene import Scenario
-            except ImportError as e:
-                print(f"cupjax run: the simulated plant (cupjax.sim.plant) is not importable yet: {e}", file=sys.stderr)
-                return 2
             plant = MujocoPlant(scenario if scenario is not None else Scenario.wood())
             rob, sen, vacuum, clock = plant.robot, (plant.ft if sensor == "sim" else None), plant.vacuum, SimClock()
             truth_of = plant.truth
         else:
-            from cupjax.hw.testing import (
-                FakeEGMController,
-                FakeNetFT,
-                FakeProcess,
-                LinkFaults,
-                LoopbackRig,
-            )
-
             faults = LinkFaults(fake_drop, fake_duplicate, fake_reorder, fake_corrupt, fake_delay_ms / 1e3)
-            from cupjax.hw.egm import EGMRobot
 
             if robot == "fake-egm" and (fake_clock == "sim" or scenario is not None):
-                import dataclasses
-
                 sen_faults = dataclasses.replace(faults)
                 nkw = {"counts_per_force": counts_per_force, "counts_per_torque": counts_per_torque,
                        "tare_max_force_n": tare_max_force_n}
                 if fake_clock == "sim":  # lock-step rig in this process, simulated clock
-                    from cupjax.sim.plant import MujocoPlant
 
                     pl = MujocoPlant(scenario) if scenario is not None else None
                     rig = LoopbackRig(rate_hz=rate_hz, robot_rate_hz=250.0, sensor_rate_hz=1000.0, plant=pl,
@@ -173,8 +160,6 @@ def main(
             if rig is None:
                 sen = None
                 if sensor in ("netft", "fake-netft"):
-                    from cupjax.hw.netft import NetFT
-
                     host, port = sensor_host, sensor_port
                     if sensor == "fake-netft":
                         fake_s = FakeNetFT(rate_hz=max(1000.0, rate_hz), counts_per_force=counts_per_force,
@@ -192,9 +177,6 @@ def main(
                 sen.tare()
             rob = TaskFrameRobot(rob, origin)
         if tcfg is not None:
-            from cupjax.experiments.live import make_tilt_policy
-            from cupjax.hw.loop import JaxCompileCounter
-
             if not json:
                 print("compiling the controller step (tens of seconds the first time) ...", file=sys.stderr)
             counter = JaxCompileCounter()
@@ -211,10 +193,8 @@ def main(
             pol = (make_hold_policy(p0, q0) if policy == "hold"
                    else circle_policy(p0, q0, circle_radius_mm / 1e3, circle_period_s))
         if not clock.simulated and tcfg is not None:  # drop what queued up while the controller compiled
-            from cupjax.experiments.live import flush_links
 
             flush_links(rob, sen)
-        from tqdm import tqdm
 
         with tqdm(total=cycles, desc="cycles", disable=json, file=sys.stderr) as bar:
             res = run_loop(rob, sen, pol, vacuum=vacuum, config=cfg, clock=clock, plant=plant,

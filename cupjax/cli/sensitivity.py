@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
-import sys
 from typing import Annotated, Literal
 
 import numpy as np
@@ -46,10 +44,6 @@ def main(
     """Jacobian of the final tilt (rad) and peak cup / table forces (N) w.r.t. the scenario (SI units), vs
     central differences at local steps (10 µm, 5 µm, 0.1 %, 0.1 %, 0.2 %: the derivative's check) and at
     coarse ones (0.1 mm, 0.5 mm, 1 %, 1 %, 2 %: is the closed loop smooth at the scale of the errors)."""
-
-    with contextlib.redirect_stdout(sys.stderr):  # mujoco.mjx prints warp import failures on stdout
-        import mujoco.mjx  # noqa: F401
-
 
     base = main_job_scenario(block, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz)
     params = ControllerParams.make(make_task(base), default_cup_model(coords=cup_coords), TiltPlan.make(goal_deg=goal_deg, rate_deg=rate_deg),

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
-import sys
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -69,10 +67,6 @@ def main(
     json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the summary as JSON")] = False,
 ) -> int:
     """Run closed-loop tilts over a grid (or a random set) of plant errors the controller is not told."""
-
-    with contextlib.redirect_stdout(sys.stderr):  # mujoco.mjx prints warp import failures on stdout
-        import mujoco.mjx  # noqa: F401
-
 
     given = dict(table_offset=(table_offset_mm, 1e-3), pad=(pad_mm, 1e-3), mass_scale=(mass_scale, 1.0),
                  stiffness_scale=(stiffness_scale, 1.0), friction=(friction, 1.0))

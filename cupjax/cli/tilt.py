@@ -15,7 +15,7 @@ SUMMARY = "closed-loop block tilt on the simulated plant (paper §7); prints fin
 
 
 def main(
-    scenario: Scenario = ScenarioArgs(),
+    scenario: Scenario = ScenarioArgs(),  # noqa: B008  (tyro reads the frozen default's fields)
     estimator: Annotated[Literal["energy", "paper", "fit"], tyro.conf.arg(help="state-estimation QP formulation")] = "energy",
     backend: Annotated[Literal["boxosqp", "interior"], tyro.conf.arg(help="QP backend (jaxopt BoxOSQP or the dense interior point)")] = "boxosqp",
     finger: Annotated[Literal["cup", "point"], tyro.conf.arg(help="finger model in the control QP")] = "cup",

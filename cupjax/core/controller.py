@@ -109,7 +109,7 @@ class Observation(NamedTuple):
     sealed: jnp.ndarray
 
     @staticmethod
-    def make(p, q, wrench, wrench_valid=True, sealed=True) -> "Observation":
+    def make(p, q, wrench, wrench_valid=True, sealed=True) -> Observation:
         """Fixed dtypes (float64 / bool), so the jitted step never recompiles."""
         f = jnp.float64 if jax.config.read("jax_enable_x64") else jnp.float32
         return Observation(jnp.asarray(p, f), jnp.asarray(q, f), jnp.asarray(wrench, f),

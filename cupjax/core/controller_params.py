@@ -74,7 +74,7 @@ class ControllerParams:
              ctl_weights: _control.ControlWeights | None = None, max_hold: int = 5, backoff: float = 0.02,
              wrench_limit=(40.0, 40.0, 120.0, 2.0, 2.0, 2.0), preload_gain: float = 0.5,
              max_preload: int = 60, preload_margin: float = 0.8,
-             init_height: str = "observe", height_prior=(2e-3, 4e-3, 5e-4, 5e-4), height_noise: float = 5e-4) -> "ControllerParams":
+             init_height: str = "observe", height_prior=(2e-3, 4e-3, 5e-4, 5e-4), height_noise: float = 5e-4) -> ControllerParams:
         """Build params (outside jit).  ``backend``: "boxosqp" (default, jaxopt BoxOSQP),
         "interior" (dense interior point, stops at convergence, implicit derivatives in both
         modes; "interior-fast" is the same), "interior-scan" (fixed 25 iterations, derivatives

@@ -34,7 +34,7 @@ class TiltPlan:
 
     @staticmethod
     def make(goal_deg: float = 60.0, rate_deg: float = 1.0, ramp_steps: int = 5,
-             max_step_deg: float = 2.0) -> "TiltPlan":
+             max_step_deg: float = 2.0) -> TiltPlan:
         """Trapezoidal-rate plan from 0 to ``goal_deg`` (deg) at ``rate_deg`` (deg/step)."""
         if not (rate_deg > 0 and np.isfinite(goal_deg) and ramp_steps >= 0 and max_step_deg > 0):
             raise ValueError(f"TiltPlan: need rate_deg > 0, finite goal, ramp_steps ≥ 0, max_step_deg > 0; got "
@@ -50,7 +50,7 @@ class TiltPlan:
         return TiltPlan(jnp.asarray(np.deg2rad(angles)), jnp.asarray(np.deg2rad(max_step_deg)))
 
     @staticmethod
-    def from_trajectory(task: Task, traj_q, max_step_deg: float = 2.0) -> "TiltPlan":
+    def from_trajectory(task: Task, traj_q, max_step_deg: float = 2.0) -> TiltPlan:
         """Plan from a task file's object orientations (T, 4) (w-first): tilt about the pivot axis."""
 
         R = sp.quat_to_matrix(jnp.asarray(traj_q))

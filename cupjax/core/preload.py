@@ -113,7 +113,6 @@ def preload_target(task: Task, cup, weights: _control.ControlWeights, margin: fl
     nf = 3 * task.n_contacts
     g_o = task.initial_object_pose()
     if hasattr(cup, "X") and hasattr(cup, "W"):
-        from cupjax.core import contacts as _contacts
 
         T = S.object_wrench_map(task, g_o)
         G = S.gravity_wrench(task, g_o)

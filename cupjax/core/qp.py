@@ -53,6 +53,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from cupjax.core import linalg
 from cupjax.core.qp_backends import (
@@ -127,7 +128,7 @@ class QP:
 
     @staticmethod
     def make(P, q, A_eq=None, b_eq=None, C=None, l=None, u=None, x_scale=None, eq_rank=None,
-             sides=None) -> "QP":
+             sides=None) -> QP:
         """Build a QP, filling absent blocks with empty arrays; checks shapes (and, for
         concrete bounds, that ``sides`` matches them)."""
         P = jnp.asarray(P, float)
@@ -154,7 +155,6 @@ class QP:
             if len(sides) != mi or set(sides) - set("lub"):
                 raise ValueError(f"QP: sides must be a string of {mi} characters from 'l', 'u', 'b', got {sides!r}")
             if not isinstance(l, jax.core.Tracer) and not isinstance(u, jax.core.Tracer) and l.ndim == 1:
-                import numpy as np
 
                 ln, un = np.asarray(l), np.asarray(u)
                 bad = [i for i, c in enumerate(sides) if (c == "l" and np.isfinite(un[i]))

@@ -122,7 +122,7 @@ class BoxOSQPBackend:
 
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _boxosqp_class():
     """BoxOSQP with OSQP's guard on its infeasibility certificates.
 
@@ -145,7 +145,7 @@ def _boxosqp_class():
     return _GuardedBoxOSQP
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _boxosqp(tol: float, maxiter: int, eq_qp_solve: str):
     return _boxosqp_class()(tol=tol, maxiter=maxiter, check_primal_dual_infeasability=True,
                             eq_qp_solve=eq_qp_solve, primal_infeasible_tol=1e-6, dual_infeasible_tol=1e-6,

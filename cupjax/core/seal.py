@@ -61,7 +61,7 @@ class BoxSeal:
     length_scale: float | jnp.ndarray = 0.01
 
     @staticmethod
-    def symmetric(f_max, tau_max, length_scale: float = 0.01) -> "BoxSeal":
+    def symmetric(f_max, tau_max, length_scale: float = 0.01) -> BoxSeal:
         """``|f| ≤ f_max`` (N, (3,)) and ``|τ| ≤ tau_max`` (N·m, (3,))."""
         ub = jnp.concatenate([jnp.asarray(f_max, float), jnp.asarray(tau_max, float)])
         return BoxSeal(lb=-ub, ub=ub, length_scale=length_scale)

@@ -45,6 +45,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
 from cupjax.core import contacts as _contacts
 from cupjax.core import qp as _qp
@@ -366,7 +367,6 @@ def run_open_loop(cfg, progress: bool = False, cup=None, weights: BaselineWeight
     true, fn_, wr, sealed, step_ms, refused = [], [], [], [], [], 0
     bar = None
     if progress:
-        from tqdm import tqdm
 
         bar = tqdm(total=len(idx), desc="open loop", unit="step", leave=False)
     for p_cmd, q_cmd in zip(cmd_p, cmd_q):

@@ -39,6 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from tqdm import tqdm
 
 from cupjax.core import spatial
 from cupjax.core.cup import LocalLinearCup
@@ -193,11 +194,10 @@ def calibrate_scenario(episode, log: CalibrationLog, names=("table_offset", "sti
     hist = []
     bar = None
     if progress:
-        from tqdm import tqdm
 
         bar = tqdm(total=iters, desc="calibrate", unit="it")
     it = 0
-    for it in range(1, int(iters) + 1):
+    for it in range(1, int(iters) + 1):  # noqa: B007  (it: the count after the loop)
         r, J = res_jac(z)
         c = 0.5 * float(jnp.sum(r**2))
         hist.append(c)
@@ -311,7 +311,6 @@ def fit_cup_model(ds, k: int = 20, *, split=(0.6, 0.2), seed: int = 0, steps: in
     hist = []
     bar = None
     if progress:
-        from tqdm import tqdm
 
         bar = tqdm(total=steps * (search_rounds + 1), desc="fit cup", unit="step")
 

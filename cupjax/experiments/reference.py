@@ -492,7 +492,7 @@ class ReferenceController:
 
     def control_qp(self, K, W, R_o, p_o, R_h, p_h, R_h0, axis, v_goal, lam_prev, anchors):
         geo, w = self.geo, self.cw
-        nc, nf = geo.nc, 3 * geo.nc
+        nf = 3 * geo.nc
         n = 12 + nf + 6
         X, JX = deformation_jacobian(geo, R_o, p_o, R_h, p_h)
         Ks = 0.5 * (K + K.T)

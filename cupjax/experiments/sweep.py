@@ -18,6 +18,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
 from cupjax.experiments.rollout import (
     SWEPT,
@@ -130,7 +131,6 @@ def run_sweep(params, episode, table: dict[str, np.ndarray], batch: int = 256, p
     out: dict[str, list] = {}
     bar = None
     if progress:
-        from tqdm import tqdm
 
         bar = tqdm(total=n, desc="sweep", unit="scen")
     t0 = time.perf_counter()

@@ -21,7 +21,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import jax
 import numpy as np
+from tqdm import tqdm
 
 from cupjax.experiments.config import (
     ControllerPolicy,
@@ -117,7 +119,6 @@ def run_tilt(cfg: TiltConfig, progress: bool = False, cup=None) -> TiltResult:
 
     bar = None
     if progress:
-        from tqdm import tqdm
 
         bar = tqdm(total=n_cycles, desc="tilt", unit="step", leave=False)
     res = run_loop(
@@ -141,7 +142,6 @@ def run_tilt(cfg: TiltConfig, progress: bool = False, cup=None) -> TiltResult:
     est = np.concatenate([get("tilt")[1:], [np.nan]]) if n else np.array([])
     if n:
         # the last estimate is made after the loop from one more (discarded) step
-        import jax
 
         obs = policy._obs(plant.robot.read() or robot0, plant.ft.read(), plant.vacuum.read())
         _, _, info_last = policy._step(params, policy.state, obs)

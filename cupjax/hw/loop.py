@@ -33,8 +33,8 @@ import math
 import os
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Callable
 
 import jax.monitoring
 import numpy as np

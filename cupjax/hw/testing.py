@@ -25,14 +25,16 @@ a contact model or the MuJoCo plant), with the pose taken from the EGM fake.
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import socket
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
+from cupjax.config import low_latency_cpu
 from cupjax.hw._udp import DatagramQueue
 from cupjax.hw.egm import EGMRobot, decode_reference, encode_feedback
 from cupjax.hw.netft import (
@@ -46,6 +48,7 @@ from cupjax.hw.netft import (
     unpack_request,
 )
 from cupjax.hw.safety import slerp_limited
+from cupjax.sim.plant import MujocoPlant
 from cupjax.types import VacuumSample
 
 __all__ = ["LinkFaults", "FakeEGMController", "FakeNetFT", "FakeVacuum", "PlantArm", "LoopbackRig", "FakeProcess"]
@@ -225,7 +228,7 @@ class FakeEGMController(_Fake):
     def __init__(self, driver_port: int, start_p=(0.4, 0.0, 0.3), start_q=(0.0, 1.0, 0.0, 0.0), *,
                  rate_hz: float = 250.0, host: str = "127.0.0.1", max_speed_m_s: float = 0.5,
                  max_rot_speed_rad_s: float = 3.0, faults: LinkFaults | None = None, seed: int = 0,
-                 arm: "PlantArm | None" = None) -> None:
+                 arm: PlantArm | None = None) -> None:
         super().__init__()
         self.arm = arm
         if arm is not None:
@@ -596,15 +599,12 @@ def _serve_fakes(driver_port, start_p, start_q, robot_rate_hz, sensor_rate_hz, r
                  rt_priority, address_queue, stop_event, scenario=None, base_origin=(0.0, 0.0, 0.0),
                  vac=None) -> None:  # pragma: no cover - runs in a child process
     if rt_priority:
-        import os
 
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(rt_priority)))  # threads inherit it
     arm = None
     if scenario is not None:
-        from cupjax.config import low_latency_cpu
 
         low_latency_cpu()
-        from cupjax.sim.plant import MujocoPlant
 
         arm = PlantArm(MujocoPlant(scenario), base_origin, max_catchup_s=2.0 / robot_rate_hz)
         if vac is not None:

@@ -24,12 +24,13 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing as mp
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
 from cupjax.core import spatial
 from cupjax.core.cup import CupDataset
@@ -225,7 +226,6 @@ def collect_dataset(cfg: CollectConfig, progress: bool = True, on_sample=None):
     slipped = true_breaks = missed = false_alarms = attempts = 0
     bar = None
     if progress:
-        from tqdm import tqdm
 
         bar = tqdm(total=cfg.samples, desc="collect", unit="sample")
     try:
@@ -318,13 +318,11 @@ def collect_parallel(cfg: CollectConfig, workers: int, progress: bool = True):
     t0 = time.perf_counter()
     bar = None
     if progress:
-        from tqdm import tqdm
 
         bar = tqdm(total=len(cfgs), desc=f"collect ({n} samples)", unit="worker")
     results = [None] * len(cfgs)
     with ProcessPoolExecutor(len(cfgs), mp_context=mp.get_context("spawn")) as ex:
         futs = {ex.submit(_collect_worker, (c,)): i for i, c in enumerate(cfgs)}
-        from concurrent.futures import as_completed
 
         for f in as_completed(futs):
             results[futs[f]] = f.result()

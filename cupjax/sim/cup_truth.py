@@ -86,7 +86,7 @@ class CupTruthParams:
     damping_angular: float | jnp.ndarray = 0.01
     stiffness_scale: float | jnp.ndarray = 1.0
 
-    def validate(self) -> "CupTruthParams":
+    def validate(self) -> CupTruthParams:
         """Raise ValueError naming the first bad parameter (non-finite, non-positive, non-convex)."""
 
         for f in fields(self):

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 
 import jax
 import jax.numpy as jnp
@@ -49,7 +49,7 @@ def _kp_pack(kp: kernel.KernelParams) -> tuple[np.ndarray, object, list]:
     return flat, tdef, shapes
 
 
-@lru_cache(maxsize=None)
+@cache
 def _packed_fn(tdef, shapes: tuple):
     sizes = [int(np.prod(s)) for s in shapes]
 
@@ -107,7 +107,7 @@ class Truth:
 class _Robot:
     """Robot protocol adapter."""
 
-    def __init__(self, plant: "MujocoPlant"):
+    def __init__(self, plant: MujocoPlant):
         self._p = plant
         self._last_seq_read = -1
         self.stopped = False
@@ -146,7 +146,7 @@ class _Robot:
 class _FT:
     """WrenchSensor protocol adapter."""
 
-    def __init__(self, plant: "MujocoPlant"):
+    def __init__(self, plant: MujocoPlant):
         self._p = plant
         self._last_seq_read = -1
 
@@ -164,7 +164,7 @@ class _FT:
 class _Vacuum:
     """VacuumSensor protocol adapter."""
 
-    def __init__(self, plant: "MujocoPlant"):
+    def __init__(self, plant: MujocoPlant):
         self._p = plant
 
     def read(self) -> VacuumSample | None:

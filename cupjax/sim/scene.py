@@ -115,7 +115,7 @@ class Scenario:
 
     # ------------------------------------------------------------------ presets
     @classmethod
-    def wood(cls, contact: int = 0, **kw) -> "Scenario":
+    def wood(cls, contact: int = 0, **kw) -> Scenario:
         """The paper's 76.8 mm, 108 g wooden cube; ``contact`` 0 = task_normal, 1..6 = contact1..6."""
         if not 0 <= int(contact) < len(WOOD_CONTACT_X):
             raise ValueError(f"contact must be 0..{len(WOOD_CONTACT_X) - 1}, got {contact}")
@@ -123,12 +123,12 @@ class Scenario:
                    contact_position=(WOOD_CONTACT_X[int(contact)], 0.0, 0.0384), **kw)
 
     @classmethod
-    def metal(cls, **kw) -> "Scenario":
+    def metal(cls, **kw) -> Scenario:
         """The paper's 54.5 × 62 × 50 mm, 0.978 kg metal block (task_heavy)."""
         return cls(block="metal", half_size=(0.02725, 0.031, 0.025), mass=0.978,
                    contact_position=(0.013625, 0.0, 0.025), **kw)
 
-    def replace(self, **kw) -> "Scenario":
+    def replace(self, **kw) -> Scenario:
         return dataclasses.replace(self, **kw)
 
     # ------------------------------------------------------------------ validation
