@@ -37,7 +37,7 @@ def main(
     ft_lowpass_hz: Annotated[float, tyro.conf.arg(help="wrist sensor's on-board low-pass cut-off (Hz; 0 = raw samples)")] = 10.0,
     cup_coords: Annotated[Literal["conjugate", "physical"] | None, tyro.conf.arg(
         help="wrench coordinates of the cup model's SPD fit (docs/cup_model.md); default: the main job's "
-             "(experiment.TiltConfig: conjugate)")] = None,
+             "(experiments.config.TiltConfig: conjugate)")] = None,
     rtol: Annotated[float, tyro.conf.arg(help="relative agreement tolerance vs finite differences (–)")] = 0.05,
     json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the result as JSON")] = False,
 ) -> int:

@@ -44,16 +44,16 @@ def main(
     init_height: Annotated[Literal["off", "table", "pad", "observe"] | None, tyro.conf.arg(
         help="controller's height correction (controller.ControllerParams.init_height; heights in m): off (the "
              "paper's method), table / pad (the first wrench's height error), observe (table height and contact "
-             "offset estimated online); default: the main job's (experiment.TiltConfig)")] = None,
+             "offset estimated online); default: the main job's (experiments.config.TiltConfig)")] = None,
     height_prior_mm: Annotated[tuple[float, ...] | None, tyro.conf.arg(
         help="height observer's prior std devs: table height (mm), contact offset (mm), block offset across the "
              "pivot edge (mm), contact compliance (mm/N); fewer values drop the last unknowns (two = the "
-             "two-unknown observer); default: the main job's (experiment.TiltConfig)")] = None,
+             "two-unknown observer); default: the main job's (experiments.config.TiltConfig)")] = None,
     dataset: Annotated[Path | None, tyro.conf.arg(help="cup dataset checkpoint; default: shipped data/cup_dataset, "
                                                        "else a synthetic one from the nominal cup law")] = None,
     cup_coords: Annotated[Literal["conjugate", "physical"] | None, tyro.conf.arg(
         help="wrench coordinates of the cup model's SPD fit (docs/cup_model.md); default: the main job's "
-             "(experiment.TiltConfig: conjugate)")] = None,
+             "(experiments.config.TiltConfig: conjugate)")] = None,
     plant_contact: Annotated[Literal["sticky", "soft"], tyro.conf.arg(
         help="plant's block–table contact: sticky = the main job's (elliptic cones, impratio 10, "
              "solimp 0.99/0.9999/1 mm; pivot creep 0.2 mm over 60°), soft = MuJoCo's pyramidal default (4.7 mm)")] = "sticky",

@@ -38,11 +38,12 @@ log(R_h0 R_hᵀ)`` the rotation back towards the initial hand orientation.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from cupjax.core import contacts as _contacts
 from cupjax.core import estimate as _estimate
@@ -105,7 +106,7 @@ class ControlResult(NamedTuple):
     solution: _qp.Solution
 
     @property
-    def ok(self):
+    def ok(self) -> jnp.ndarray:
         return self.solution.ok
 
 
@@ -113,8 +114,8 @@ def n_variables(task: Task) -> int:
     return 12 + 3 * task.n_contacts + 6
 
 
-def control_qp(task: Task, K, W, g_o: Pose, g_h: Pose, R_h0, S_v, v_goal, lam_prev, weights: ControlWeights,
-               finger: str = "cup", eq_rank: int | None = None, anchors=None) -> _qp.QP:
+def control_qp(task: Task, K: ArrayLike, W: ArrayLike, g_o: Pose, g_h: Pose, R_h0: ArrayLike, S_v: ArrayLike, v_goal: ArrayLike, lam_prev: ArrayLike, weights: ControlWeights,
+               finger: str = "cup", eq_rank: int | None = None, anchors: ArrayLike=None) -> _qp.QP:
     """Build the control QP (see module doc).  S_v (ng, 12), v_goal (ng,), lam_prev (3 nc + 6,)."""
     if finger not in ("cup", "point"):
         raise ValueError(f"finger must be 'cup' or 'point', got {finger!r}")
@@ -221,7 +222,7 @@ def control_qp(task: Task, K, W, g_o: Pose, g_h: Pose, R_h0, S_v, v_goal, lam_pr
     return _qp.QP.make(P, q, A_eq, b_eq, C, l, u, x_scale=x_scale, eq_rank=eq_rank, sides="".join(sides))
 
 
-def cup_wrench_maps(X, W, Ks):
+def cup_wrench_maps(X: ArrayLike, W: ArrayLike, Ks: ArrayLike) -> tuple[jnp.ndarray, jnp.ndarray]:
     """``(T_c, ∂λ_c/∂X)`` in closed form (``system.cup_wrench_map`` and
     ``system.contact_wrench_stiffness``): with ``R = exp(θ)``, ``T_c = −Ad⁻ᵀ(g_C'C)``,
     ``Ad⁻ᵀ W = (Rᵀf, Rᵀ(τ − p × f))`` and ``∂(Rᵀa)/∂θ = Rᵀ[a]× J_l(θ)``:
@@ -245,8 +246,8 @@ def control_eq_rank(task: Task, n_goal: int, env_rank: int) -> int:
     return n_goal + env_rank + 6 + 2 * n_slide + 6
 
 
-def control(task: Task, K, W, g_o: Pose, g_h: Pose, R_h0, S_v, v_goal, lam_prev, weights: ControlWeights,
-            finger: str = "cup", backend=None, init=None, eq_rank: int | None = None, anchors=None) -> ControlResult:
+def control(task: Task, K: ArrayLike, W: ArrayLike, g_o: Pose, g_h: Pose, R_h0: ArrayLike, S_v: ArrayLike, v_goal: ArrayLike, lam_prev: ArrayLike, weights: ControlWeights,
+            finger: str = "cup", backend: Any=None, init: Any=None, eq_rank: int | None = None, anchors: ArrayLike=None) -> ControlResult:
     """Solve the control QP; the command is ``retract(g_h, v_h)`` (only meaningful if ``ok``)."""
     qp = control_qp(task, K, W, g_o, g_h, R_h0, S_v, v_goal, lam_prev, weights, finger, eq_rank, anchors)
     sol = _qp.solve(qp, backend, init)

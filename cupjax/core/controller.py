@@ -49,10 +49,12 @@ The plan index advances only on good steps.
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from cupjax.core import control as _control
 from cupjax.core import estimate as _estimate
@@ -98,7 +100,7 @@ class Observation(NamedTuple):
 
     p: (3,) flange position in the world (m).  q: (4,) flange orientation, w-first.
     wrench: (6,) the cup's wrench on the flange, at the flange origin, flange axes
-    (N, N·m; ``protocols.WrenchSample.wrench``).  wrench_valid: bool (fresh, status ok,
+    (N, N·m; ``cupjax.types.WrenchSample.wrench``).  wrench_valid: bool (fresh, status ok,
     not saturated).  sealed: bool (vacuum sensor).
     """
 
@@ -109,7 +111,7 @@ class Observation(NamedTuple):
     sealed: jnp.ndarray
 
     @staticmethod
-    def make(p, q, wrench, wrench_valid=True, sealed=True) -> Observation:
+    def make(p: ArrayLike, q: ArrayLike, wrench: ArrayLike, wrench_valid: ArrayLike=True, sealed: ArrayLike=True) -> Observation:
         """Fixed dtypes (float64 / bool), so the jitted step never recompiles."""
         f = jnp.float64 if jax.config.read("jax_enable_x64") else jnp.float32
         return Observation(jnp.asarray(p, f), jnp.asarray(q, f), jnp.asarray(wrench, f),
@@ -354,7 +356,7 @@ def step(params: ControllerParams, state: State, obs: Observation) -> tuple[Stat
     return new_state, command, info
 
 
-def specialize(params: ControllerParams):
+def specialize(params: ControllerParams) -> Callable[[State, Observation], tuple[State, Command, Info]]:
     """The step compiled for one controller: ``jax.jit(partial(step, params))``, a function of
     ``(state, obs)`` only, with ``params`` (task, cup dataset, plan, weights) baked into the
     executable as constants.

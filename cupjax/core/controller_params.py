@@ -8,6 +8,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from cupjax.core import control as _control
 from cupjax.core import estimate as _estimate
@@ -72,9 +73,9 @@ class ControllerParams:
              finger: str = "cup", backend: Any = "boxosqp", est_backend: Any = None, ctl_backend: Any = None,
              est_weights: _estimate.EstimatorWeights | None = None,
              ctl_weights: _control.ControlWeights | None = None, max_hold: int = 5, backoff: float = 0.02,
-             wrench_limit=(40.0, 40.0, 120.0, 2.0, 2.0, 2.0), preload_gain: float = 0.5,
+             wrench_limit: ArrayLike=(40.0, 40.0, 120.0, 2.0, 2.0, 2.0), preload_gain: float = 0.5,
              max_preload: int = 60, preload_margin: float = 0.8,
-             init_height: str = "observe", height_prior=(2e-3, 4e-3, 5e-4, 5e-4), height_noise: float = 5e-4) -> ControllerParams:
+             init_height: str = "observe", height_prior: ArrayLike=(2e-3, 4e-3, 5e-4, 5e-4), height_noise: float = 5e-4) -> ControllerParams:
         """Build params (outside jit).  ``backend``: "boxosqp" (default, jaxopt BoxOSQP),
         "interior" (dense interior point, stops at convergence, implicit derivatives in both
         modes; "interior-fast" is the same), "interior-scan" (fixed 25 iterations, derivatives

@@ -34,11 +34,12 @@ sliding: zero normal and cross velocity, forward motion), and a trust region
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from cupjax.core import contacts as _contacts
 from cupjax.core import qp as _qp
@@ -86,7 +87,7 @@ class Estimate(NamedTuple):
     solution: _qp.Solution
 
     @property
-    def ok(self):
+    def ok(self) -> jnp.ndarray:
         return self.solution.ok
 
 
@@ -126,7 +127,7 @@ def gravity_gradient6(task: Task, g_o: Pose) -> jnp.ndarray:
     return task.mass * S.GRAVITY * jnp.stack([z, z, jnp.ones((), c.dtype), c[1], -c[0], z])
 
 
-def env_velocity_rows(task: Task, g_o: Pose, anchors=None) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+def env_velocity_rows(task: Task, g_o: Pose, anchors: ArrayLike=None) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """Contact-mode velocity constraints on v_o: ``A_eq v_o = b_eq`` and ``C_ge v_o ≥ 0``.
 
     Sticking: the contact point's displacement is zero (3 rows, contact axes);
@@ -181,8 +182,8 @@ def env_velocity_rank(task: Task) -> int:
     return int(np.linalg.matrix_rank(np.asarray(A), tol=1e-9)) if A.shape[0] else 0
 
 
-def estimation_qp(task: Task, K, X_knn, W, g_o_prev: Pose, g_h_prev: Pose, g_h: Pose,
-                  weights: EstimatorWeights, mode: str = "energy", eq_rank: int | None = None, anchors=None):
+def estimation_qp(task: Task, K: ArrayLike, X_knn: ArrayLike, W: ArrayLike, g_o_prev: Pose, g_h_prev: Pose, g_h: Pose,
+                  weights: EstimatorWeights, mode: str = "energy", eq_rank: int | None = None, anchors: ArrayLike=None) -> _qp.QP:
     """Build the estimation QP in v_o (6,).  Returns ``(qp, v_h, X_prev)``."""
     if mode not in MODES:
         raise ValueError(f"estimator mode must be one of {MODES}, got {mode!r}")
@@ -218,9 +219,9 @@ def estimation_qp(task: Task, K, X_knn, W, g_o_prev: Pose, g_h_prev: Pose, g_h: 
     return qp, v_h, X_prev
 
 
-def estimate(task: Task, K, X_knn, W, g_o_prev: Pose, g_h_prev: Pose, g_h: Pose,
-             weights: EstimatorWeights, mode: str = "energy", backend=None, init=None,
-             eq_rank: int | None = None, anchors=None) -> Estimate:
+def estimate(task: Task, K: ArrayLike, X_knn: ArrayLike, W: ArrayLike, g_o_prev: Pose, g_h_prev: Pose, g_h: Pose,
+             weights: EstimatorWeights, mode: str = "energy", backend: Any=None, init: Any=None,
+             eq_rank: int | None = None, anchors: ArrayLike=None) -> Estimate:
     """Solve the estimation QP and retract: ĝ_o⁽ᵗ⁾ = retract(ĝ_o⁽ᵗ⁻¹⁾, v_o).
 
     K (6, 6) and X_knn (6,) come from ``cup.local_fit(W)``; W (6,) is the measured

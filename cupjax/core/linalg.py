@@ -9,20 +9,22 @@ matrix's row space (LAPACK QR, or Householder on the GPU path).
 from __future__ import annotations
 
 import functools
+from typing import Any
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 __all__ = ["row_normalise", "lower_solve", "cholesky_solve_factor", "inv_lower", "pivoted_basis", "UNROLL_MAX"]
 
 
-def row_normalise(A, *rhs):
+def row_normalise(A: ArrayLike, *rhs) -> tuple[jnp.ndarray, ...]:
     nrm = jnp.linalg.norm(A, axis=-1)
     nrm = jnp.where(nrm > 1e-300, nrm, 1.0)
     return (A / nrm[:, None],) + tuple(r / nrm for r in rhs) + (nrm,)
 
 
-def lower_solve_unrolled(L, Bm):
+def lower_solve_unrolled(L: ArrayLike, Bm: ArrayLike) -> jnp.ndarray:
     """``L⁻¹ Bm`` for lower-triangular ``L`` (n, n), by forward substitution unrolled over the
     n rows (element-wise products and sums of rows: fuses on a GPU, where a batched
     ``trsm`` is a cuBLAS call per solve)."""
@@ -36,7 +38,7 @@ def lower_solve_unrolled(L, Bm):
     return jnp.stack(X)
 
 
-def cholesky_unrolled(M):
+def cholesky_unrolled(M: ArrayLike) -> jnp.ndarray:
     """The lower Cholesky factor of the SPD ``M`` (n, n), column by column, unrolled (reads the
     lower triangle; NaN where M is not positive definite, as LAPACK's through jax)."""
     n = M.shape[-1]
@@ -53,7 +55,7 @@ def cholesky_unrolled(M):
 UNROLL_MAX = 12  # the GPU path unrolls dense factorisations up to this size
 
 
-def lower_solve(L, Bm):
+def lower_solve(L: ArrayLike, Bm: ArrayLike) -> jnp.ndarray:
     """``L⁻¹ Bm`` (L lower triangular): LAPACK ``trsm`` on the CPU; unrolled elsewhere
     (:func:`lower_solve_unrolled`) for n ≤ 2 · ``UNROLL_MAX``."""
     lapack = lambda L, Bm: jax.lax.linalg.triangular_solve(L, Bm, left_side=True, lower=True)
@@ -62,7 +64,7 @@ def lower_solve(L, Bm):
     return jax.lax.platform_dependent(L, Bm, cpu=lapack, default=lower_solve_unrolled)
 
 
-def cholesky_solve_factor(M, Bm):
+def cholesky_solve_factor(M: ArrayLike, Bm: ArrayLike) -> jnp.ndarray:
     """``X = L⁻¹ Bm`` with ``M = L Lᵀ`` (M SPD, lower triangle read): LAPACK ``potrf`` + ``trsm``
     on the CPU; unrolled (:func:`cholesky_unrolled`, :func:`lower_solve_unrolled`) elsewhere
     for n ≤ ``UNROLL_MAX``."""
@@ -77,7 +79,7 @@ def cholesky_solve_factor(M, Bm):
 
 
 @jax.custom_jvp
-def inv_lower(M):
+def inv_lower(M: ArrayLike) -> jnp.ndarray:
     """``M⁻¹`` for an ``M`` that is lower triangular at its value (``A_r V_r = R₁₁ᵀ`` of the
     pivoted QR, up to round-off in its upper part), by one triangular solve instead of an LU;
     the derivative is the general ``−M⁻¹ dM M⁻¹`` (the tangent ``dM`` is not triangular)."""
@@ -85,19 +87,19 @@ def inv_lower(M):
 
 
 @inv_lower.defjvp
-def inv_lower_jvp(primals, tangents):
+def inv_lower_jvp(primals: Any, tangents: Any) -> tuple[jnp.ndarray, jnp.ndarray]:
     (M,), (dM,) = primals, tangents
     Mi = inv_lower(M)
     return Mi, -Mi @ dM @ Mi
 
 
-def pivoted_basis_lapack(A, rank: int):
+def pivoted_basis_lapack(A: ArrayLike, rank: int) -> tuple[jnp.ndarray, jnp.ndarray]:
     """``(Q (n, n), piv (rank,))`` of LAPACK's pivoted QR ``A[:, piv] = Q R`` (``geqp3`` + ``orgqr``)."""
     Q, _, piv = jax.scipy.linalg.qr(A, pivoting=True, mode="full")
     return Q, piv[:rank].astype(jnp.int32)
 
 
-def pivoted_basis_householder(A, rank: int):
+def pivoted_basis_householder(A: ArrayLike, rank: int) -> tuple[jnp.ndarray, jnp.ndarray]:
     """The same basis as :func:`pivoted_basis_lapack`, by ``rank`` Householder steps with
     column pivoting written as plain element-wise ops and reductions (no solver call).
 
@@ -136,7 +138,7 @@ def pivoted_basis_householder(A, rank: int):
     return Q, jnp.stack(piv)
 
 
-def pivoted_basis(A, rank: int):
+def pivoted_basis(A: ArrayLike, rank: int) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Orthonormal ``Q`` (n, n) and pivots ``piv`` (rank,) of a rank-revealing QR of ``A`` (n, me):
     LAPACK on the CPU, :func:`pivoted_basis_householder` elsewhere (GPU)."""
     return jax.lax.platform_dependent(A, cpu=functools.partial(pivoted_basis_lapack, rank=rank),

@@ -15,6 +15,7 @@ import enum
 from typing import NamedTuple
 
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from cupjax.core import spatial as sp
 from cupjax.core.spatial import Pose
@@ -48,12 +49,14 @@ class ModeState(NamedTuple):
     backoff_q: jnp.ndarray
 
 
-def modes_init(p, q) -> ModeState:
+def modes_init(p: ArrayLike, q: ArrayLike) -> ModeState:
     """RUN, no bad cycles, the hand pose ``(p, q)`` as the safe and back-off command."""
     return ModeState(hold=jnp.asarray(0), mode=jnp.asarray(RUN), safe_p=p, safe_q=q, backoff_p=p, backoff_q=q)
 
 
-def modes_update(ms: ModeState, good, sealed, g_h: Pose, cmd_p, cmd_q, max_hold, backoff):
+def modes_update(ms: ModeState, good: ArrayLike, sealed: ArrayLike, g_h: Pose, cmd_p: ArrayLike, cmd_q: ArrayLike,
+                 max_hold: ArrayLike, backoff: ArrayLike
+                 ) -> tuple[ModeState, jnp.ndarray, jnp.ndarray, jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """One cycle of the fault logic.  ``good``: the step's verdict; ``sealed``: the vacuum;
     ``g_h``: the hand pose; ``(cmd_p, cmd_q)``: the step's command; ``max_hold`` (cycles),
     ``backoff`` (m).  Returns ``(new state, out_p, out_q, mode, run, latched)``."""

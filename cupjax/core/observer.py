@@ -10,10 +10,11 @@ the new β̂.  Its state is :class:`HeightState` (``observer_init`` / ``observer
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from cupjax.core import estimate as _estimate
 from cupjax.core import spatial as sp
@@ -38,13 +39,13 @@ class HeightState(NamedTuple):
     eta: jnp.ndarray
 
 
-def observer_init(n: int, dtype) -> HeightState:
+def observer_init(n: int, dtype: Any) -> HeightState:
     """No information yet: β = 0 (nominal heights), n unknowns."""
     return HeightState(jnp.zeros(n, dtype), jnp.zeros((n, n), dtype), jnp.zeros(n, dtype))
 
 
-def observer_update(params: ControllerParams, task: Task, h: HeightState, g_o: Pose, g_h: Pose, X_knn, anchors,
-                    W=None) -> HeightState:
+def observer_update(params: ControllerParams, task: Task, h: HeightState, g_o: Pose, g_h: Pose, X_knn: ArrayLike, anchors: ArrayLike,
+                    W: ArrayLike=None) -> HeightState:
     """:func:`height_update` on a :class:`HeightState`."""
     return HeightState(*height_update(params, task, g_o, g_h, X_knn, anchors, h.beta, h.info, h.eta, W))
 
@@ -53,13 +54,13 @@ INIT_HEIGHT_MODES = ("off", "table", "pad", "observe")
 MAX_INIT_HEIGHT = 0.01  # m: larger measured height corrections are clipped (a wrong wrench, not a table)
 
 
-def measured_contact_point(task: Task, g_h: Pose, X) -> jnp.ndarray:
+def measured_contact_point(task: Task, g_h: Pose, X: ArrayLike) -> jnp.ndarray:
     """Where the hand pose and a cup deformation ``X`` (m, rad) put the contact frame's
     origin: ``p(C · X)`` (m, world), C the undeformed cup frame at the hand ``g_h``."""
     return sp.pose_compose(S.cup_frame(task, g_h), sp.deformation_pose(X)).p
 
 
-def initial_height(params: ControllerParams, g_o: Pose, g_h: Pose, W) -> jnp.ndarray:
+def initial_height(params: ControllerParams, g_o: Pose, g_h: Pose, W: ArrayLike) -> jnp.ndarray:
     """Height correction (m) of the object's resting pose from the first wrench: the cup
     model's deformation at W places the contact frame C' = C · X_knn(W) in the world; its
     height minus the nominal C' height is how far the table (or a pad on the top face)
@@ -83,7 +84,7 @@ def _across_edge(task: Task, g_o: Pose) -> jnp.ndarray:
     return t / jnp.sqrt(t[0] * t[0] + t[1] * t[1] + 1e-30)
 
 
-def height_rows(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_knn, anchors=None, W=None):
+def height_rows(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_knn: ArrayLike, anchors: ArrayLike=None, W: ArrayLike=None) -> tuple[jnp.ndarray, jnp.ndarray]:
     """One measurement of the height observer (``init_height="observe"``): ``(A (3, nβ), r (3,))``.
 
     r = p(C' measured) − p(C' estimated) (m, world): the contact point the hand pose and the
@@ -158,7 +159,7 @@ def _axial_force(W) -> jnp.ndarray:
     return W[2]
 
 
-def height_update(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_knn, anchors, beta, info, eta, W=None):
+def height_update(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_knn: ArrayLike, anchors: ArrayLike, beta: ArrayLike, info: ArrayLike, eta: ArrayLike, W: ArrayLike=None) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """Recursive least squares of β = (δ, ε[, ξ[, κ]]) (m, m/N) over the steps so far (prior N(0,
     diag(height_prior²)), per-step noise ``height_noise`` per axis): returns
     ``(β̂, info, eta)``, β̂ clipped to ±``MAX_INIT_HEIGHT``."""
@@ -177,7 +178,7 @@ def height_update(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_
     return beta_n, info, eta
 
 
-def apply_height(params: ControllerParams, beta_old, beta, g_o: Pose, anchors, W=None):
+def apply_height(params: ControllerParams, beta_old: ArrayLike, beta: ArrayLike, g_o: Pose, anchors: ArrayLike, W: ArrayLike=None) -> tuple[jnp.ndarray, jnp.ndarray, Pose, jnp.ndarray]:
     """Table height, C' on the object, the object pose and the anchors for a new β̂: the
     object and its sticking points move with the table (δ) and across the pivot edge (ξ);
     C' moves on the object along the face normal by ε + κ f (f = W_z, N)."""

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from cupjax.core import spatial as sp
 from cupjax.core import system as S
@@ -50,7 +51,7 @@ class TiltPlan:
         return TiltPlan(jnp.asarray(np.deg2rad(angles)), jnp.asarray(np.deg2rad(max_step_deg)))
 
     @staticmethod
-    def from_trajectory(task: Task, traj_q, max_step_deg: float = 2.0) -> TiltPlan:
+    def from_trajectory(task: Task, traj_q: ArrayLike, max_step_deg: float = 2.0) -> TiltPlan:
         """Plan from a task file's object orientations (T, 4) (w-first): tilt about the pivot axis."""
 
         R = sp.quat_to_matrix(jnp.asarray(traj_q))
@@ -65,7 +66,7 @@ class TiltPlan:
     def goal(self) -> jnp.ndarray:
         return self.angles[-1]
 
-    def angle(self, t) -> jnp.ndarray:
+    def angle(self, t: ArrayLike) -> jnp.ndarray:
         """Planned angle (rad) at step t (clamped to the last one)."""
         t = jnp.clip(jnp.asarray(t), 0, self.angles.shape[0] - 1)
         return self.angles[t]
@@ -74,7 +75,7 @@ class TiltPlan:
 jax.tree_util.register_dataclass(TiltPlan, data_fields=["angles", "max_step"], meta_fields=[])
 
 
-def tilt_goal(plan: TiltPlan, task: Task, t, g_o_est: Pose, R0=None):
+def tilt_goal(plan: TiltPlan, task: Task, t: ArrayLike, g_o_est: Pose, R0: ArrayLike=None) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """``(S_v (1, 12), v_goal (1,), θ̂)``: the rotation about the pivot axis (world) that
     takes the estimated angle θ̂(t) to the planned θ(t + 1), clipped to ±max_step (rad)."""
     R0 = jnp.eye(3) if R0 is None else R0

@@ -10,10 +10,11 @@ state is :class:`PreloadState` (the preload steps taken).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from cupjax.core import contacts as _contacts
 from cupjax.core import control as _control
@@ -42,25 +43,25 @@ def preload_init() -> PreloadState:
     return PreloadState(jnp.asarray(0))
 
 
-def preloading(params: ControllerParams, t, ctl_status, est_good) -> jnp.ndarray:
+def preloading(params: ControllerParams, t: ArrayLike, ctl_status: ArrayLike, est_good: ArrayLike) -> jnp.ndarray:
     """Whether this step is a preload step: plan step 0, preload allowed, the control QP
     infeasible or unconverged, the estimate good."""
     infeasible = (ctl_status == _qp.PRIMAL_INFEASIBLE) | (ctl_status == _qp.UNSOLVED)
     return (t == 0) & (params.max_preload > 0) & infeasible & est_good
 
 
-def preload_ok(params: ControllerParams, ps: PreloadState, is_preloading, ctl_ok) -> jnp.ndarray:
+def preload_ok(params: ControllerParams, ps: PreloadState, is_preloading: ArrayLike, ctl_ok: ArrayLike) -> jnp.ndarray:
     """A preload step is acceptable while fewer than ``max_preload`` were taken; otherwise the
     control QP's own verdict."""
     return jnp.where(is_preloading, ps.steps < params.max_preload, ctl_ok)
 
 
-def preload_update(ps: PreloadState, run, is_preloading) -> PreloadState:
+def preload_update(ps: PreloadState, run: ArrayLike, is_preloading: ArrayLike) -> PreloadState:
     """Count a preload step that was sent (mode RUN)."""
     return PreloadState(ps.steps + (run & is_preloading).astype(ps.steps.dtype))
 
 
-def preload_equilibrium(task: Task, weights: _control.ControlWeights, margin: float = 0.8, K=None):
+def preload_equilibrium(task: Task, weights: _control.ControlWeights, margin: float = 0.8, K: ArrayLike=None) -> jnp.ndarray:
     """λ* (3 nc + 6,): forces that hold the object at rest on its pivot contacts alone, with
     the seal bounds shrunk to ``margin`` of their size, friction ``margin·μ`` and normal
     forces ≥ ``f_min / margin`` (N, N·m; λ_c at C', C' axes).  Of those, the one with the
@@ -98,7 +99,7 @@ def preload_equilibrium(task: Task, weights: _control.ControlWeights, margin: fl
     return jnp.where(sol.ok, sol.x, jnp.nan)
 
 
-def preload_target(task: Task, cup, weights: _control.ControlWeights, margin: float = 0.8):
+def preload_target(task: Task, cup: Any, weights: _control.ControlWeights, margin: float = 0.8) -> tuple[jnp.ndarray, jnp.ndarray]:
     """``(λ* (3 nc + 6,), X* (6,))``: the preload's target forces and cup deformation.
 
     With a data-backed cup model (``cup.X``, ``cup.W``: a kNN model) the target is a
@@ -138,7 +139,7 @@ def preload_target(task: Task, cup, weights: _control.ControlWeights, margin: fl
     return lam, cup.local_fit(-lam[nf:])[1]
 
 
-def preload_command(params: ControllerParams, task: Task, X_knn, g_o: Pose, g_h: Pose) -> Pose:
+def preload_command(params: ControllerParams, task: Task, X_knn: ArrayLike, g_o: Pose, g_h: Pose) -> Pose:
     """One preload step: move the hand (object still) by ``preload_gain`` of the cup model's
     deformation error ``X_knn(W*) − X_knn(W)``; twist scaled onto v_bound."""
     dX = params.preload_gain * (params.preload_X - X_knn)

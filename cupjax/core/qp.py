@@ -54,6 +54,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from cupjax.core import linalg
 from cupjax.core.qp_backends import (
@@ -127,8 +128,8 @@ class QP:
         return self.l.shape[-1]
 
     @staticmethod
-    def make(P, q, A_eq=None, b_eq=None, C=None, l=None, u=None, x_scale=None, eq_rank=None,
-             sides=None) -> QP:
+    def make(P: ArrayLike, q: ArrayLike, A_eq: ArrayLike=None, b_eq: ArrayLike=None, C: ArrayLike=None, l: ArrayLike=None, u: ArrayLike=None, x_scale: ArrayLike=None, eq_rank: ArrayLike=None,
+             sides: ArrayLike=None) -> QP:
         """Build a QP, filling absent blocks with empty arrays; checks shapes (and, for
         concrete bounds, that ``sides`` matches them)."""
         P = jnp.asarray(P, float)
@@ -318,6 +319,6 @@ def solve(qp: QP, backend: Any = None, init: WarmStart | None = None, check_tol:
                     jnp.asarray(iters), bstatus.astype(jnp.int32))
 
 
-def replace(obj, **kw):
+def replace(obj: Any, **kw) -> Any:
     """dataclasses.replace re-exported for pytrees defined here."""
     return dataclasses.replace(obj, **kw)

@@ -30,10 +30,12 @@ against Dex-Net 3.0 are in ``docs/plant.md``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 __all__ = [
     "BoxSeal",
@@ -61,7 +63,7 @@ class BoxSeal:
     length_scale: float | jnp.ndarray = 0.01
 
     @staticmethod
-    def symmetric(f_max, tau_max, length_scale: float = 0.01) -> BoxSeal:
+    def symmetric(f_max: ArrayLike, tau_max: ArrayLike, length_scale: float = 0.01) -> BoxSeal:
         """``|f| ≤ f_max`` (N, (3,)) and ``|τ| ≤ tau_max`` (N·m, (3,))."""
         ub = jnp.concatenate([jnp.asarray(f_max, float), jnp.asarray(tau_max, float)])
         return BoxSeal(lb=-ub, ub=ub, length_scale=length_scale)
@@ -139,7 +141,7 @@ def _scale(params) -> jnp.ndarray:
     return jnp.stack([one, one, one, ell, ell, ell])
 
 
-def constraints(params) -> tuple[jnp.ndarray, jnp.ndarray]:
+def constraints(params: Any) -> tuple[jnp.ndarray, jnp.ndarray]:
     """``(A, b)`` with ``A λ_c ≤ b``; λ_c in N, N·m (C' axes at C').
 
     Rows are normalised to unit length in the scaled space ``(f, τ/ℓ)``:
@@ -155,13 +157,13 @@ def constraints(params) -> tuple[jnp.ndarray, jnp.ndarray]:
     return A / jnp.sqrt(n2[:, None] + 0.0 * A), b / jnp.sqrt(n2)
 
 
-def face_margins(params, wrench: jnp.ndarray) -> jnp.ndarray:
+def face_margins(params: Any, wrench: jnp.ndarray) -> jnp.ndarray:
     """Signed distance (N) of ``wrench`` (…, 6) from every face; (…, n_faces)."""
     A, b = constraints(params)
     return b - jnp.einsum("ij,...j->...i", A, jnp.asarray(wrench))
 
 
-def margin(params, wrench: jnp.ndarray) -> jnp.ndarray:
+def margin(params: Any, wrench: jnp.ndarray) -> jnp.ndarray:
     """Seal margin (N): min over faces of the signed distance; < 0 means the seal breaks."""
     return jnp.min(face_margins(params, wrench), axis=-1)
 

@@ -21,7 +21,7 @@ small-angle branches use Taylor series so gradients stay finite at zero).
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
@@ -294,7 +294,7 @@ def matrix_to_quat(R: jnp.ndarray) -> jnp.ndarray:
     return half * Q / jnp.sqrt(t[..., None] + 0.0 * Q)
 
 
-def pose_identity(dtype=jnp.float64) -> Pose:
+def pose_identity(dtype: Any=jnp.float64) -> Pose:
     """The identity pose."""
     return Pose(jnp.eye(3, dtype=dtype), jnp.zeros(3, dtype=dtype))
 

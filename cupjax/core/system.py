@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from cupjax.core import contacts as _contacts
 from cupjax.core import spatial as sp
@@ -195,7 +196,7 @@ class LinearCup:
     W0: jnp.ndarray
 
     @staticmethod
-    def default(k_f=(1000.0, 1000.0, 1000.0), k_t=(0.1, 0.1, 10.0), vacuum_force: float = 12.0) -> LinearCup:
+    def default(k_f: ArrayLike=(1000.0, 1000.0, 1000.0), k_t: ArrayLike=(0.1, 0.1, 10.0), vacuum_force: float = 12.0) -> LinearCup:
         """diag(1000, 1000, 1000 N/m, 0.1, 0.1 N·m/rad, 10 N·m/rad torsion); at rest X_z = −V/k_z."""
         K = jnp.diag(jnp.asarray(tuple(k_f) + tuple(k_t), float))
         return LinearCup(K, jnp.array([0.0, 0.0, vacuum_force, 0.0, 0.0, 0.0]))

@@ -31,6 +31,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from cupjax.core import seal as _seal
 from cupjax.core.spatial import Pose
@@ -88,17 +89,17 @@ def _box_inertia(m, h):
 
 def box_task(
     mass: float,
-    half_sizes,
-    cup_position,
-    cup_rotation=((1, 0, 0), (0, -1, 0), (0, 0, -1)),
-    env_points=None,
+    half_sizes: ArrayLike,
+    cup_position: ArrayLike,
+    cup_rotation: ArrayLike=((1, 0, 0), (0, -1, 0), (0, 0, -1)),
+    env_points: ArrayLike=None,
     *,
     mu: float = 1.0,
     gripper_length: float = 0.124,
     table_z: float = 0.0,
-    seal=None,
+    seal: Any=None,
     env_modes: tuple[str, ...] | None = None,
-    slide_dirs=None,
+    slide_dirs: ArrayLike=None,
 ) -> Task:
     """A box on the table (SI).  Default environment contacts: the two bottom corners of
     the +x edge (the pivot edge), normals +z, both sticking; default seal: the paper's box."""
@@ -167,7 +168,7 @@ def _vec(d, key, n, path):
     return a
 
 
-def load_task_file(path: str | Path, *, seal=None, env_modes: tuple[str, ...] | None = None) -> TaskFile:
+def load_task_file(path: str | Path, *, seal: Any=None, env_modes: tuple[str, ...] | None = None) -> TaskFile:
     """Load a paper task JSON (mm, kg, quaternions w-first) into SI.
 
     Refuses files with missing keys (naming them), non-finite numbers, a non-rotation

@@ -49,6 +49,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 from mujoco import mjx
 
+from cupjax.config import require_x64
 from cupjax.core import controller as C
 from cupjax.core import spatial
 from cupjax.core.cup import CupDataset, LocalLinearCup
@@ -118,7 +119,7 @@ class Episode(NamedTuple):
 
 def main_job_scenario(block: str = "wood", plant_contact: str | None = None, ft_lowpass_hz: float | None = None,
                       **overrides) -> Scenario:
-    """The plant of the main job (``cupjax tilt``'s defaults, ``experiment.make_scenario(TiltConfig())``):
+    """The plant of the main job (``cupjax tilt``'s defaults, ``experiments.config.make_scenario(TiltConfig())``):
     the nominal ``block`` ("wood" | "metal") on the sticking pivot contact (elliptic cones,
     impratio 10, solimp (0.99, 0.9999, 0.001)) with the wrist sensor's 10 Hz low-pass.
     ``plant_contact`` ("sticky" | "soft") and ``ft_lowpass_hz`` (Hz) as ``TiltConfig``
@@ -132,10 +133,12 @@ def make_episode(base: Scenario | None = None, n_steps: int | None = None, param
                  settle_steps: int = 10, settle: float = 0.3, solver: mjx_plant.MjxSolver | None = None) -> Episode:
     """Build the nominal MJX model once (outside jit).  ``base`` default: the main job's
     plant (:func:`main_job_scenario`: sticky contact, 10 Hz F/T filter).  ``n_steps``
-    default: the plan's steps + ``settle_steps`` (as ``experiment.run_tilt``); ``settle``
+    default: the plan's steps + ``settle_steps`` (as ``experiments.tilt.run_tilt``); ``settle``
     (s) before the loop.  The plant's contact model (cone, impratio, solimp) and the
     sensor's low-pass come from ``base``; ``solver``: MJX solver overrides
-    (:class:`~cupjax.sim.mjx_plant.MjxSolver`; None: the scene's, as the C plant)."""
+    (:class:`~cupjax.sim.mjx_plant.MjxSolver`; None: the scene's, as the C plant).
+    RuntimeError unless float64 is on (the MJX plant's arrays are float64: ``cupjax.configure()``)."""
+    require_x64("the MJX episodes (cupjax.experiments.rollout)")
     base = main_job_scenario() if base is None else base
     if base.pad_thickness != 0 or base.mass_scale != 1 or base.cup_stiffness_scale != 1:
         raise ValueError("make_episode: the base scenario must be nominal (no pad, scales 1); "
