@@ -32,8 +32,9 @@ from cupjax.core import (
 )
 from cupjax.core.controller import Command, ControllerParams, Observation
 from cupjax.core.cup import CupDataset, GlobalLinearCup, LocalFit, LocalLinearCup
+from cupjax.core.modes import Mode
 from cupjax.core.plan import TiltPlan
-from cupjax.core.qp import QP
+from cupjax.core.qp import QP, Status, parse_backend
 from cupjax.core.seal import BoxSeal, RingSeal
 from cupjax.core.spatial import Pose
 from cupjax.core.system import LinearCup
@@ -66,6 +67,7 @@ from cupjax.hw.testing import LoopbackRig
 from cupjax.io.datasets import (
     load_dataset,
     read_calibration_bags,
+    read_dataset,
     read_paper_json,
     save_dataset,
 )
@@ -84,10 +86,10 @@ __all__ = [
     "Pose",
     # cup model and its files
     "CupDataset", "LocalLinearCup", "GlobalLinearCup", "LocalFit",
-    "load_dataset", "save_dataset", "read_paper_json", "read_calibration_bags",
+    "read_dataset", "load_dataset", "save_dataset", "read_paper_json", "read_calibration_bags",
     # estimation and control
-    "Task", "load_task", "load_task_file", "box_task", "LinearCup", "QP", "TiltPlan",
-    "ControllerParams", "Observation", "Command",
+    "Task", "load_task", "load_task_file", "box_task", "LinearCup", "QP", "Status", "parse_backend", "TiltPlan",
+    "ControllerParams", "Observation", "Command", "Mode",
     # seal constraints
     "BoxSeal", "RingSeal",
     # simulated plant

@@ -256,3 +256,19 @@ def test_gpu_path_solves_the_same_qps(monkeypatch):
         x = np.asarray(sol.x[i])
         np.testing.assert_allclose(x / scale, ref[i] / scale, atol=1e-7)
         np.testing.assert_allclose(x / scale, cvx_solve(*data) / scale, atol=1e-4)
+
+
+def test_parse_backend_names():
+    """One parser for every backend name (controller, benchmarks, command line); objects pass."""
+    assert Q.parse_backend(None) == Q.BoxOSQPBackend() == Q.parse_backend("boxosqp")
+    assert Q.parse_backend("boxosqp:1e-6") == Q.BoxOSQPBackend(tol=1e-6)
+    assert Q.parse_backend("interior") == Q.InteriorPointBackend()
+    assert Q.parse_backend("interior:12") == Q.InteriorPointBackend(iters=12)
+    assert Q.parse_backend("interior-fast") == Q.InteriorPointBackend(early_exit=True)
+    assert Q.parse_backend("interior-scan") == Q.InteriorPointBackend(early_exit=False)
+    assert Q.parse_backend("interior-scan:7") == Q.InteriorPointBackend(iters=7, early_exit=False)
+    b = Q.InteriorPointBackend(iters=3)
+    assert Q.parse_backend(b) is b
+    for bad in ("osqp", "interior:x", "boxosqp:", "interior-fast:3", ""):
+        with pytest.raises(ValueError, match="unknown QP backend"):
+            Q.parse_backend(bad)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json as _json
 import sys
 import time
-from pathlib import Path
 from typing import Annotated
 
 import jax
@@ -14,8 +13,7 @@ import tyro
 from tqdm import tqdm
 
 from cupjax.core.cup import GlobalLinearCup, LocalLinearCup
-from cupjax.io.checkpoint import is_checkpoint
-from cupjax.io.datasets import load_dataset, read_calibration_bags, read_paper_json
+from cupjax.io.datasets import read_dataset
 from cupjax.paths import paper_hardware, shipped_dataset
 
 SUMMARY = "fit the local cup model on a dataset; cross-validated errors (mm, deg)"
@@ -24,22 +22,6 @@ DEFAULT_DATA = shipped_dataset()
 PAPER_JSON = paper_hardware("calibration", "cup_calibration.json")
 AXES = ("x", "y", "z", "rx", "ry", "rz")
 UNITS = (1e3, 1e3, 1e3, 180 / np.pi, 180 / np.pi, 180 / np.pi)  # m → mm, rad → deg
-
-
-def load_any(data: list[str]):
-    """A CupDataset from a paper JSON, an orbax CupDataset checkpoint, or a list of bags."""
-
-    paths = [Path(d) for d in data]
-    if all(p.suffix == ".bag" for p in paths):
-        return read_calibration_bags(paths)
-    if len(paths) != 1:
-        raise ValueError(f"--data takes one JSON file or checkpoint, or a list of .bag files; got {data}")
-    p = paths[0]
-    if p.suffix == ".json":
-        return read_paper_json(p)
-    if is_checkpoint(p):
-        return load_dataset(p)
-    raise ValueError(f"--data {p}: not a .json file, a .bag list, or a CupDataset checkpoint directory")
 
 
 def cross_validate(ds, *, folds: int, k: int, seed: int = 0, progress: bool = True, **model_kw) -> dict:
@@ -99,7 +81,7 @@ def main(
                   file=sys.stderr)
             return 2
     try:
-        ds = load_any(data)
+        ds = read_dataset(data, option="--data")
         res = cross_validate(ds, folds=folds, k=k, seed=seed, progress=not json,
                              unexcited=unexcited, fixed_axes=fixed_axes, coords=coords)
     except (ValueError, FileNotFoundError) as e:

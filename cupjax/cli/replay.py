@@ -9,9 +9,8 @@ from typing import Annotated, Literal
 
 import tyro
 
-from cupjax.cli.fit import load_any
-from cupjax.core.cup import LocalLinearCup
 from cupjax.core.task import load_task_file
+from cupjax.experiments.config import CUP_COORDS_HARDWARE, load_cup_model
 from cupjax.experiments.replay import (
     load_bag_run,
     load_log_run,
@@ -26,12 +25,12 @@ PAPER_CALIBRATION = paper_hardware("calibration", "cup_calibration.json")
 
 
 def load_cup(calibration: Path | None, k: int = 20):
-    """LocalLinearCup fitted on the paper's calibration JSON (mm, N·mm) or an orbax CupDataset (SI)."""
-
+    """LocalLinearCup fitted on the paper's calibration JSON (mm, N·mm) or an orbax CupDataset (SI),
+    in the hardware's wrench coordinates (:data:`~cupjax.experiments.config.CUP_COORDS_HARDWARE`)."""
     path = PAPER_CALIBRATION if calibration is None else Path(calibration)
     if not path.exists():
         raise FileNotFoundError(f"cup calibration {path} not found; pass --calibration")
-    return LocalLinearCup.fit(load_any([str(path)]), k=int(k))
+    return load_cup_model(path, k=int(k), coords=CUP_COORDS_HARDWARE)
 
 
 def main(

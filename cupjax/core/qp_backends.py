@@ -505,17 +505,19 @@ def parse_backend(spec: Any = None) -> Any:
         return BoxOSQPBackend()
     if not isinstance(spec, str):
         return spec
-    name, _, arg = spec.partition(":")
+    name, sep, arg = spec.partition(":")
     try:
-        if name == "boxosqp":
+        if sep and not arg:
+            pass
+        elif name == "boxosqp":
             return BoxOSQPBackend(tol=float(arg)) if arg else BoxOSQPBackend()
-        if name == "interior" and not arg:
+        elif name == "interior" and not arg:
             return InteriorPointBackend()
-        if name == "interior":
+        elif name == "interior":
             return InteriorPointBackend(iters=int(arg))
-        if name == "interior-fast" and not arg:  # the default interior point (early exit)
+        elif name == "interior-fast" and not arg:  # the default interior point (early exit)
             return InteriorPointBackend(early_exit=True)
-        if name == "interior-scan":
+        elif name == "interior-scan":
             return InteriorPointBackend(iters=int(arg), early_exit=False) if arg else InteriorPointBackend(early_exit=False)
     except ValueError:
         pass

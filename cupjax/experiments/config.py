@@ -33,7 +33,7 @@ from cupjax.core.controller import ControllerParams
 from cupjax.core.cup import LocalLinearCup
 from cupjax.core.plan import TiltPlan
 from cupjax.core.task import box_task
-from cupjax.io.datasets import load_dataset
+from cupjax.io.datasets import read_dataset
 from cupjax.paths import shipped_dataset
 from cupjax.sim.scene import Scenario
 from cupjax.types import PolicyOutput
@@ -149,14 +149,14 @@ def make_task(scenario, seal: str = "box"):
 
 def load_cup_model(dataset: str | Path | None = None, k: int = 20, coords: str = CUP_COORDS_HARDWARE) -> LocalLinearCup:
     """The local cup model (``k`` neighbours, wrench coordinates ``coords``) fitted on a dataset
-    checkpoint (default: the shipped one, :func:`cupjax.paths.shipped_dataset`).  ``coords``
-    defaults to :data:`CUP_COORDS_HARDWARE`; the simulated tilt passes ``TiltConfig.cup_coords``
+    file (:func:`cupjax.io.datasets.read_dataset`; default: the shipped checkpoint,
+    :func:`cupjax.paths.shipped_dataset`).  ``coords`` defaults to :data:`CUP_COORDS_HARDWARE`; the simulated tilt passes ``TiltConfig.cup_coords``
     (:data:`CUP_COORDS_SIMULATED`).  FileNotFoundError naming the path when it is missing."""
     path = Path(dataset) if dataset else shipped_dataset()
     if not path.exists():
         raise FileNotFoundError(
             f"cup dataset {path} not found; collect one with `cupjax collect --out {path}` or pass --dataset")
-    return LocalLinearCup.fit(load_dataset(path), k=int(k), coords=coords)
+    return LocalLinearCup.fit(read_dataset(path), k=int(k), coords=coords)
 
 
 def controller_seal(cfg: TiltConfig) -> str:

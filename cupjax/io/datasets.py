@@ -18,7 +18,26 @@ import numpy as np
 from cupjax.core import spatial
 from cupjax.core.cup import CupDataset, rows_text, validate_cup_arrays
 from cupjax.io.bags import pair_by_time, read_bag
-from cupjax.io.checkpoint import load_arrays, save_arrays
+from cupjax.io.checkpoint import is_checkpoint, load_arrays, save_arrays
+
+__all__ = ["read_dataset", "load_dataset", "save_dataset", "read_paper_json", "read_calibration_bags"]
+
+
+def read_dataset(data: str | Path | list[str | Path], *, option: str = "dataset") -> CupDataset:
+    """A :class:`CupDataset` from any of its files: the paper's calibration JSON (mm, N·mm), an
+    orbax ``CupDataset`` checkpoint directory (SI), or a list of calibration ``.bag`` files.
+    ValueError naming ``option`` and the path otherwise."""
+    paths = [Path(d) for d in ([data] if isinstance(data, (str, Path)) else data)]
+    if paths and all(p.suffix == ".bag" for p in paths):
+        return read_calibration_bags(paths)
+    if len(paths) != 1:
+        raise ValueError(f"{option} takes one JSON file or checkpoint, or a list of .bag files; got {data}")
+    p = paths[0]
+    if p.suffix == ".json":
+        return read_paper_json(p)
+    if is_checkpoint(p):
+        return load_dataset(p)
+    raise ValueError(f"{option} {p}: not a .json file, a .bag list, or a CupDataset checkpoint directory")
 
 
 # -- the paper's hardware files (mm, N·mm) ------------------------------------------
