@@ -2,7 +2,7 @@
 
     python scripts/identify_seal.py [--data DIR] [--json]
 
-Identifies the ring and the box (``cupjax.seal_id.identify``) from the kept and slipped
+Identifies the ring and the box (``cupjax.core.seal_id.identify``) from the kept and slipped
 samples of ``--data`` (default: the shipped ``data/seal_dataset``), then — evaluation only,
 the controller never sees it — measures them against the plant's true seal
 (``Scenario().seal``; the collection's own scenario is the default plant): the true margins of
@@ -31,15 +31,15 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
 
     jax.config.update("jax_enable_x64", True)
-    from cupjax import seal_id
-    from cupjax.cup import CupDataset
-    from cupjax.experiment import default_seal_dataset_path
-    from cupjax.seal import margin
+    from cupjax.core import seal_id
+    from cupjax.core.seal import margin
+    from cupjax.io.datasets import load_dataset
+    from cupjax.paths import shipped_seal_dataset
     from cupjax.sim.scene import Scenario
 
-    path = a.data or default_seal_dataset_path()
+    path = a.data or shipped_seal_dataset()
     try:
-        ds = CupDataset.load(path)
+        ds = load_dataset(path)
         lk, ls = seal_id.seal_samples(ds)
     except (FileNotFoundError, ValueError) as e:
         print(f"identify_seal: --data {path}: {e}", file=sys.stderr)

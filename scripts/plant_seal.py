@@ -2,10 +2,10 @@
 
 Every kept real sample of ``cup_calibration.json`` was held by the real seal, so the plant's
 seal must contain all of them.  This script carries each sample to the constrained wrench
-``λ_c = T_c(X) W`` (``CupDataset.from_paper_json``; equal to ``S·ref_contact_wrenches`` with
+``λ_c = T_c(X) W`` (``cupjax.io.datasets.read_paper_json``; equal to ``S·ref_contact_wrenches`` with
 ``S = diag(−1, 1, −1)`` per 3-block, checked here), then reports
 
-* the tightest ring (``cupjax.seal_id.tightest_ring``) at the paper's V = 12 N, and how many
+* the tightest ring (``cupjax.core.seal_id.tightest_ring``) at the paper's V = 12 N, and how many
   samples no ring of that V can contain (pull ≥ V);
 * the tightest ring with V free (the smallest friction cross-section over the samples);
 * the margins of the real samples under a given seal (default: the current plant seal,
@@ -34,7 +34,7 @@ def seal_dict(s) -> dict:
 def margins(seal, lam) -> dict:
     import jax.numpy as jnp
 
-    from cupjax.seal import margin
+    from cupjax.core.seal import margin
 
     m = np.asarray(margin(seal, jnp.asarray(lam)))
     return dict(min_margin_N=float(m.min()), outside=int(np.sum(m < 0)), p1_margin_N=float(np.percentile(m, 1)),
@@ -52,11 +52,11 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from cupjax.cup import CupDataset
-    from cupjax.seal_id import CUP_RADIUS, contact_wrenches, tightest_ring
+    from cupjax.core.seal_id import CUP_RADIUS, contact_wrenches, tightest_ring
+    from cupjax.io.datasets import read_paper_json
     from cupjax.sim.scene import Scenario
 
-    ds = CupDataset.from_paper_json(a.data)
+    ds = read_paper_json(a.data)
     lam = contact_wrenches(ds.X, ds.W)
     raw = json.loads(a.data.read_text())
     S = np.r_[-1.0, 1.0, -1.0, -1.0, 1.0, -1.0]

@@ -8,11 +8,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cupjax.cup import CupDataset
-from cupjax.seal import RingSeal
+from cupjax.core.cup import CupDataset
+from cupjax.core.seal import RingSeal
+from cupjax.io.datasets import load_dataset, save_dataset
+from cupjax.paths import shipped_dataset
 from cupjax.sim import cup_truth as ct
-from cupjax.sim import default_dataset_path
-from cupjax.sim.collect import SLIP_THRESHOLDS, CollectConfig, collect_dataset, sample_deformations
+from cupjax.sim.collect import (
+    SLIP_THRESHOLDS,
+    CollectConfig,
+    collect_dataset,
+    sample_deformations,
+)
 from cupjax.sim.scene import Scenario
 from cupjax.sim.sensor import NOISE_STD
 
@@ -51,8 +57,8 @@ def test_slips_are_detected_and_discarded():
 def test_slipped_attempts_are_recorded_just_inside_the_true_seal(tmp_path):
     """Each slipped attempt keeps the wrench last read 5 ms before the vacuum dropped: one the
     true seal still held (margin ≥ −noise) close to its boundary; saved and loaded with the pairs."""
-    from cupjax.seal import margin
-    from cupjax.seal_id import contact_wrenches
+    from cupjax.core.seal import margin
+    from cupjax.core.seal_id import contact_wrenches
 
     weak = Scenario.wood(seal=RingSeal(mu=0.4, vacuum_force=12.0, radius=0.01245, kappa=2.5, length_scale=0.01245))
     ds, rep = collect_dataset(CollectConfig(samples=3, seed=1, scenario=weak), progress=False)
@@ -60,15 +66,15 @@ def test_slipped_attempts_are_recorded_just_inside_the_true_seal(tmp_path):
     assert rep["slipped_seen_by_vacuum"] == rep["slipped"]
     m = np.asarray(margin(weak.seal, jnp.asarray(contact_wrenches(ds.slipped_X, ds.slipped_W))))
     assert np.all(m > -0.3) and np.all(m < 1.5), m  # held (single-reading noise ≈ 0.1 N), near the face
-    ds.save(tmp_path / "ds")
-    back = CupDataset.load(tmp_path / "ds")
+    save_dataset(ds, tmp_path / "ds")
+    back = load_dataset(tmp_path / "ds")
     np.testing.assert_array_equal(back.slipped_W, ds.slipped_W)
 
 
 def test_interrupted_collection_writes_nothing(tmp_path):
     out = tmp_path / "ds"
     old = CupDataset(np.array([[0.0, 0, -0.01, 0, 0, 0]] * 3), np.array([[0.0, 0, -1.0, 0, 0, 0]] * 3))
-    old.save(out)
+    save_dataset(old, out)
 
     def boom(i, X, W):
         if i == 3:
@@ -76,8 +82,8 @@ def test_interrupted_collection_writes_nothing(tmp_path):
 
     with pytest.raises(KeyboardInterrupt):
         ds, _ = collect_dataset(CollectConfig(samples=50, seed=0), progress=False, on_sample=boom)
-        ds.save(out)  # never reached
-    again = CupDataset.load(out)  # the previous checkpoint is untouched
+        save_dataset(ds, out)  # never reached
+    again = load_dataset(out)  # the previous checkpoint is untouched
     np.testing.assert_array_equal(np.asarray(again.X), np.asarray(old.X))
 
 
@@ -88,7 +94,7 @@ def test_cli_collect_json(tmp_path, capsys):
     assert main(samples=4, out=str(out), seed=2, json=True) == 0
     rep = json.loads(capsys.readouterr().out)
     assert rep["accepted"] == 4 and rep["out"] == str(out)
-    assert CupDataset.load(out).n == 4
+    assert load_dataset(out).n == 4
     assert main(samples=4, out=str(out), seed=2, json=True) == 2  # exists, no --overwrite
     assert main(samples=4, out=str(tmp_path / "x"), block="plastic", json=True) == 2
 
@@ -157,10 +163,10 @@ def test_parallel_collection_is_the_serial_runs_concatenated():
 
 
 def test_shipped_dataset():
-    path = default_dataset_path()
+    path = shipped_dataset()
     if not path.exists():
         pytest.skip(f"{path} not collected yet")
-    ds = CupDataset.load(path)
+    ds = load_dataset(path)
     assert 2000 <= ds.n <= 10000
     X = np.asarray(ds.X)
     assert np.linalg.norm(X[:, 3:5], axis=1).max() > np.radians(40)

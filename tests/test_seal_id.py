@@ -7,9 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cupjax import seal_id as S
-from cupjax.cup import CupDataset
-from cupjax.seal import BoxSeal, RingSeal, face_margins, margin
+from cupjax.core import seal_id as S
+from cupjax.core.cup import CupDataset
+from cupjax.core.seal import BoxSeal, RingSeal, face_margins, margin
+from cupjax.io.datasets import load_dataset, read_paper_json, save_dataset
 
 R = S.CUP_RADIUS
 TRUE = RingSeal(mu=0.7, vacuum_force=10.0, radius=R, kappa=4.0, length_scale=R)
@@ -83,18 +84,18 @@ def test_dataset_slip_record_round_trip_and_old_datasets(tmp_path):
     W = np.array([[0.0, 0, 0.5, 0, 0, 0], [-1.0, 0, -2.0, 0, 0.01, 0]])
     old = CupDataset(X, W)
     assert not old.slips_recorded
-    old.save(tmp_path / "old")
-    assert CupDataset.load(tmp_path / "old").slipped_X is None
+    save_dataset(old, tmp_path / "old")
+    assert load_dataset(tmp_path / "old").slipped_X is None
     with pytest.raises(ValueError, match="no slipped samples"):
         S.seal_samples(old)
     new = CupDataset(X, W, slipped_X=X[1:] * 2, slipped_W=W[1:] * 3)
-    new.save(tmp_path / "new")
-    back = CupDataset.load(tmp_path / "new")
+    save_dataset(new, tmp_path / "new")
+    back = load_dataset(tmp_path / "new")
     np.testing.assert_array_equal(back.slipped_X, X[1:] * 2)
     np.testing.assert_array_equal(back.slipped_W, W[1:] * 3)
     none = CupDataset(X, W, slipped_X=np.zeros((0, 6)), slipped_W=np.zeros((0, 6)))
-    none.save(tmp_path / "none")
-    assert CupDataset.load(tmp_path / "none").slipped_X.shape == (0, 6)
+    save_dataset(none, tmp_path / "none")
+    assert load_dataset(tmp_path / "none").slipped_X.shape == (0, 6)
     with pytest.raises(ValueError, match="together"):
         CupDataset(X, W, slipped_X=X)
     # λ_c of the kept pairs: T_c(X) W, the action–reaction of W carried to C'
@@ -125,7 +126,7 @@ def test_real_samples_against_the_seals(hardware_dir):
     more than 12 N."""
     from cupjax.sim.scene import PAPER_CUP_SEAL, Scenario
 
-    ds = CupDataset.from_paper_json(hardware_dir / "calibration" / "cup_calibration.json")
+    ds = read_paper_json(hardware_dir / "calibration" / "cup_calibration.json")
     lam = S.contact_wrenches(ds.X, ds.W)
     assert float(np.min(np.asarray(margin(PAPER_CUP_SEAL, jnp.asarray(lam))))) > 0
     m = np.asarray(margin(Scenario().seal, jnp.asarray(lam)))

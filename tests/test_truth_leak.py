@@ -25,14 +25,14 @@ import jax
 import numpy as np
 import pytest
 
-from cupjax.experiment import (
+from cupjax.core.seal import RingSeal
+from cupjax.experiments.config import (
     TiltConfig,
     load_cup_model,
     make_controller,
     make_scenario,
     make_task,
 )
-from cupjax.seal import RingSeal
 from cupjax.sim import kernel
 from cupjax.sim.cup_truth import CupTruthParams
 from cupjax.sim.scene import WOOD_CONTACT_X
@@ -50,7 +50,7 @@ KNOWN = {
     "derived.R_oc": "contact frame orientation on the top face (task geometry)",
     "scenario.start_compression": "the start pose's compression, a task input like the paper's actual_start",
     # the cup's catalogue geometry, which the plant's seal also uses
-    "scenario.seal.radius": "the 0.98-inch cup's lip radius (catalogue; cupjax.seal_id.CUP_RADIUS)",
+    "scenario.seal.radius": "the 0.98-inch cup's lip radius (catalogue; cupjax.core.seal_id.CUP_RADIUS)",
     "scenario.seal.length_scale": "the margin metric's length = the catalogue lip radius",
     "kernel.seal.radius": "catalogue lip radius",
     "kernel.seal.length_scale": "catalogue lip radius",
@@ -63,8 +63,8 @@ KNOWN = {
 }
 
 #: (plant path, controller path, value) equal by coincidence: unrelated quantities, same number.
-_PAPER_FZ = "the paper's published box bound |f_z| ≤ 10 N (cupjax.seal.PAPER_BOX)"
-_PAPER_ELL = "the paper box's torque length scale 1 cm (cupjax.seal.BoxSeal default)"
+_PAPER_FZ = "the paper's published box bound |f_z| ≤ 10 N (cupjax.core.seal.PAPER_BOX)"
+_PAPER_ELL = "the paper box's torque length scale 1 cm (cupjax.core.seal.BoxSeal default)"
 COINCIDENCES = {
     **{(p, "seal.ub", 10.0): f"{_PAPER_FZ} vs {what}" for p, what in (
         ("scenario.cup.damping_linear", "the cup's 10 N·s/m damping"),

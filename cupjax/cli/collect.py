@@ -10,6 +10,10 @@ from typing import Annotated
 import numpy as np
 import tyro
 
+from cupjax.io.datasets import save_dataset
+from cupjax.sim.collect import CollectConfig, collect_parallel
+from cupjax.sim.scene import Scenario
+
 SUMMARY = "self-supervised cup dataset collection on the simulated plant; slips detected and recorded apart"
 
 
@@ -42,8 +46,6 @@ def main(
     sample (0.35, 0.35, 1.0 N; 0.035, 0.035, 0.02 N·m), re-engage after a slip, keep
     slipped attempts apart (their last wrench before the vacuum dropped: the seal's far side,
     docs/seal.md), and save a CupDataset checkpoint (written only when complete)."""
-    from cupjax.sim.collect import CollectConfig, collect_parallel
-    from cupjax.sim.scene import Scenario
 
     outp = Path(out)
     if outp.exists() and not overwrite:
@@ -73,7 +75,7 @@ def main(
     except KeyboardInterrupt:
         print(f"cupjax collect: interrupted; nothing written to {outp}", file=sys.stderr)
         return 130
-    ds.save(outp, overwrite=True)
+    save_dataset(ds, outp, overwrite=True)
     rep = dict(rep, out=str(outp), seed=seed, block=block)
     if json:
         print(_json.dumps(rep, indent=1))

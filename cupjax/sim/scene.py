@@ -24,9 +24,11 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
+import mujoco
 import numpy as np
 
-from cupjax.seal import RingSeal
+from cupjax.core.seal import RingSeal
+from cupjax.core.spatial import matrix_to_quat, quat_to_matrix, so3_exp
 from cupjax.sim.cup_truth import CupTruthParams
 
 __all__ = [
@@ -121,7 +123,7 @@ class Scenario:
 
     # ------------------------------------------------------------------ presets
     @classmethod
-    def wood(cls, contact: int = 0, **kw) -> "Scenario":
+    def wood(cls, contact: int = 0, **kw) -> Scenario:
         """The paper's 76.8 mm, 108 g wooden cube; ``contact`` 0 = task_normal, 1..6 = contact1..6."""
         if not 0 <= int(contact) < len(WOOD_CONTACT_X):
             raise ValueError(f"contact must be 0..{len(WOOD_CONTACT_X) - 1}, got {contact}")
@@ -129,12 +131,12 @@ class Scenario:
                    contact_position=(WOOD_CONTACT_X[int(contact)], 0.0, 0.0384), **kw)
 
     @classmethod
-    def metal(cls, **kw) -> "Scenario":
+    def metal(cls, **kw) -> Scenario:
         """The paper's 54.5 × 62 × 50 mm, 0.978 kg metal block (task_heavy)."""
         return cls(block="metal", half_size=(0.02725, 0.031, 0.025), mass=0.978,
                    contact_position=(0.013625, 0.0, 0.025), **kw)
 
-    def replace(self, **kw) -> "Scenario":
+    def replace(self, **kw) -> Scenario:
         return dataclasses.replace(self, **kw)
 
     # ------------------------------------------------------------------ validation
@@ -277,7 +279,6 @@ class Scenario:
         pC = pc1 + Rc1 @ np.array([0.0, 0.0, self.start_compression])
         RC = Rc1
         ph = pC - RC @ np.array([0.0, 0.0, self.gripper_length])
-        from cupjax.spatial import matrix_to_quat
 
         return ph, np.asarray(matrix_to_quat(RC))
 
@@ -291,7 +292,6 @@ def build_mjcf(sc: Scenario, fixture: bool = False) -> str:
     carrying the contact site (the calibrated point of the self-supervised collection)."""
     lx, ly, lz = sc.true_half_size
     R_oc, p_oc = sc.true_contact_in_object()
-    from cupjax.spatial import matrix_to_quat
 
     q_oc = np.asarray(matrix_to_quat(R_oc))
     mu = float(sc.friction)
@@ -337,7 +337,6 @@ def build_mjcf(sc: Scenario, fixture: bool = False) -> str:
 
 def build_model(sc: Scenario, fixture: bool = False):
     """Compile the scene into a ``mujoco.MjModel``."""
-    import mujoco
 
     return mujoco.MjModel.from_xml_string(build_mjcf(sc, fixture))
 
@@ -350,7 +349,6 @@ def pivot_tilt_commands(sc: Scenario, final_angle: float, steps: int) -> tuple[n
     nominal pivot edge ``(l_x, 0, 0)``.  Returns positions (steps, 3) m and w-first
     quaternions (steps, 4).
     """
-    from cupjax.spatial import matrix_to_quat, quat_to_matrix, so3_exp
 
     p0, q0 = sc.start_hand_pose()
     R0 = np.asarray(quat_to_matrix(q0))
