@@ -112,7 +112,7 @@ def test_identify_on_a_synthetic_collection():
     d = np.asarray(out.delta)
     on = out.report["shrunk_faces"]
     assert d.shape == (11,) and np.all(d >= 0) and np.all(np.delete(d, on) == 0)
-    np.testing.assert_allclose(d[on], S.MARGIN_SE * np.asarray(out.report["face_se_N"])[on])
+    np.testing.assert_allclose(d[on], S.MARGIN_SE * np.asarray(out.report["face_se_N"])[on], atol=2e-5)  # report rounds
     assert 0 < np.max(d) < 0.5  # 1500 kept, 300 slipped: the faces are located to a fraction of a newton
     assert float(out.seal.vacuum_force) < float(out.fit.vacuum_force)
     assert out.report["kept"] == len(kept) and out.report["slipped"] == len(slipped)
