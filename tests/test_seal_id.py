@@ -133,3 +133,12 @@ def test_real_samples_against_the_seals(hardware_dir):
     assert np.sum(m < 0) >= np.sum(-lam[:, 2] > 12.0) > 0
     _, info = S.tightest_ring(lam, vacuum_force=12.0)
     assert info["cannot_contain"] == int(np.sum(-lam[:, 2] >= 12.0))
+
+
+def test_tilt_refuses_a_missing_seal_dataset(tmp_path, capsys):
+    from cupjax.cli._scenario import ScenarioArgs
+    from cupjax.cli.tilt import main
+
+    assert main(ScenarioArgs(seal_data=tmp_path / "none", goal_deg=2.0), json_out=True) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "seal dataset" in err[0] and "none" in err[0]

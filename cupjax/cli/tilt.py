@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -26,7 +27,11 @@ def main(
     """Tilt a block about its bottom edge with the suction cup, in closed loop, on the MuJoCo plant."""
 
     cfg = scenario.config(estimator=estimator, backend=backend, finger=finger, cup_coords=cup_coords)
-    res = run_tilt(cfg, progress=not json_out)
+    try:
+        res = run_tilt(cfg, progress=not json_out)
+    except (ValueError, FileNotFoundError) as e:  # a bad option (e.g. --dataset, --seal-data): one line, exit 2
+        print(f"cupjax tilt: {e}", file=sys.stderr)
+        return 2
     s = res.summary()
     if plot is not None:
         s["plot"] = str(plot_tilt(res, plot))
