@@ -62,19 +62,9 @@ KNOWN = {
     "kernel.dt": "1 ms, equal to the sensor period (data sheet)",
 }
 
-#: (plant path, controller path, value) equal by coincidence: unrelated quantities, same number.
-_PAPER_FZ = "the paper's published box bound |f_z| ≤ 10 N (cupjax.core.seal.PAPER_BOX)"
-_PAPER_ELL = "the paper box's torque length scale 1 cm (cupjax.core.seal.BoxSeal default)"
-COINCIDENCES = {
-    **{(p, "seal.ub", 10.0): f"{_PAPER_FZ} vs {what}" for p, what in (
-        ("scenario.cup.damping_linear", "the cup's 10 N·s/m damping"),
-        ("kernel.cup.damping_linear", "the cup's 10 N·s/m damping"),
-        ("derived[true_cup].damping_linear", "the cup's 10 N·s/m damping"),
-        ("scenario.ft_lowpass_hz", "the F/T's 10 Hz filter"),
-        ("scenario.contact_impratio", "MuJoCo's impratio 10"))},
-    **{(p, "seal.length_scale", 0.01): f"{_PAPER_ELL} vs the cup's 0.01 N·m·s/rad damping" for p in (
-        "scenario.cup.damping_angular", "kernel.cup.damping_angular", "derived[true_cup].damping_angular")},
-}
+#: (plant path, controller path, value) equal by coincidence: unrelated quantities, same number
+#: (none: the test plants' own dynamics take odd values, see ``_plants``)
+COINCIDENCES: dict = {}
 
 #: numbers too common to identify anything (identity entries, halves): never compared
 TRIVIAL = (0.0, 1.0, 0.5, 2.0)
@@ -83,6 +73,7 @@ TRIVIAL = (0.0, 1.0, 0.5, 2.0)
 ERRORS = dict(table_offset_mm=1.37, pad_mm=3.3, mass_scale=1.113, stiffness_scale=0.917, friction=0.873, seed=5)
 #: a distinctive true seal and cup law for the second plant
 ODD_SEAL = RingSeal(mu=0.8317, vacuum_force=12.71, radius=0.01245, kappa=5.93, length_scale=0.01245)
+ODD_DAMPING = {"damping_linear": 10.37, "damping_angular": 0.0113}
 ODD_CUP = dataclasses.replace(CupTruthParams(), k_axial=812.3, k_shear=917.1, k_bend=0.1043, k_couple=6.87,
                               vacuum_force=12.71)
 
@@ -182,8 +173,12 @@ SEALS = ("box", "ring", "paper")
 
 def _plants(preset):
     cfg = TiltConfig(**preset, **ERRORS)
-    sc = make_scenario(cfg).replace(size_scale=1.037, hand_tau=0.0413, hand_max_speed=0.517, hand_max_rate=3.91)
-    return cfg, [sc, sc.replace(seal=ODD_SEAL, cup=ODD_CUP)]
+    # the plant's own dynamics (hand, cup damping, F/T filter, contact solver) get odd values too:
+    # the controller has no business with them, and they then match no controller constant
+    sc = make_scenario(cfg)
+    sc = sc.replace(size_scale=1.037, hand_tau=0.0413, hand_max_speed=0.517, hand_max_rate=3.91,
+                    ft_lowpass_hz=10.7, contact_impratio=10.3, cup=dataclasses.replace(sc.cup, **ODD_DAMPING))
+    return cfg, [sc, sc.replace(seal=ODD_SEAL, cup=dataclasses.replace(ODD_CUP, **ODD_DAMPING))]
 
 
 @pytest.mark.parametrize("preset", PRESETS, ids=lambda p: f"{p['block']}{p.get('contact', '')}")
@@ -193,7 +188,8 @@ def test_task_holds_no_plant_value(preset, seal):
     _, plants = _plants(preset)
     for sc in plants:
         task = make_task(sc, seal)
-        assert not leaks(task, sc), leaks(task, sc)
+        found = leaks(task, sc)
+        assert not found, "\n".join(found)
     a, b = (make_task(sc, seal) for sc in plants)
     for (pa, va), (pb, vb) in zip(walk(a), walk(b), strict=True):
         assert pa == pb
@@ -210,7 +206,7 @@ def test_controller_params_hold_no_plant_value(block, seal, cup):
     params = [make_controller(cfg, sc, cup=cup) for sc in plants]
     for p, sc in zip(params, plants):
         found = leaks(p, sc)
-        assert not found, found
+        assert not found, "\n".join(found)
     for (pa, va), (pb, vb) in zip(walk(params[0]), walk(params[1]), strict=True):
         assert pa == pb
         np.testing.assert_array_equal(va, vb, err_msg=f"{pa} depends on the plant")
