@@ -70,10 +70,10 @@ COINCIDENCES: dict = {}
 TRIVIAL = (0.0, 1.0, 0.5, 2.0)
 
 #: plant errors of distinctive sizes (none equals a nominal or a controller constant)
-ERRORS = dict(table_offset_mm=1.37, pad_mm=3.3, mass_scale=1.113, stiffness_scale=0.917, friction=0.873, seed=5)
+ERRORS = dict(table_offset_mm=1.37, pad_mm=3.3, mass_scale=1.113, stiffness_scale=0.917, friction=0.873, seed=23)
 #: a distinctive true seal and cup law for the second plant
 ODD_SEAL = RingSeal(mu=0.8317, vacuum_force=12.71, radius=0.01245, kappa=5.93, length_scale=0.01245)
-ODD_DAMPING = {"damping_linear": 10.37, "damping_angular": 0.0113}
+ODD_DYNAMICS = {"damping_linear": 10.37, "damping_angular": 0.0113, "smooth": 0.00213}
 ODD_CUP = dataclasses.replace(CupTruthParams(), k_axial=812.3, k_shear=917.1, k_bend=0.1043, k_couple=6.87,
                               vacuum_force=12.71)
 
@@ -177,8 +177,8 @@ def _plants(preset):
     # the controller has no business with them, and they then match no controller constant
     sc = make_scenario(cfg)
     sc = sc.replace(size_scale=1.037, hand_tau=0.0413, hand_max_speed=0.517, hand_max_rate=3.91,
-                    ft_lowpass_hz=10.7, contact_impratio=10.3, cup=dataclasses.replace(sc.cup, **ODD_DAMPING))
-    return cfg, [sc, sc.replace(seal=ODD_SEAL, cup=dataclasses.replace(ODD_CUP, **ODD_DAMPING))]
+                    ft_lowpass_hz=10.7, contact_impratio=10.3, cup=dataclasses.replace(sc.cup, **ODD_DYNAMICS))
+    return cfg, [sc, sc.replace(seal=ODD_SEAL, cup=dataclasses.replace(ODD_CUP, **ODD_DYNAMICS))]
 
 
 @pytest.mark.parametrize("preset", PRESETS, ids=lambda p: f"{p['block']}{p.get('contact', '')}")
