@@ -144,9 +144,9 @@ def leaks(params, sc) -> list[str]:
         (known if any(p == k or p.startswith(k + "[") for k in KNOWN) else truth).extend(
             (p, float(x)) for x in np.atleast_1d(v).ravel())
     kv = np.array([x for _, x in known])
-    # a plant number equal to a known one (e.g. the true contact point's x = the task's) is known
+    # a plant number equal (to float32 rounding) to a known one (e.g. the true contact point's x = the task's) is known
     truth = [(p, x) for p, x in truth if not any(math.isclose(abs(x), t, abs_tol=1e-15) for t in TRIVIAL)
-             and not np.any(np.isclose(x, kv, rtol=1e-12, atol=0.0))]
+             and not np.any(np.isclose(x, kv, rtol=1e-6, atol=0.0))]  # float32 copies of known values too
     tv = np.array([t for _, t in truth])
     found = []
     for cp, cv in walk(params):
