@@ -218,22 +218,23 @@ def test_cli_fit_on_a_checkpoint_json_and_table(tmp_path, capsys):
     A = np.diag([800.0, 800, 600, 0.3, 0.3, 0.5])
     W = X @ A + 0.3 * np.sin(X @ rng.normal(size=(6, 6)) * 50) * np.r_[1, 1, 1, 0.01, 0.01, 0.01]
     p = save_dataset(CupDataset(X, W), tmp_path / "ds")
-    assert main(data=[str(p)], folds=3, k=10, json=True) == 0
+    assert main(dataset=(p,), folds=3, k=10, cup_coords="physical", json_out=True) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["n"] == 120 and set(out["rmse_local"]) == {"x", "y", "z", "rx", "ry", "rz"}
     assert out["units"]["x"] == "mm" and out["units"]["rx"] == "deg" and out["queries_per_s"] > 0
     assert all(v >= 0 for v in out["rmse_global_linear"].values())
-    assert main(data=[str(p)], folds=3, k=10) == 0
+    assert main(dataset=(p,), folds=3, k=10, cup_coords="physical") == 0
     table = capsys.readouterr().out
     assert "local (kNN + SPD)" in table and "global linear" in table and "x (mm)" in table
 
 
 def test_cli_fit_rejects_bad_input(tmp_path, capsys):
-    from cupjax.cli.fit import main
+    from cupjax.cli import main
 
     X, W = good_arrays(10)
     p = save_dataset(CupDataset(X, W), tmp_path / "ds")
-    assert main(data=[str(p)], folds=2, k=30, json=True) == 2
+    assert main(["fit", "--dataset", str(p), "--folds", "2", "--k", "30", "--json"]) == 2
     assert "k = 30 neighbours but the dataset has only N = 5 samples" in capsys.readouterr().err
-    assert main(data=[str(tmp_path / "nothing.txt")]) == 2
+    (tmp_path / "nothing.txt").write_text("x")
+    assert main(["fit", "--dataset", str(tmp_path / "nothing.txt")]) == 2
     assert "not a .json file" in capsys.readouterr().err

@@ -37,9 +37,9 @@ def test_grid_and_random_tables():
 def test_sweep_verb_json_npz_png(tmp_path, capsys):
     from cupjax.cli.sweep import main
 
-    out = tmp_path / "s.npz"
     rc = main(table_offset_mm="-1:1:2", pad_mm="0:4:2", batch=3, goal_deg=2.0, settle_steps=1, physics_dt_ms=2.0,
-              backend="interior", out=out, json_out=True)
+              backend="interior", out=tmp_path / "r", json_out=True)
+    out = tmp_path / "r" / "sweep.npz"
     assert rc == 0
     s = json.loads(capsys.readouterr().out)
     for k in ("success_fraction", "scenarios", "seconds", "scenarios_per_s", "compile_seconds", "run_seconds"):
@@ -58,7 +58,8 @@ def test_sweep_verb_json_npz_png(tmp_path, capsys):
     assert s["success_fraction"] == pytest.approx(ok.mean())
     # the last batch (1 of 3) was padded and trimmed: 4 distinct scenarios
     assert len({(a, b) for a, b in zip(z["table_offset"], z["pad"])}) == 4
-    assert (tmp_path / "s.png").stat().st_size > 1000
+    assert (tmp_path / "r" / "sweep.png").stat().st_size > 1000
+    assert json.loads((tmp_path / "r" / "sweep.json").read_text())["scenarios"] == 4
 
 
 def test_sweep_verb_rejects_a_bad_height_prior(tmp_path):
@@ -66,4 +67,4 @@ def test_sweep_verb_rejects_a_bad_height_prior(tmp_path):
 
     for bad in ((1.0,), (2.0, -4.0), (1.0, 2.0, 3.0, 4.0, 5.0)):
         with pytest.raises(ValueError, match="height-prior-mm"):
-            main(random=2, batch=2, height_prior_mm=bad, out=tmp_path / "x.npz", json_out=True)
+            main(random=2, batch=2, height_prior_mm=bad, out=tmp_path / "x", json_out=True)

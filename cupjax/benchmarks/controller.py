@@ -28,7 +28,7 @@ import platform
 import tempfile
 import time
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -48,13 +48,13 @@ from cupjax.core.plan import TiltPlan, tilt_goal
 from cupjax.core.task import box_task
 from cupjax.experiments.config import TiltConfig, make_scenario, make_task
 from cupjax.experiments.reference import ReferenceController
-from cupjax.io.datasets import load_dataset, read_paper_json
-from cupjax.paths import paper_hardware, shipped_dataset
+from cupjax.io.datasets import load_dataset, read_dataset
+from cupjax.io.results import OUT_HELP, Results
+from cupjax.paths import shipped_dataset
 from cupjax.sim import MujocoPlant
 
 SUMMARY = "speed of the jitted control step (ms) vs numpy+CVXOPT, per component, per backend, vmap throughput"
 
-PAPER_CAL = paper_hardware("calibration", "cup_calibration.json")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -77,11 +77,13 @@ def _pack_inputs(inputs: dict, states: list, obss: list) -> dict:
 
 
 def synth_dataset(n: int, jitter: float = 0.02, seed: int = 0, source: Path | None = None):
-    """``n`` samples resampled with replacement from the paper's calibration data (or ``source``),
-    each column jittered by ``jitter`` × its standard deviation (Gaussian).  Returns (X, W, meta)."""
+    """``n`` samples resampled with replacement from ``source`` (any file of
+    :func:`cupjax.io.datasets.read_dataset`, e.g. the paper's ``cup_calibration.json``; default
+    the shipped dataset), each column jittered by ``jitter`` × its standard deviation
+    (Gaussian).  Returns (X, W, meta)."""
 
-    src = Path(source) if source is not None else PAPER_CAL
-    ds = read_paper_json(src)
+    src = Path(source) if source is not None else shipped_dataset()
+    ds = read_dataset(src, option="source")
     X, W = np.asarray(ds.X), np.asarray(ds.W)
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, ds.n, n)
@@ -761,7 +763,7 @@ def main(
     steps: Annotated[int, tyro.conf.arg(help="timed step calls per configuration (after warm-up)")] = 1000,
     tilt_steps: Annotated[int, tyro.conf.arg(help="closed-loop control steps recorded on the MuJoCo plant")] = 20,
     n_samples: Annotated[int, tyro.conf.arg(help="cup dataset size (samples)")] = 10_000,
-    k: Annotated[int, tyro.conf.arg(help="neighbours of the local cup model")] = 20,
+    k: Annotated[int, tyro.conf.arg(help="neighbours of the local cup model (count)")] = 20,
     jitter: Annotated[float, tyro.conf.arg(help="synthetic dataset: Gaussian jitter (fraction of each column's std)")] = 0.02,
     backend: Annotated[tuple[str, ...], tyro.conf.arg(help="QP backends timed for the full step (first = headline): interior (early exit), interior:ITERS (early exit, at most ITERS), interior-scan:ITERS (fixed count), boxosqp, boxosqp:TOL")] = ("interior", "boxosqp"),
     lever: Annotated[tuple[str, ...], tyro.conf.arg(help="extra backend variants to time (same syntax), e.g. interior:12")] = (),
@@ -774,13 +776,16 @@ def main(
     save_inputs_to: Annotated[Path | None, tyro.conf.arg(name="save-inputs", help="write the recorded inputs (npz) here")] = None,
     pin_core: Annotated[int, tyro.conf.arg(help="pin the process (every thread) to this CPU core (default 0: the targets are for one core, and on these VMs cross-core wake-ups cost more than the second core gives; −1: no pinning)")] = 0,
     cold_compile: Annotated[bool, tyro.conf.arg(help="disable the persistent compilation cache so compile times are cold")] = True,
-    init_height: Annotated[str, tyro.conf.arg(help="the controller's height correction: observe (default, as the controller) | off | table | pad; the numpy+CVXOPT reference reads the table height (m) and contact point (m) from the replayed state, so the 1e-4 command check holds in every mode")] = "observe",
+    init_height: Annotated[Literal["observe", "off", "table", "pad"], tyro.conf.arg(help="how the controller handles table-height and pad errors: observe = estimate the table height, the contact point's offset along the face normal, the block's offset across the pivot edge and the contact's compliance online by recursive least squares (mm, mm, mm, mm/N in the JSON's height_estimate_mm); off = ignore them (the paper's method); table / pad = take the first wrench's height error once as a table height error or as a pad on the top face; the numpy+CVXOPT reference reads the table height (m) and contact point (m) from the replayed state, so the 1e-4 command check holds in every mode")] = "observe",
     count_kernels_: Annotated[bool, tyro.conf.arg(name="count-kernels", help="count the XLA CPU kernels (thunks) per step from a profiler trace of 20 steps, and the step's argument / result buffers (counts, not times)")] = True,
     components_batch: Annotated[tuple[int, ...], tyro.conf.arg(help="also time each component as jit(vmap(component)) at these batch sizes (independent steps per call; ms per call): where a GPU spends its time")] = (),
-    out: Annotated[Path | None, tyro.conf.arg(help="also write the JSON result to this file")] = None,
-    json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the result as JSON")] = False,
+    out: Annotated[Path | None, tyro.conf.arg(help=OUT_HELP)] = None,
+    json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the summary as JSON on stdout (no progress bar)")] = False,
 ) -> int:
-    """Benchmark the estimation–control step (times in ms, throughput in steps/s, memory in bytes)."""
+    """Benchmark the estimation–control step (times in ms, throughput in steps/s, memory in bytes).
+    Exit code 1 when the jitted step's commands differ from the numpy + CVXOPT reference's."""
+
+    results = Results.of(out, "bench")
 
     if pin_core >= 0:
         _pin(pin_core)
@@ -798,9 +803,7 @@ def main(
                     batch_backends=batch_backend, kernels=count_kernels_, components_batch=components_batch)
     res["init_height"] = init_height
     res["command"] = "cupjax bench " + " ".join(os.sys.argv[2:]) if len(os.sys.argv) > 1 else "cupjax bench"
-    text = json.dumps(res, indent=2)
-    if out is not None:
-        Path(out).parent.mkdir(parents=True, exist_ok=True)
-        Path(out).write_text(text)
-    print(text if json_out else _table(res))
-    return 0
+    if results is not None:
+        results.write_json(res)
+    print(json.dumps(res, indent=2) if json_out else _table(res))
+    return 0 if res.get("commands_match", True) else 1

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
+from cupjax.cli import options as O
 from cupjax.core import spatial
 from cupjax.experiments.calibrate import (
     CalibrationLog,
@@ -29,23 +30,23 @@ def main(
     log: Annotated[Path | None, tyro.conf.arg(help="logged run (.npz with p (T,3) m, q (T,4) w-first commanded flange "
                                                   "targets and W (T,6) N, N·m tared flange wrenches); default: simulate one")] = None,
     true_table_offset_mm: Annotated[float, tyro.conf.arg(help="truth of the simulated log (mm)")] = 1.5,
-    true_stiffness_scale: Annotated[float, tyro.conf.arg(help="truth of the simulated log (–)")] = 1.15,
+    true_stiffness_scale: Annotated[float, tyro.conf.arg(help="truth of the simulated log (ratio)")] = 1.15,
     tilt_deg: Annotated[float, tyro.conf.arg(help="simulated log: scripted tilt about the nominal pivot (deg)")] = 20.0,
     steps: Annotated[int, tyro.conf.arg(help="simulated log: control steps (count)")] = 20,
     log_engine: Annotated[Literal["mjx", "c"], tyro.conf.arg(
         help="simulated log from: mjx = the MJX plant the fit replays (noise of one reading added), c = the C-engine "
              "plant with its own sensor model (noise, filter, tare; independent of the fit's engine)")] = "mjx",
-    block: Literal["wood", "metal"] = "wood",
-    plant_contact: Annotated[Literal["sticky", "soft"], tyro.conf.arg(
-        help="plant's block–table contact: sticky = the main job's (elliptic cones, impratio 10), soft = MuJoCo's pyramidal default")] = "sticky",
-    ft_lowpass_hz: Annotated[float, tyro.conf.arg(help="wrist sensor's on-board low-pass cut-off the log was read through (Hz; 0 = raw samples)")] = 10.0,
+    block: O.Block = "wood",
+    plant_contact: O.PlantContact = "sticky",
+    ft_lowpass_hz: Annotated[float, O.arg("ft-lowpass-hz", "the one the log was read through")] = 10.0,
     iters: Annotated[int, tyro.conf.arg(help="Gauss–Newton iterations (count)")] = 8,
-    seed: Annotated[int, tyro.conf.arg(help="sensor-noise seed of the simulated log")] = 0,
-    out: Annotated[Path | None, tyro.conf.arg(help="save the calibrated parameters (SI) as an orbax checkpoint here")] = None,
-    json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the result as JSON")] = False,
+    seed: Annotated[int, O.arg("seed", "of the simulated log's sensor noise")] = 0,
+    out: Annotated[Path | None, O.arg("out", "calibrate.ckpt is the calibrated parameters (SI) as an orbax checkpoint")] = None,
+    json_out: O.JsonFlag = False,
 ) -> int:
     """Fit the unknown table offset (m) and cup stiffness scale (–) to a log's wrenches."""
 
+    results = O.Results.of(out, "calibrate")
     base = main_job_scenario(block, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz)
     truth = None
     if log is None:
@@ -61,7 +62,7 @@ def main(
         z = np.load(log)
         for key in ("p", "q", "W"):
             if key not in z:
-                raise ValueError(f"{log}: missing array {key!r} (need p (T,3) m, q (T,4), W (T,6) N, N·m)")
+                raise O.UsageError(f"--log {str(log)!r}: missing array {key!r} (need p (T,3) m, q (T,4), W (T,6) N, N·m)")
         p, q, W = (np.asarray(z[k], float) for k in ("p", "q", "W"))
         ep = make_episode(base, n_steps=len(p))
         data = CalibrationLog(jnp.asarray(p), spatial.quat_to_matrix(jnp.asarray(q)), jnp.asarray(W))
@@ -76,15 +77,18 @@ def main(
         s["log_engine"] = log_engine
         s["error"] = dict(table_offset_mm=s["recovered"]["table_offset_mm"] - true_table_offset_mm,
                           stiffness_scale_rel=s["recovered"]["stiffness_scale"] / true_stiffness_scale - 1.0)
-    if out is not None:
-        s["out"] = str(save_calibration(out, res, truth))
+    if results is not None:
+        s["checkpoint"] = str(save_calibration(results.path(".ckpt"), res, truth))
+        results.write_json(s)
     if json_out:
         print(json.dumps(s, indent=2))
-        return 0
+        return O.EXIT_OK
     print(f"recovered table offset {s['recovered']['table_offset_mm']:+.3f} ± {s['stderr']['table_offset_mm']:.3f} mm, "
           f"stiffness scale {s['recovered']['stiffness_scale']:.4f} ± {s['stderr']['stiffness_scale']:.4f}")
     if truth is not None:
         print(f"  truth {true_table_offset_mm:+.3f} mm, {true_stiffness_scale:.4f}: error "
               f"{s['error']['table_offset_mm']:+.3f} mm, {100 * s['error']['stiffness_scale_rel']:+.2f} %")
     print(f"  {res.iterations} iterations, {s['seconds']:.1f} s, RMS residual (N, N·m) {np.round(res.rms, 4).tolist()}")
-    return 0
+    if results is not None:
+        print(f"  results: {s['out']}, checkpoint {s['checkpoint']}")
+    return O.EXIT_OK

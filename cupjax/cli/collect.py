@@ -5,11 +5,12 @@ from __future__ import annotations
 import json as _json
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 import tyro
 
+from cupjax.cli import options as O
 from cupjax.io.datasets import save_dataset
 from cupjax.sim.collect import CollectConfig, collect_parallel
 from cupjax.sim.scene import Scenario
@@ -19,9 +20,9 @@ SUMMARY = "self-supervised cup dataset collection on the simulated plant; slips 
 
 def main(
     samples: Annotated[int, tyro.conf.arg(help="accepted (non-slipped) samples to collect (count)")] = 3000,
-    out: Annotated[str, tyro.conf.arg(help="output CupDataset checkpoint directory (orbax; SI units)")] = "data/cup_dataset",
-    seed: Annotated[int, tyro.conf.arg(help="sampling and sensor-noise seed (integer)")] = 0,
-    block: Annotated[str, tyro.conf.arg(help="plant preset whose cup/seal/sensor are used: 'wood' or 'metal' (the block itself is replaced by the fixed calibration body)")] = "wood",
+    out: Annotated[Path, tyro.conf.arg(help="the result: the CupDataset checkpoint directory written (orbax; SI units)")] = Path("data/cup_dataset"),
+    seed: Annotated[int, O.arg("seed", "of the sampling and the sensor noise")] = 0,
+    block: Annotated[Literal["wood", "metal"], O.arg("block", "the plant preset whose cup, seal and sensor are used (the block itself is replaced by the fixed calibration body)")] = "wood",
     neutral_z_mm: Annotated[float, tyro.conf.arg(help="compression of the neutral pose (mm, negative)")] = -15.0,
     z_min_mm: Annotated[float, tyro.conf.arg(help="most compressed sample (mm, negative)")] = -22.0,
     z_max_mm: Annotated[float, tyro.conf.arg(help="least compressed sample (mm, negative)")] = -8.0,
@@ -39,7 +40,7 @@ def main(
     workers: Annotated[int, tyro.conf.arg(help="parallel collection processes, each its own plant and seed (count; 1 = serial)")] = 1,
     cup_stiffness_scale: Annotated[float, tyro.conf.arg(help="true cup stiffness scale of the plant (dimensionless)")] = 1.0,
     overwrite: Annotated[bool, tyro.conf.arg(help="replace an existing checkpoint at --out")] = False,
-    json: Annotated[bool, tyro.conf.arg(help="print a JSON report instead of text (no progress bar)")] = False,
+    json: O.JsonFlag = False,
 ) -> int:
     """Stick the cup to a calibrated fixed point, command sampled contact-frame displacements,
     record the sensed wrench, detect slips from the neutral-pose wrench before/after each

@@ -5,21 +5,21 @@ from __future__ import annotations
 import json as _json
 import sys
 import time
-from typing import Annotated
+from pathlib import Path
+from typing import Annotated, Literal
 
 import jax
 import numpy as np
 import tyro
 from tqdm import tqdm
 
+from cupjax.cli import options as O
 from cupjax.core.cup import GlobalLinearCup, LocalLinearCup
 from cupjax.io.datasets import read_dataset
-from cupjax.paths import paper_hardware, shipped_dataset
+from cupjax.paths import shipped_dataset
 
 SUMMARY = "fit the local cup model on a dataset; cross-validated errors (mm, deg)"
 
-DEFAULT_DATA = shipped_dataset()
-PAPER_JSON = paper_hardware("calibration", "cup_calibration.json")
 AXES = ("x", "y", "z", "rx", "ry", "rz")
 UNITS = (1e3, 1e3, 1e3, 180 / np.pi, 180 / np.pi, 180 / np.pi)  # m → mm, rad → deg
 
@@ -58,45 +58,48 @@ def cross_validate(ds, *, folds: int, k: int, seed: int = 0, progress: bool = Tr
 
 
 def main(
-    data: Annotated[list[str] | None, tyro.conf.arg(help="dataset: the paper's cup_calibration.json (mm, N·mm), an orbax CupDataset checkpoint directory (SI), or calibration .bag files (mm, N·m); default data/cup_dataset, else the paper JSON")] = None,
+    dataset: Annotated[tuple[Path, ...] | None, O.arg("dataset", "or several calibration .bag files of the paper's recordings (mm, N·m); default: the shipped data/cup_dataset")] = None,
     folds: Annotated[int, tyro.conf.arg(help="number of cross-validation folds (count)")] = 5,
-    k: Annotated[int, tyro.conf.arg(help="neighbours per local fit (count)")] = 20,
-    unexcited: Annotated[str, tyro.conf.arg(help="directions without data: 'rigid' or 'free' (no unit)")] = "rigid",
+    k: O.K = 20,
+    unexcited: Annotated[Literal["rigid", "free"], tyro.conf.arg(help="directions without data: rigid = no deformation along them, free = no stiffness along them")] = "rigid",
     fixed_axes: Annotated[tuple[int, ...], tyro.conf.arg(help="X axes 0..5 excluded from the fit and treated as unexcited, e.g. 5 = torsion (axis index)")] = (),
-    coords: Annotated[str, tyro.conf.arg(help="wrench coordinates of the SPD fit: 'physical' (measured W, the paper) or 'conjugate' (Γ(X)W, the energy's conjugate force; no unit)")] = "physical",
-    seed: Annotated[int, tyro.conf.arg(help="fold shuffling seed (integer)")] = 0,
-    json: Annotated[bool, tyro.conf.arg(help="print JSON instead of a table")] = False,
+    cup_coords: O.CupCoords = "conjugate",
+    seed: Annotated[int, O.arg("seed", "of the fold shuffling")] = 0,
+    out: O.Out = None,
+    json_out: O.JsonFlag = False,
 ) -> int:
     """Fit on training folds and report held-out RMSE of X from W per axis (mm for x, y, z;
     degrees for the rotation-vector components), local model vs global linear fit, and the
     local model's batched prediction throughput (queries/s)."""
-    if data is None:
-        if DEFAULT_DATA.exists():
-            data = [str(DEFAULT_DATA)]
-        elif PAPER_JSON.exists():
-            print(f"cupjax fit: {DEFAULT_DATA} does not exist yet; using the paper's {PAPER_JSON}", file=sys.stderr)
-            data = [str(PAPER_JSON)]
-        else:
-            print(f"cupjax fit: no dataset: {DEFAULT_DATA} does not exist and the paper data is absent; pass --data",
-                  file=sys.stderr)
-            return 2
-    try:
-        ds = read_dataset(data, option="--data")
-        res = cross_validate(ds, folds=folds, k=k, seed=seed, progress=not json,
-                             unexcited=unexcited, fixed_axes=fixed_axes, coords=coords)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"cupjax fit: {e}", file=sys.stderr)
-        return 2
-    res["data"] = [str(d) for d in data]
-    res["unexcited"], res["fixed_axes"], res["coords"] = unexcited, list(fixed_axes), coords
-    if json:
+    results = O.Results.of(out, "fit")
+    for a in fixed_axes:
+        if not 0 <= a <= 5:
+            raise O.UsageError(f"--fixed-axes {a}: expected axis indices 0..5 (x, y, z, rx, ry, rz)")
+    if folds < 2:
+        raise O.UsageError(f"--folds {folds}: expected a count ≥ 2")
+    if dataset is None:
+        default = shipped_dataset()
+        if not default.exists():
+            raise O.UsageError(f"--dataset: the default {default} does not exist; pass --dataset PATH (a CupDataset "
+                               "checkpoint, or the paper's calibration/cup_calibration.json)")
+        dataset = (default,)
+    ds = read_dataset(list(dataset), option="--dataset")
+    res = cross_validate(ds, folds=folds, k=k, seed=seed, progress=not json_out,
+                         unexcited=unexcited, fixed_axes=fixed_axes, coords=cup_coords)
+    res["dataset"] = [str(d) for d in dataset]
+    res["unexcited"], res["fixed_axes"], res["cup_coords"] = unexcited, list(fixed_axes), cup_coords
+    if results is not None:
+        results.write_json(res)
+    if json_out:
         print(_json.dumps(res, indent=1))
-        return 0
-    print(f"dataset {', '.join(res['data'])}: N = {ds.n}, {folds}-fold CV, k = {k}, unexcited = {unexcited}, "
-          f"fixed axes = {list(fixed_axes)}, coords = {coords}")
+        return O.EXIT_OK
+    print(f"dataset {', '.join(res['dataset'])}: N = {ds.n}, {folds}-fold CV, k = {k}, unexcited = {unexcited}, "
+          f"fixed axes = {list(fixed_axes)}, cup coords = {cup_coords}")
     print(f"{'held-out RMSE':22s}" + "".join(f"{a + ' (' + res['units'][a] + ')':>11s}" for a in AXES))
     for name, key in (("local (kNN + SPD)", "rmse_local"), ("global linear", "rmse_global_linear")):
         print(f"{name:22s}" + "".join(f"{res[key][a]:11.3f}" for a in AXES))
     print(f"local model: {res['queries_per_s']:.0f} queries/s (batched, jit), "
           f"{100 * res['extrapolated_fraction']:.1f}% of queries flagged as extrapolated")
-    return 0
+    if results is not None:
+        print(f"results: {res['out']}")
+    return O.EXIT_OK

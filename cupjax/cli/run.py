@@ -13,6 +13,7 @@ import numpy as np
 import tyro
 from tqdm import tqdm
 
+from cupjax.cli import options as O
 from cupjax.core.controller import MODE_NAMES
 from cupjax.core.task import load_task_file
 from cupjax.experiments.config import make_scenario
@@ -57,16 +58,16 @@ def main(
     policy: Annotated[Literal["hold", "circle", "tilt"], _arg("what to command: 'hold' the start pose, a horizontal 'circle', or 'tilt' = the jitted estimation-control step of `cupjax tilt` (no unit)")] = "hold",
     circle_radius_mm: Annotated[float, _arg("radius of the 'circle' policy (mm)")] = 2.0,
     circle_period_s: Annotated[float, _arg("period of the 'circle' policy (s)")] = 2.0,
-    goal_deg: Annotated[float, _arg("tilt policy: final tilt angle of the block (deg); after the plan the goal is held")] = 60.0,
+    goal_deg: Annotated[float, O.arg("goal-deg", "tilt policy; after the plan the goal is held")] = 60.0,
     tilt_rate_deg_s: Annotated[float, _arg("tilt policy: planned tilt rate (deg/s; the plan advances one step per cycle, rate_deg = this / rate_hz deg/step)")] = 5.0,
-    block: Annotated[Literal["wood", "metal"], _arg("tilt policy: the block of the controller's nominal task (and of the simulated plant): 'wood' 76.8 mm 108 g cube, 'metal' 54.5×62×50 mm 0.978 kg (no unit)")] = "wood",
-    contact: Annotated[int, _arg("tilt policy: cup position preset on the wooden cube (0 = task_normal, 1..6 = task_normal_contact1..6; index)")] = 0,
-    estimator: Annotated[Literal["energy", "paper", "fit"], _arg("tilt policy: state-estimation QP formulation (no unit)")] = "energy",
-    backend: Annotated[Literal["boxosqp", "interior", "interior-fast"], _arg("tilt policy: QP backend (no unit)")] = "boxosqp",
-    dataset: Annotated[Path | None, _arg("tilt policy: cup dataset checkpoint for the local cup model (directory; default: the shipped data/cup_dataset)")] = None,
-    k: Annotated[int, _arg("tilt policy: neighbours of the local cup model (count)")] = 20,
-    task_file: Annotated[Path | None, _arg("paper task JSON (mm, kg); its 'origin' (the task origin = block position in the robot base frame, mm) is the default of --task-origin-mm (the controller's geometry is --block/--contact)")] = None,
-    task_origin_mm: Annotated[str | None, _arg("task origin in the robot base frame 'X,Y,Z' (mm; frames axis-aligned, p_base = origin + p_task; see docs/hardware.md); default: --task-file's origin, else 0,0,0. Required with --robot egm --policy tilt; with fake-egm it is also the fakes' base offset; not allowed with --robot sim (the plant's world is the task frame)")] = None,
+    block: Annotated[Literal["wood", "metal"], O.arg("block", "tilt policy: the controller's nominal task (and the simulated plant's)")] = "wood",
+    contact: Annotated[int, O.arg("contact", "tilt policy")] = 0,
+    estimator: O.Estimator = "energy",
+    backend: O.Backend = "boxosqp",
+    dataset: O.Dataset = None,
+    k: O.K = 20,
+    task: Annotated[Path | None, O.arg("task", "its 'origin' (the block's position in the robot base frame, mm) is the default of --task-origin-mm; the controller's geometry is --block / --contact")] = None,
+    task_origin_mm: Annotated[str | None, _arg("task origin in the robot base frame 'X,Y,Z' (mm; frames axis-aligned, p_base = origin + p_task; see docs/hardware.md); default: --task's origin, else 0,0,0. Required with --robot egm --policy tilt; with fake-egm it is also the fakes' base offset; not allowed with --robot sim (the plant's world is the task frame)")] = None,
     fake_clock: Annotated[Literal["real", "sim"], _arg("fakes only: 'real' = the fakes run in real time (threads; with --policy tilt a child process running the MuJoCo plant behind them), 'sim' = lock-step with a simulated clock, deterministic and faster than real time, no tare (no unit)")] = "real",
     max_force_n: Annotated[float, _arg("safety: STOP above this force magnitude (N)")] = 60.0,
     max_torque_nm: Annotated[float, _arg("safety: STOP above this torque magnitude (N·m)")] = 5.0,
@@ -79,7 +80,7 @@ def main(
     fake_corrupt: Annotated[float, _arg("fakes only: probability of corrupting each datagram (0..1)")] = 0.0,
     fake_delay_ms: Annotated[float, _arg("fakes only: extra latency of every datagram (ms)")] = 0.0,
     log: Annotated[Path | None, _arg("write the per-cycle run log here (.npz, schema cupjax.runlog/1, task frame; `cupjax replay TASK --log PATH` reads it; see docs/hardware.md)")] = None,
-    json: Annotated[bool, _arg("print the summary as JSON (flag)")] = False,
+    json: O.JsonFlag = False,
 ) -> int:
     """Run the fixed-rate host loop with its safety state machine and report timing
     (p50/p99/max compute and lateness in ms, deadline misses), packet counters, the
@@ -100,12 +101,12 @@ def main(
         if (robot == "sim") != (sensor == "sim") and sensor != "none":
             raise ValueError("--robot sim and --sensor sim go together (the plant provides both)")
         origin, origin_src = np.zeros(3), "default"
-        if task_file is not None:
-            origin, origin_src = np.asarray(load_task_file(task_file).origin, float), f"task file {task_file}"
+        if task is not None:
+            origin, origin_src = np.asarray(load_task_file(task).origin, float), f"task file {task}"
         if task_origin_mm is not None:
             origin, origin_src = parse_origin_mm(task_origin_mm), "--task-origin-mm"
         if robot == "sim" and origin_src != "default":
-            raise ValueError("--task-origin-mm / --task-file do not apply to --robot sim: the plant's world is the task frame")
+            raise ValueError("--task-origin-mm / --task do not apply to --robot sim: the plant's world is the task frame")
         tcfg = None
         if policy == "tilt":
             pairs = {("sim", "sim"), ("egm", "netft"), ("fake-egm", "fake-netft")}
@@ -114,7 +115,7 @@ def main(
                                  f"--robot fake-egm --sensor fake-netft, not --robot {robot} --sensor {sensor}")
             if robot == "egm" and origin_src == "default":
                 raise ValueError("--robot egm --policy tilt needs the task origin in the robot base frame: "
-                                 "pass --task-origin-mm X,Y,Z (mm) or --task-file PATH")
+                                 "pass --task-origin-mm X,Y,Z (mm) or --task PATH")
             tcfg = tilt_config(rate_hz=rate_hz, goal_deg=goal_deg, tilt_rate_deg_s=tilt_rate_deg_s, block=block,
                                contact=contact, estimator=estimator, backend=backend,
                                dataset=None if dataset is None else str(dataset), k=k)
@@ -188,7 +189,7 @@ def main(
             if first is None:
                 print("cupjax run: no robot feedback within the start timeout (is EGM running and sending to "
                       f"port {robot_port}?)", file=sys.stderr)
-                return 3
+                return O.EXIT_FAILED
             p0, q0 = first
             pol = (make_hold_policy(p0, q0) if policy == "hold"
                    else circle_policy(p0, q0, circle_radius_mm / 1e3, circle_period_s))
@@ -242,7 +243,7 @@ def main(
                   f"p99 {tt['step_ms_p99']:.3f} ms")
         if log is not None:
             print(f"run log: {out['log']}")
-    return 0 if res.final_state.name != "STOP" else 1
+    return O.EXIT_OK if res.final_state.name != "STOP" else O.EXIT_FAILED
 
 
 def _tilt_summary(tcfg, pol, true_tilt_deg) -> dict:

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated
 
 import numpy as np
 import tyro
 
+from cupjax.cli import options as O
 from cupjax.core.controller import ControllerParams
 from cupjax.core.plan import TiltPlan
 from cupjax.experiments import sweep as SW
@@ -20,53 +21,47 @@ from cupjax.experiments.rollout import (
 )
 from cupjax.sim.mjx_plant import MjxSolver
 
+GRID = "a grid LO:HI:N or one value"
+_MAIN_JOB = TiltConfig()
+
 SUMMARY = "robustness sweep of closed-loop tilts on the MJX plant (vmap over scenarios); success fraction, scenarios/s"
 
 
 def main(
-    table_offset_mm: Annotated[str | None, tyro.conf.arg(help="table offset grid LO:HI:N or a value (mm)")] = None,
-    pad_mm: Annotated[str | None, tyro.conf.arg(help="pad thickness grid LO:HI:N or a value (mm)")] = None,
-    mass_scale: Annotated[str | None, tyro.conf.arg(help="true/nominal mass grid LO:HI:N or a value (–)")] = None,
-    stiffness_scale: Annotated[str | None, tyro.conf.arg(help="true/nominal cup stiffness grid LO:HI:N or a value (–)")] = None,
-    friction: Annotated[str | None, tyro.conf.arg(help="block–table friction grid LO:HI:N or a value (–)")] = None,
+    table_offset_mm: Annotated[str | None, O.arg("table-offset-mm", GRID)] = None,
+    pad_mm: Annotated[str | None, O.arg("pad-mm", GRID)] = None,
+    mass_scale: Annotated[str | None, O.arg("mass-scale", GRID)] = None,
+    stiffness_scale: Annotated[str | None, O.arg("stiffness-scale", GRID)] = None,
+    friction: Annotated[str | None, O.arg("friction", GRID)] = None,
     seeds: Annotated[int, tyro.conf.arg(help="sensor-noise seeds per grid point (count)")] = 1,
     random: Annotated[int, tyro.conf.arg(help="instead of a grid: this many scenarios uniform in the given ranges "
                                               "(LO:HI:N, N ignored; unset parameters at the brief's ranges: "
-                                              "±3 mm, 0–10 mm pad, mass 0.8–1.2, stiffness 0.7–1.3)")] = 0,
+                                              "±3 mm, 0–10 mm pad, mass 0.8–1.2, stiffness 0.7–1.3) (count)")] = 0,
     batch: Annotated[int, tyro.conf.arg(help="episodes per vmapped batch (count)")] = 256,
-    block: Literal["wood", "metal"] = "wood",
-    goal_deg: Annotated[float, tyro.conf.arg(help="final tilt angle (deg)")] = 60.0,
-    rate_deg: Annotated[float, tyro.conf.arg(help="planned tilt per control step (deg/step)")] = 1.0,
-    settle_steps: Annotated[int, tyro.conf.arg(help="extra control steps after the plan (count)")] = 10,
+    block: O.Block = "wood",
+    goal_deg: O.GoalDeg = 60.0,
+    rate_deg: O.RateDeg = 1.0,
+    settle_steps: O.SettleSteps = 10,
     physics_dt_ms: Annotated[float, tyro.conf.arg(help="physics step (ms; ≤ 2; the control period stays 100 ms)")] = 1.0,
-    estimator: Annotated[Literal["energy", "paper", "fit"], tyro.conf.arg(help="state-estimation QP formulation")] = "energy",
-    backend: Annotated[Literal["boxosqp", "interior"], tyro.conf.arg(help="QP backend")] = "boxosqp",
-    init_height: Annotated[Literal["off", "table", "pad", "observe"] | None, tyro.conf.arg(
-        help="controller's height correction (controller.ControllerParams.init_height; heights in m): off (the "
-             "paper's method), table / pad (the first wrench's height error), observe (table height and contact "
-             "offset estimated online); default: the main job's (experiments.config.TiltConfig)")] = None,
-    height_prior_mm: Annotated[tuple[float, ...] | None, tyro.conf.arg(
-        help="height observer's prior std devs: table height (mm), contact offset (mm), block offset across the "
-             "pivot edge (mm), contact compliance (mm/N); fewer values drop the last unknowns (two = the "
-             "two-unknown observer); default: the main job's (experiments.config.TiltConfig)")] = None,
-    dataset: Annotated[Path | None, tyro.conf.arg(help="cup dataset checkpoint; default: shipped data/cup_dataset, "
-                                                       "else a synthetic one from the nominal cup law")] = None,
-    cup_coords: Annotated[Literal["conjugate", "physical"] | None, tyro.conf.arg(
-        help="wrench coordinates of the cup model's SPD fit (docs/cup_model.md); default: the main job's "
-             "(experiments.config.TiltConfig: conjugate)")] = None,
-    plant_contact: Annotated[Literal["sticky", "soft"], tyro.conf.arg(
-        help="plant's block–table contact: sticky = the main job's (elliptic cones, impratio 10, "
-             "solimp 0.99/0.9999/1 mm; pivot creep 0.2 mm over 60°), soft = MuJoCo's pyramidal default (4.7 mm)")] = "sticky",
-    ft_lowpass_hz: Annotated[float, tyro.conf.arg(help="wrist sensor's on-board low-pass cut-off (Hz; 0 = raw samples)")] = 10.0,
+    estimator: O.Estimator = "energy",
+    backend: O.Backend = "boxosqp",
+    init_height: O.InitHeight = _MAIN_JOB.init_height,
+    height_prior_mm: O.HeightPriorMm = _MAIN_JOB.height_prior_mm,
+    dataset: Annotated[Path | None, O.arg("dataset", "default: the shipped data/cup_dataset, else a synthetic one from the nominal cup law")] = None,
+    cup_coords: O.CupCoords = _MAIN_JOB.cup_coords,
+    plant_contact: O.PlantContact = "sticky",
+    ft_lowpass_hz: O.FtLowpassHz = 10.0,
     mjx_iterations: Annotated[int | None, tyro.conf.arg(help="MJX Newton iterations cap (count; default: the scene's 50, as the C plant)")] = None,
     mjx_ls_iterations: Annotated[int | None, tyro.conf.arg(help="MJX line-search iterations cap (count; default: the scene's 20; 8 diverges on this contact)")] = None,
-    mjx_tolerance: Annotated[float | None, tyro.conf.arg(help="MJX solver tolerance (–; default: the scene's 1e-10)")] = None,
-    no_noise: Annotated[bool, tyro.conf.arg(help="no sensor noise")] = False,
-    seed: Annotated[int, tyro.conf.arg(help="seed of the random scenario draw")] = 0,
-    out: Annotated[Path, tyro.conf.arg(help="results file (.npz); the PNG is written beside it")] = Path("sweep.npz"),
-    json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the summary as JSON")] = False,
+    mjx_tolerance: Annotated[float | None, tyro.conf.arg(help="MJX solver tolerance (dimensionless; default: the scene's 1e-10)")] = None,
+    noise: O.Noise = True,
+    seed: Annotated[int, O.arg("seed", "of the random scenario draw")] = 0,
+    out: Annotated[Path | None, O.arg("out", "sweep.npz holds every scenario and outcome (SI)")] = None,
+    json_out: O.JsonFlag = False,
 ) -> int:
     """Run closed-loop tilts over a grid (or a random set) of plant errors the controller is not told."""
+
+    results = O.Results.of(out, "sweep")
 
     given = dict(table_offset=(table_offset_mm, 1e-3), pad=(pad_mm, 1e-3), mass_scale=(mass_scale, 1.0),
                  stiffness_scale=(stiffness_scale, 1.0), friction=(friction, 1.0))
@@ -82,17 +77,16 @@ def main(
     base = main_job_scenario(block, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz,
                              physics_dt=dt, sensor_dt=dt, robot_dt=dt * max(1, round(0.004 / dt)))
     cup = default_cup_model(dataset, coords=cup_coords)
-    init_height = TiltConfig().init_height if init_height is None else init_height
     plan = TiltPlan.make(goal_deg=goal_deg, rate_deg=rate_deg)
-    hp = TiltConfig().height_prior_mm if height_prior_mm is None else tuple(height_prior_mm)
+    hp = tuple(float(x) for x in height_prior_mm)
     params = ControllerParams.make(make_task(base), cup, plan, estimator=estimator, backend=backend,
                                     init_height=init_height, height_prior=height_prior_si(hp))
 
     solver = MjxSolver(mjx_iterations, mjx_ls_iterations, mjx_tolerance)
     episode = make_episode(base, params=params, settle_steps=settle_steps, solver=solver)
-    res = SW.run_sweep(params, episode, table, batch=batch, progress=not json_out, noise=not no_noise)
-    path = SW.save_sweep(res, out)
-    png = SW.plot_sweep(res, path.with_suffix(".png"))
+    res = SW.run_sweep(params, episode, table, batch=batch, progress=not json_out, noise=noise)
+    path = SW.save_sweep(res, results.path(".npz")) if results is not None else None
+    png = SW.plot_sweep(res, results.path(".png")) if results is not None else None
     err = np.degrees(np.abs(res["error"]))
     summary = dict(success_fraction=res["success_fraction"], scenarios=res["scenarios"], seconds=res["seconds"],
                    scenarios_per_s=res["scenarios_per_s"], compile_seconds=res["compile_seconds"],
@@ -105,9 +99,12 @@ def main(
                    mjx_solver=dict(iterations=int(episode.model.m.opt.iterations),
                                    ls_iterations=int(episode.model.m.opt.ls_iterations),
                                    tolerance=float(episode.model.m.opt.tolerance)),
-                   out=str(path), plot=str(png))
+                   noise=noise, npz=None if path is None else str(path), plot=None if png is None else str(png))
+    if results is not None:
+        results.write_json(summary)
     if json_out:
         print(json.dumps(summary, indent=2))
+        return O.EXIT_OK
     else:
         print(f"{summary['scenarios']} scenarios in {summary['seconds']:.1f} s "
               f"(compile {summary['compile_seconds']:.1f} s, then {summary['run_seconds']:.1f} s: "
@@ -115,5 +112,6 @@ def main(
         print(f"  success (|final − goal| ≤ 1°, sealed)  {100 * summary['success_fraction']:.1f}%")
         print(f"  seal lost                             {100 * summary['seal_loss_fraction']:.1f}%")
         print(f"  |final − goal| median / max          {summary['median_abs_error_deg']:.2f}° / {summary['max_abs_error_deg']:.2f}°")
-        print(f"  results {path}, plot {png}")
-    return 0
+        if results is not None:
+            print(f"  results {summary['out']}, {path}, plot {png}")
+    return O.EXIT_OK

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 from typing import Annotated, Literal
 
 import tyro
 
+from cupjax.cli import options as O
 from cupjax.cli._scenario import Scenario, ScenarioArgs
 from cupjax.experiments.tilt import plot_tilt, run_tilt
 
@@ -16,24 +16,32 @@ SUMMARY = "closed-loop block tilt on the simulated plant (paper §7); prints fin
 
 def main(
     scenario: Scenario = ScenarioArgs(),  # noqa: B008  (tyro reads the frozen default's fields)
-    estimator: Annotated[Literal["energy", "paper", "fit"], tyro.conf.arg(help="state-estimation QP formulation")] = "energy",
-    backend: Annotated[Literal["boxosqp", "interior"], tyro.conf.arg(help="QP backend (jaxopt BoxOSQP or the dense interior point)")] = "boxosqp",
-    finger: Annotated[Literal["cup", "point"], tyro.conf.arg(help="finger model in the control QP")] = "cup",
-    cup_coords: Annotated[Literal["physical", "conjugate"], tyro.conf.arg(help="wrench coordinates of the cup model's SPD fit: conjugate (strain-energy Hessian; default, more accurate on simulated data) or physical (the paper's fit on the measured wrench; docs/cup_model.md)")] = "conjugate",
-    plot: Annotated[Path | None, tyro.conf.arg(help="write a PNG: tilt true/estimated/planned per step and the cup wrench per axis")] = None,
-    json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the summary as JSON")] = False,
+    estimator: O.Estimator = "energy",
+    backend: O.Backend = "boxosqp",
+    finger: Annotated[Literal["cup", "point"], tyro.conf.arg(help="finger model in the control QP: cup = the suction cup (compliant, sealed), point = a rigid point finger (push only, friction μ = 0.5)")] = "cup",
+    cup_coords: O.CupCoords = "conjugate",
+    out: O.Out = None,
+    plot: O.Plot = None,
+    json_out: O.JsonFlag = False,
 ) -> int:
-    """Tilt a block about its bottom edge with the suction cup, in closed loop, on the MuJoCo plant."""
+    """Tilt a block about its bottom edge with the suction cup, in closed loop, on the MuJoCo plant.
+    Exit code 0 when the true final angle is within 1° of the goal with the seal held, else 1."""
 
+    results = O.Results.of(out, "tilt")
     cfg = scenario.config(estimator=estimator, backend=backend, finger=finger, cup_coords=cup_coords)
     res = run_tilt(cfg, progress=not json_out)
     s = res.summary()
-    if plot is not None:
-        s["plot"] = str(plot_tilt(res, plot))
+    ok = O.within_goal(s["final_angle_deg"], cfg.goal_deg, s["seal_lost"])
+    s["goal_met"] = ok
+    png = plot if plot is not None else results.path(".png") if results is not None else None
+    if png is not None:
+        s["plot"] = str(plot_tilt(res, png))
+    if results is not None:
+        results.write_json(s)
+    code = O.EXIT_OK if ok else O.EXIT_FAILED
     if json_out:
         print(json.dumps(s, indent=2))
-        return 0
-    ok = abs(s["final_angle_deg"] - cfg.goal_deg) <= 1.0 and not s["seal_lost"]
+        return code
     print(f"{cfg.block} block, goal {cfg.goal_deg:.1f}°, table offset {cfg.table_offset_mm:+.1f} mm, pad {cfg.pad_mm:.1f} mm")
     print(f"  final angle (plant truth)   {s['final_angle_deg']:7.2f}°   ({'within' if ok else 'NOT within'} 1° of the goal)")
     print(f"  estimated final angle       {s['estimated_final_angle_deg']:7.2f}°")
@@ -47,6 +55,8 @@ def main(
         more = (f", across the edge {h[2]:+.2f} mm" if len(h) > 2 else "") + (f", compliance {h[3]:+.3f} mm/N" if len(h) > 3 else "")
         print(f"  height observer             table {h[0]:+.2f} mm, contact offset {h[1]:+.2f} mm{more} (estimated)")
     print(f"  step time median / p99      {s['step_ms_median']:.3f} / {s['step_ms_p99']:.3f} ms   (compile {s['compile_s']:.1f} s)")
-    if plot is not None:
+    if s.get("plot"):
         print(f"  plot: {s['plot']}")
-    return 0
+    if results is not None:
+        print(f"  results: {s['out']}")
+    return code

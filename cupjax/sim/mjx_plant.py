@@ -44,6 +44,7 @@ made the scripted tilt diverge.  :class:`MjxSolver` overrides them explicitly.
 from __future__ import annotations
 
 import contextlib
+import io
 import sys
 import types
 from collections.abc import Iterator
@@ -57,13 +58,20 @@ from cupjax.core import spatial
 from cupjax.sim import kernel
 from cupjax.sim.scene import Scenario, build_model
 
-# mujoco.mjx reports its missing optional backends (warp) on stdout when first imported; stdout
-# carries results (``cupjax tilt --json``), so the report goes to stderr
-with contextlib.redirect_stdout(sys.stderr):
+# mujoco.mjx prints on stdout when first imported that its optional GPU backend (warp) is
+# missing; stdout carries results (``cupjax tilt --json``), so that report is dropped and
+# anything else it prints goes to stderr
+_import_report = io.StringIO()
+with contextlib.redirect_stdout(_import_report):
     from mujoco import mjx
     from mujoco.mjx._src import (
         solver,  # the module patched (scoped) by differentiable_solver
     )
+_rest = [ln for ln in _import_report.getvalue().splitlines() if not ln.startswith(("Failed to import warp",
+                                                                                   "Failed to import mujoco_warp"))]
+if _rest:
+    print("\n".join(_rest), file=sys.stderr)
+del _import_report, _rest
 
 __all__ = ["MjxModel", "MjxSolver", "ScenarioArrays", "Commands", "Trajectory", "make_mjx_model", "scenario_arrays",
            "mjx_rollout", "commands_from_poses", "physics_step", "forward", "differentiable_solver"]
