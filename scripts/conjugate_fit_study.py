@@ -14,7 +14,7 @@ beats the global linear fit.  This script measures, on a held-out split:
 
 and the relative asymmetry of the global Jacobian in both coordinates.
 
-    python scripts/conjugate_fit_study.py [--data data/cup_dataset] [--k 20] [--test 600]
+    python scripts/conjugate_fit_study.py [--dataset data/cup_dataset] [--k 20] [--test 600]
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from cupjax.io.datasets import load_dataset
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", default="data/cup_dataset", help="CupDataset checkpoint (SI)")
+    ap.add_argument("--dataset", default="data/cup_dataset", help="CupDataset checkpoint (SI)")
     ap.add_argument("--k", type=int, default=20, help="neighbours (count)")
     ap.add_argument("--test", type=int, default=600, help="held-out samples (count)")
     ap.add_argument("--seed", type=int, default=0)
@@ -45,7 +45,7 @@ def main() -> None:
     from cupjax.core import system as S
     from cupjax.core.cup import spd_geometric_fit
 
-    ds = load_dataset(a.data)
+    ds = load_dataset(a.dataset)
     X, W = np.asarray(ds.X), np.asarray(ds.W)
     idx = np.random.default_rng(a.seed).permutation(len(X))
     te, tr = idx[: a.test], idx[a.test:]
@@ -84,7 +84,7 @@ def main() -> None:
     if a.json:
         print(json.dumps(out, indent=2))
         return
-    print(f"held-out RMSE on {a.data} (N = {len(X)}, {a.test} held out, k = {a.k}); x,y,z mm, rx,ry,rz deg")
+    print(f"held-out RMSE on {a.dataset} (N = {len(X)}, {a.test} held out, k = {a.k}); x,y,z mm, rx,ry,rz deg")
     for k, v in out.items():
         print(f"  {k:32s} {v}")
 

@@ -105,7 +105,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=Path, default=HW / "runs", help="folder of the paper's run bags")
     ap.add_argument("--tasks", type=Path, default=HW / "tasks", help="folder of the paper's task JSON files")
-    ap.add_argument("--calibration", type=Path, default=HW / "calibration" / "cup_calibration.json",
+    ap.add_argument("--dataset", type=Path, default=HW / "calibration" / "cup_calibration.json",
                     help="cup calibration JSON (mm, N·mm)")
     ap.add_argument("--estimators", nargs="+", default=["energy", "paper", "fit"], help="estimator modes")
     ap.add_argument("--k", type=int, default=20, help="neighbours of the local cup model (count)")
@@ -128,7 +128,7 @@ def main(argv=None) -> int:
     from cupjax.core.task import load_task_file
     from cupjax.experiments.replay import cup_wrench, load_bag_run, replay_run
 
-    cup = load_cup(a.calibration, a.k)
+    cup = load_cup(a.dataset, a.k)
     bags = sorted(a.runs.glob("*.bag"))
     rows, ev, summaries = [], [], {}
     for bag in tqdm(bags, desc="replay", unit="run"):

@@ -480,5 +480,5 @@ def test_height_observer_closed_loop(delta, eps):
     assert err_obs < 0.5 and err_off < 1.0
     # (a pad is told apart from a table only as the block turns away from upright, ~40–60°;
     # at 20° the observer still holds the prior's split of δ + ε: the geometry test above
-    # checks the separation; docs/results.md §Height observer the full 60° tilts)
+    # checks the separation; docs/results.md §Height study the full 60° tilts)
     np.testing.assert_array_equal(np.asarray(out["off"][2].height), 0.0)

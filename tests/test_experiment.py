@@ -56,7 +56,7 @@ def test_bad_block_is_refused():
 def test_metal_preload_target_is_a_recorded_sample_that_tips_the_block():
     """The metal block's preload target (controller.preload_target) is a sample of the shipped
     dataset whose wrench tips the block about its pivot inside the controller's seal; the
-    paper's box admits no such sample (see docs/results.md §Metal block)."""
+    paper's box admits no such sample (see docs/results.md, experiment 2)."""
 
     from cupjax.core import controller as C
     from cupjax.core import seal as SE
@@ -94,7 +94,7 @@ def test_metal_block_tips_inside_the_seal_and_reaches_a_short_goal():
     """The heavy block (0.978 kg) needs the cup near its limits: a preload of several steps,
     then a tip-off.  With the default (conjugate) cup fit it reaches an 8° goal sealed
     (measured at 0eeb74f: 7.99° true, 1.17° max estimation error); with the physical fit the
-    same run lost the seal at step 11 (docs/results.md §Metal block)."""
+    same run lost the seal at step 11 (docs/results.md, experiment 2)."""
     r = run_tilt(TiltConfig(block="metal", goal_deg=8.0, settle_steps=12))
     assert r.config.cup_coords == "conjugate"
     s = r.summary()

@@ -73,6 +73,7 @@ def test_quick_experiment_one_end_to_end(rp, tmp_path):
     assert text.startswith("# Results\n\nkept by hand\n")
     block = rp.parse_blocks(text)[1]
     assert "quick mode" in block and "seed 0" in block and "seed 1" in block
+    assert "_Command: `python scripts/reproduce_paper.py --only 1 --quick`" in block and "commit" not in block
     runs = json.loads(raw.read_text())["1"]
     finals = np.array([runs[k]["final_angle_deg"] for k in ("seed 0", "seed 1")])
     assert np.all(np.abs(finals - 4.0) < 1.0), finals

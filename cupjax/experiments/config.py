@@ -67,7 +67,7 @@ class TiltConfig:
     seal: the controller's seal constraints: "box" (the paper's published bounds), "ring"
         (Dex-Net ring model with the plant cup's identified parameters) or "auto" (box for the
         wooden cube; ring for the metal block, which only the ring's push-for-shear allowance
-        can tilt: see docs/results.md §Metal block).
+        can tilt: see docs/results.md, experiment 2).
     init_height: what the controller does with height errors: "observe" (default: the
         online height observer, ``controller.height_update``: table height, contact offset and
         compliance along the face normal, block offset across the pivot edge), "off" (the paper's method),
