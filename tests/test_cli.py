@@ -258,3 +258,31 @@ def test_readme_says_where_the_recordings_come_from_and_the_exit_codes():
     text = (REPO / "README.md").read_text()
     assert "CaptainCabbage/suctioncup_cal" in text and "../shared/data/paper-hardware" in text
     assert re.search(r"exit code", text, re.I)
+
+
+def _doc_commands():
+    """(file, verb, option) for every ``cupjax <verb> … --option`` written in the docs and READMEs."""
+    found = []
+    files = [REPO / "README.md", REPO / "data" / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+    for path in files:
+        if not path.exists() or path.name == "api.md":
+            continue
+        text = path.read_text().replace("\\\n", " ")
+        for m in re.finditer(r"(?:python -m )?cupjax (\w+)((?: +[^\s`|#]+)*)", text):
+            verb, rest = m.group(1), m.group(2)
+            if verb not in cli.VERBS:
+                continue
+            for opt in re.findall(r"(?<![\w-])--([a-z][a-z0-9-]*)", rest):
+                found.append((path.name, verb, opt))
+    return found
+
+
+def test_the_docs_use_options_that_exist(options):
+    """Every option the docs and READMEs write after ``cupjax <verb>`` is one of that verb's."""
+    bad = []
+    for name, verb, opt in _doc_commands():
+        known = set(options[verb]) | {"help"}
+        known |= {f"no-{n}" for n in options[verb]}
+        if opt not in known:
+            bad.append(f"{name}: cupjax {verb} --{opt}")
+    assert not bad, sorted(set(bad))

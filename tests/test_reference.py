@@ -10,7 +10,7 @@ import jax
 import numpy as np
 import pytest
 
-from cupjax.cli import bench as B
+from cupjax.benchmarks import controller as B
 from cupjax.core import controller as C
 from cupjax.core import spatial as sp
 from cupjax.core import system as S

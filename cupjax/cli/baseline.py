@@ -31,14 +31,9 @@ def main(
     cfg = scenario.config(settle_steps=settle_steps)
     res = run_open_loop(cfg, progress=not json_out, weights=BaselineWeights(s_cap=jnp.asarray(float(s_cap))))
     s = res.summary()
-    ok = O.within_goal(s["final_angle_deg"], cfg.goal_deg, s["seal_lost"])
-    s["goal_met"] = ok
-    png = plot if plot is not None else results.path(".png") if results is not None else None
-    if png is not None:
-        s["plot"] = str(plot_open_loop(res, png))
-    if results is not None:
-        results.write_json(s)
-    code = O.EXIT_OK if ok else O.EXIT_FAILED
+    code = O.tilt_exit_code(s, cfg.goal_deg)
+    ok = s["goal_met"]
+    O.save_results(s, results, plot, lambda png: plot_open_loop(res, png))
     if json_out:
         print(json.dumps(s, indent=2))
         return code
@@ -50,8 +45,5 @@ def main(
     print(f"  peak table normal force     {s['peak_env_normal_force_N']:7.2f} N")
     print(f"  peak cup force              {s['peak_cup_force_N']:7.2f} N")
     print(f"  offline plan                {s['offline_s'] * 1e3:.1f} ms   (compile {s['compile_s']:.1f} s)")
-    if s.get("plot"):
-        print(f"  plot: {s['plot']}")
-    if results is not None:
-        print(f"  results: {s['out']}")
+    O.print_written(s, results)
     return code

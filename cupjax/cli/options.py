@@ -18,6 +18,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -26,7 +27,7 @@ import tyro
 from cupjax.io.results import OUT_HELP, Results
 
 __all__ = ["CONCEPTS", "EXIT_OK", "EXIT_FAILED", "EXIT_USAGE", "EXIT_INTERRUPTED", "EXIT_CODES", "UsageError",
-           "Results", "arg", "within_goal",
+           "Results", "arg", "within_goal", "tilt_exit_code", "save_results", "print_written",
            "Block", "Task", "Contact", "GoalDeg", "RateDeg", "Estimator", "Backend", "CupCoords", "Dataset", "K",
            "FtLowpassHz", "PlantContact", "InitHeight", "HeightPriorMm", "SettleSteps", "Noise", "Out", "Plot",
            "JsonFlag", "BLOCKS", "ESTIMATORS", "BACKENDS", "CUP_COORDS", "PLANT_CONTACTS", "INIT_HEIGHTS",
@@ -135,3 +136,29 @@ class UsageError(ValueError):
 def within_goal(final_deg: float, goal_deg: float, seal_lost: bool) -> bool:
     """The tilt's goal: true final angle within :data:`GOAL_TOLERANCE_DEG` of the goal, seal held."""
     return bool(abs(float(final_deg) - float(goal_deg)) <= GOAL_TOLERANCE_DEG and not seal_lost)
+
+
+def tilt_exit_code(summary: dict, goal_deg: float) -> int:
+    """Set ``summary["goal_met"]`` (:func:`within_goal` on ``final_angle_deg`` (deg) and
+    ``seal_lost``) and return the exit code: :data:`EXIT_OK` when met, else :data:`EXIT_FAILED`."""
+    summary["goal_met"] = within_goal(summary["final_angle_deg"], goal_deg, summary["seal_lost"])
+    return EXIT_OK if summary["goal_met"] else EXIT_FAILED
+
+
+def save_results(summary: dict, results: Results | None, plot: Path | None = None,
+                 draw: Callable[[Path], Path] | None = None) -> None:
+    """Draw the verb's plot with ``draw(path)`` (to ``--plot``, else ``<--out>/<verb>.png``; none
+    without either) into ``summary["plot"]``, then write the summary to ``--out``'s JSON."""
+    png = plot if plot is not None else results.path(".png") if results is not None and draw is not None else None
+    if png is not None and draw is not None:
+        summary["plot"] = str(draw(png))
+    if results is not None:
+        results.write_json(summary)
+
+
+def print_written(summary: dict, results: Results | None) -> None:
+    """The text output's last lines: where the plot and the results were written."""
+    if summary.get("plot"):
+        print(f"  plot: {summary['plot']}")
+    if results is not None:
+        print(f"  results: {summary['out']}")

@@ -74,8 +74,7 @@ def main(
         s["plot"] = str(plot_replay(s, png))
         if not per_step:
             s.pop("per_step", None)
-    if results is not None:
-        results.write_json(s)
+    O.save_results(s, results)
     if json_out:
         print(_json.dumps(s, indent=1))
         return O.EXIT_OK
@@ -93,8 +92,5 @@ def main(
         print(f"  hand rotation          {s['hand_rotation_final_deg']:8.2f}°")
         print(f"  start offset (mm)      {s['start_offset_mm']}")
         print(f"  QP failures            {s['qp_failures']}")
-    if s.get("plot"):
-        print(f"  plot: {s['plot']}")
-    if results is not None:
-        print(f"  results: {s['out']}")
+    O.print_written(s, results)
     return O.EXIT_OK

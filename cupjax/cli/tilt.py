@@ -31,14 +31,9 @@ def main(
     cfg = scenario.config(estimator=estimator, backend=backend, finger=finger, cup_coords=cup_coords)
     res = run_tilt(cfg, progress=not json_out)
     s = res.summary()
-    ok = O.within_goal(s["final_angle_deg"], cfg.goal_deg, s["seal_lost"])
-    s["goal_met"] = ok
-    png = plot if plot is not None else results.path(".png") if results is not None else None
-    if png is not None:
-        s["plot"] = str(plot_tilt(res, png))
-    if results is not None:
-        results.write_json(s)
-    code = O.EXIT_OK if ok else O.EXIT_FAILED
+    code = O.tilt_exit_code(s, cfg.goal_deg)
+    ok = s["goal_met"]
+    O.save_results(s, results, plot, lambda png: plot_tilt(res, png))
     if json_out:
         print(json.dumps(s, indent=2))
         return code
@@ -55,8 +50,5 @@ def main(
         more = (f", across the edge {h[2]:+.2f} mm" if len(h) > 2 else "") + (f", compliance {h[3]:+.3f} mm/N" if len(h) > 3 else "")
         print(f"  height observer             table {h[0]:+.2f} mm, contact offset {h[1]:+.2f} mm{more} (estimated)")
     print(f"  step time median / p99      {s['step_ms_median']:.3f} / {s['step_ms_p99']:.3f} ms   (compile {s['compile_s']:.1f} s)")
-    if s.get("plot"):
-        print(f"  plot: {s['plot']}")
-    if results is not None:
-        print(f"  results: {s['out']}")
+    O.print_written(s, results)
     return code
