@@ -42,7 +42,7 @@ EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
 """Interrupted (Ctrl-C); nothing half-written is left behind."""
 EXIT_CODES = {EXIT_OK: "success", EXIT_FAILED: "the job ran but missed its goal (tilt/baseline: not within 1° "
-              "of the goal or seal lost; run: the loop ended in STOP; sensitivity: a derivative disagrees with "
+              "of the goal or seal lost; run: the loop ended in STOP or got no robot feedback; sensitivity: a derivative disagrees with "
               "its finite difference; bench: the jitted step's commands differ from the reference)",
               EXIT_USAGE: "bad input or usage (one line on stderr naming the option, the value and the unit)",
               EXIT_INTERRUPTED: "interrupted (Ctrl-C)"}
