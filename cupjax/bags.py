@@ -15,12 +15,13 @@ cupjax's w-first ``(w, x, y, z)`` (``docs/conventions.md``).
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["PoseTrack", "WrenchTrack", "read_bag", "read_topic", "list_topics", "pair_by_time"]
+__all__ = ["BagError", "PoseTrack", "WrenchTrack", "read_bag", "read_topic", "list_topics", "pair_by_time"]
 
 POSE_TYPES = {"geometry_msgs/msg/PoseStamped"}
 WRENCH_TYPES = {"geometry_msgs/msg/WrenchStamped"}
@@ -61,10 +62,39 @@ class WrenchTrack(NamedTuple):
         return np.concatenate([self.force, self.torque], axis=-1)
 
 
+class BagError(ValueError):
+    """A file that is not a readable ROS 1 bag (empty, truncated, or another format); the
+    message is one line and names the file."""
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split()) or type(e).__name__
+
+
+@contextmanager
 def _reader(paths: Sequence[Path]):
+    """rosbags' ``AnyReader`` over ``paths``; any failure of the reader itself (empty file,
+    damaged index of a truncated bag, wrong file magic, a message that does not
+    deserialize) becomes a :class:`BagError` naming the file(s)."""
     from rosbags.highlevel import AnyReader
 
-    return AnyReader(list(paths))
+    names = ", ".join(str(p) for p in paths)
+    try:
+        r = AnyReader(list(paths))
+        r.open()
+    except Exception as e:  # noqa: BLE001 — rosbags raises its own error classes (and struct/Unicode errors)
+        raise BagError(f"{names}: not a readable ROS 1 bag ({_one_line(e)})") from e
+    try:
+        yield r
+    except ValueError:
+        raise
+    except Exception as e:  # noqa: BLE001
+        raise BagError(f"{names}: reading the bag failed ({_one_line(e)}); the file may be truncated") from e
+    finally:
+        try:
+            r.close()
+        except Exception:  # noqa: BLE001
+            pass
 
 
 def _as_paths(path: str | Path | Iterable[str | Path]) -> list[Path]:

@@ -62,7 +62,8 @@ from cupjax.spatial import Pose
 from cupjax.task import Task
 
 __all__ = ["ControllerParams", "State", "Observation", "Command", "Info", "init", "step", "specialize",
-           "RUN", "HOLD", "STOP", "BACKOFF"]
+           "RUN", "HOLD", "STOP", "BACKOFF",
+           "height_update", "apply_height"]
 
 RUN, HOLD, STOP, BACKOFF = 0, 1, 2, 3
 MODE_NAMES = {RUN: "RUN", HOLD: "HOLD", STOP: "STOP", BACKOFF: "BACKOFF"}
@@ -432,6 +433,11 @@ def _apply_height(params: ControllerParams, beta_old, beta, g_o: Pose, anchors, 
     eps = beta[1] + (beta[3] * _axial_force(W) if beta.shape[0] == 4 else 0.0)
     return (jnp.asarray(task.table_z + beta[0]), task.oc_p + eps * _face_normal(task),
             Pose(g_o.R, g_o.p + shift), anchors + shift)
+
+
+#: public name of the observer's update of the task and the estimate for a new β̂ (used by
+#: ``cupjax.replay`` to run the same online estimator on recorded logs)
+apply_height = _apply_height
 
 
 def init(params: ControllerParams, obs0: Observation, g_o0: Pose | None = None) -> State:

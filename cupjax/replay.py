@@ -39,7 +39,7 @@ from cupjax.spatial import Pose
 from cupjax.task import Task, TaskFile
 
 __all__ = ["HardwareRun", "ReplayTrace", "load_bag_run", "load_log_run", "load_run", "cup_wrench",
-           "start_offset", "replay_scan", "replay_run", "BAG_TOPICS"]
+           "start_offset", "replay_scan", "replay_run", "observer_params", "HEIGHT_PRIOR", "HEIGHT_NOISE", "BAG_TOPICS"]
 
 #: topics of the paper's closed-loop hardware bags
 BAG_TOPICS = {"wrench": "wrench", "robot": "robot position", "object": "object position"}
@@ -274,19 +274,55 @@ class ReplayTrace(NamedTuple):
     X_knn: jnp.ndarray  # (N, 6) the cup model's deformation at W (m, rad)
     status: jnp.ndarray  # (N,) QP status (step 0: SOLVED by definition)
     iterations: jnp.ndarray  # (N,)
+    height: jnp.ndarray  # (N, nβ) the height observer's β̂ after each step (m, m/N); (N, 0) without it
+
+
+#: the controller's height-observer defaults (``ControllerParams.make``): prior std of
+#: (δ table height m, ε contact offset m, ξ offset across the edge m, κ compliance m/N), noise m
+HEIGHT_PRIOR = (2e-3, 4e-3, 5e-4, 5e-4)
+HEIGHT_NOISE = 5e-4
+
+
+def observer_params(task: Task, cup: Any, *, estimator: str = "energy", weights: _E.EstimatorWeights | None = None,
+                    height_prior=HEIGHT_PRIOR, height_noise: float = HEIGHT_NOISE):
+    """The parts of :class:`cupjax.controller.ControllerParams` that the controller's online
+    estimator uses (estimation QP + height observer: task, cup, estimator weights and mode,
+    contact rank, observer prior and noise); the control-only fields are placeholders,
+    since a replay never runs the control QP."""
+    from cupjax import controller as _C
+
+    z = jnp.zeros(6)
+    hp = jnp.asarray(height_prior, float)
+    if hp.shape not in ((2,), (3,), (4,)) or not bool(jnp.all(hp > 0)) or not float(height_noise) > 0:
+        raise ValueError(f"height_prior must be two to four positive std devs (m, m[, m[, m/N]]) and "
+                         f"height_noise > 0 (m); got {height_prior}, {height_noise}")
+    return _C.ControllerParams(
+        task=task, cup=cup, plan=None, est_weights=_E.EstimatorWeights() if weights is None else weights,
+        ctl_weights=None, max_hold=jnp.asarray(0), backoff=jnp.asarray(0.0), wrench_limit=jnp.full(6, jnp.inf),
+        preload_lambda=z, preload_X=z, preload_gain=jnp.asarray(1.0), max_preload=jnp.asarray(0),
+        height_prior=hp, height_noise=jnp.asarray(float(height_noise)), estimator=estimator,
+        est_rank=_E.env_velocity_rank(task), init_height="observe")
 
 
 @partial(jax.jit, static_argnames=("mode", "backend", "eq_rank"))
 def replay_scan(task: Task, cup: Any, weights: _E.EstimatorWeights, hand_p, hand_q, W,
                 g_o0: Pose | None = None, *, mode: str = "energy", backend: Any = None,
-                eq_rank: int | None = None) -> ReplayTrace:
+                eq_rank: int | None = None, observer: Any = None) -> ReplayTrace:
     """Run the estimation QP over recorded steps (pure, jitted ``lax.scan``).
 
     hand_p (N, 3) m, hand_q (N, 4) w-first: flange poses in the world; W (N, 6): cup
     wrench at C in C axes (N, N·m).  Step 0 is the initial state ``g_o0`` (default: at
     rest on the table); each later step t solves the QP with ``(ĝ_o⁽ᵗ⁻¹⁾, g_h⁽ᵗ⁻¹⁾, g_h⁽ᵗ⁾,
     W⁽ᵗ⁾)``.  A failed QP keeps the previous estimate (and its hand pose), like the
-    controller's fault logic; its status is recorded."""
+    controller's fault logic; its status is recorded.
+
+    observer: None (the bare estimation QP) or :func:`observer_params` — then the step is
+    the controller's online estimator (``controller.init`` / ``controller.step`` items 1–3
+    and the height observer): β̂ learnt from the first wrench at the initial state and
+    after every solved step (``controller.height_update``), applied to the table height,
+    C' on the object, the estimate and its anchors (``controller.apply_height``)."""
+    from cupjax import controller as _C
+
     g_o0 = task.initial_object_pose() if g_o0 is None else g_o0
     g_h = sp.pose_from_quat(hand_p, hand_q)
     anchors = S.env_points_world(task, g_o0)
@@ -295,28 +331,44 @@ def replay_scan(task: Task, cup: Any, weights: _E.EstimatorWeights, hand_p, hand
     # zero warm start shaped like the estimator's QP (whatever rows estimate.py builds)
     qp0, _, _ = _E.estimation_qp(task, K0, Xk0, W[0], g_o0, g_h0, g_h0, weights, mode, eq_rank, anchors)
     warm0 = _qp.cold_start(qp0)
+    f = hand_p.dtype
+    nb = 0 if observer is None else observer.height_prior.shape[0]
+    beta, info, eta = jnp.zeros(nb, f), jnp.zeros((nb, nb), f), jnp.zeros(nb, f)
+    tz, ocp, g_start = jnp.asarray(task.table_z, f), jnp.asarray(task.oc_p, f), g_o0
+    if observer is not None:  # controller.init with init_height="observe"
+        beta, info, eta = _C.height_update(observer, task, g_o0, g_h0, Xk0, anchors, beta, info, eta, W[0])
+        tz, ocp, g_start, anchors = _C.apply_height(observer, jnp.zeros(nb, f), beta, g_o0, anchors, W[0])
 
     def body(carry, x):
-        g_o, g_hp, warm = carry
+        g_o, g_hp, warm, anchors, beta, info, eta, tz, ocp = carry
         gh, w = x
+        tk = _qp.replace(task, table_z=tz, oc_p=ocp)
         K, Xk = cup.local_fit(w)
-        est = _E.estimate(task, K, Xk, w, g_o, g_hp, gh, weights, mode, backend, warm, eq_rank, anchors)
+        est = _E.estimate(tk, K, Xk, w, g_o, g_hp, gh, weights, mode, backend, warm, eq_rank, anchors)
         ok = est.ok
         sel = lambda a, b: jax.tree.map(lambda u, v: jnp.where(ok, u, v), a, b)  # noqa: E731
         g_new = sel(est.g_o, g_o)
-        carry = (g_new, sel(gh, g_hp), sel(est.solution.warm(), warm))
+        if observer is not None:  # controller.step: the observer learns from good steps only
+            b1, i1, e1 = _C.height_update(observer, tk, g_new, gh, Xk, anchors, beta, info, eta, w)
+            tz1, oc1, go1, an1 = _C.apply_height(observer, beta, b1, g_new, anchors, w)
+            beta, info, eta, tz, ocp, g_new, anchors = sel((b1, i1, e1, tz1, oc1, go1, an1),
+                                                           (beta, info, eta, tz, ocp, g_new, anchors))
+            tk = _qp.replace(task, table_z=tz, oc_p=ocp)
+        carry = (g_new, sel(gh, g_hp), sel(est.solution.warm(), warm), anchors, beta, info, eta, tz, ocp)
         p, q = sp.pose_to_quat(g_new)
-        out = (S.tilt_angle(task, g_new), p, q, S.deformation(task, g_new, gh), Xk,
-               est.solution.status, est.solution.iterations.astype(jnp.int32))
+        out = (S.tilt_angle(tk, g_new), p, q, S.deformation(tk, g_new, gh), Xk,
+               est.solution.status, est.solution.iterations.astype(jnp.int32), beta)
         return carry, out
 
     xs = (Pose(g_h.R[1:], g_h.p[1:]), W[1:])
-    _, (th, p, q, X, Xk, st, it) = jax.lax.scan(body, (g_o0, g_h0, warm0), xs)
-    p0, q0 = sp.pose_to_quat(g_o0)
+    _, (th, p, q, X, Xk, st, it, hb) = jax.lax.scan(
+        body, (g_start, g_h0, warm0, anchors, beta, info, eta, tz, ocp), xs)
+    tk0 = _qp.replace(task, table_z=tz, oc_p=ocp)
+    p0, q0 = sp.pose_to_quat(g_start)
     cat = lambda a0, a: jnp.concatenate([jnp.asarray(a0, a.dtype)[None], a], 0)  # noqa: E731
-    return ReplayTrace(cat(S.tilt_angle(task, g_o0), th), cat(p0, p), cat(q0, q),
-                       cat(S.deformation(task, g_o0, g_h0), X), cat(Xk0, Xk),
-                       cat(_qp.SOLVED, st), cat(0, it))
+    return ReplayTrace(cat(S.tilt_angle(tk0, g_start), th), cat(p0, p), cat(q0, q),
+                       cat(S.deformation(tk0, g_start, g_h0), X), cat(Xk0, Xk),
+                       cat(_qp.SOLVED, st), cat(0, it), cat(beta, hb))
 
 
 def _deg(a) -> list:
@@ -333,16 +385,20 @@ def paper_tilt(task: Task, run: HardwareRun) -> np.ndarray | None:
 
 def replay_run(task_file: TaskFile, cup: Any, run: HardwareRun, *, estimator: str = "energy",
                weights: _E.EstimatorWeights | None = None, backend: Any = None, align_start: bool = True,
-               wrench_sign: float = 1.0, per_step: bool = False) -> dict:
+               wrench_sign: float = 1.0, per_step: bool = False, observe: bool = False,
+               height_prior=HEIGHT_PRIOR, height_noise: float = HEIGHT_NOISE) -> dict:
     """Replay ``run`` through the estimator and summarise (JSON-able; angles in degrees).
 
     align_start: apply :func:`start_offset` to the recorded flange poses (default; the
-    offset is reported in mm).  Without poses (open-loop bags) the estimator cannot run:
-    the summary reports the wrench trajectory and says so."""
+    offset is reported in mm).  observe: run the controller's height observer with the
+    estimation QP (:func:`observer_params`; prior std m, m, m, m/N and noise m as the
+    controller's).  Without poses (open-loop bags) the estimator cannot run: the summary
+    reports the wrench trajectory and says so."""
     task = task_file.task
     W = cup_wrench(task, run, wrench_sign)
     out: dict[str, Any] = {"run": run.name, "source": run.source, "kind": run.kind, "steps": run.steps,
-                           "estimator": estimator, "pose_available": run.has_pose, "meta": run.meta}
+                           "estimator": estimator, "observer": bool(observe), "pose_available": run.has_pose,
+                           "meta": run.meta}
     wn = np.linalg.norm(W[:, :3], axis=1)
     out["wrench_summary"] = {"peak_force_N": float(wn.max()), "mean_fz_N": float(W[:, 2].mean()),
                              "peak_abs_torque_Nm": float(np.abs(W[:, 3:]).max()),
@@ -363,12 +419,17 @@ def replay_run(task_file: TaskFile, cup: Any, run: HardwareRun, *, estimator: st
         hp = hp + R @ delta
     out["start_offset_mm"] = (delta / MM).round(3).tolist()
     rank = _E.env_velocity_rank(task)
+    obs = observer_params(task, cup, estimator=estimator, weights=weights, height_prior=height_prior,
+                          height_noise=height_noise) if observe else None
     tr = replay_scan(task, cup, weights, jnp.asarray(hp), jnp.asarray(hq), jnp.asarray(W),
-                     mode=estimator, backend=backend, eq_rank=rank)
+                     mode=estimator, backend=backend, eq_rank=rank, observer=obs)
     tr = jax.device_get(tr)
     est = np.asarray(tr.tilt)
     pap = paper_tilt(task, run)
     out["estimated_final_angle_deg"] = round(float(np.degrees(est[-1])), 4)
+    out["max_step_jump_deg"] = round(float(np.degrees(np.max(np.abs(np.diff(est))))), 4) if est.size > 1 else 0.0
+    if observe:
+        out["height_estimate_mm"] = (np.asarray(tr.height)[-1] * 1e3).round(4).tolist()
     out["qp_failures"] = int(np.sum(np.asarray(tr.status)[1:] != _qp.SOLVED))
     out["hand_rotation_final_deg"] = round(float(np.degrees(np.linalg.norm(
         np.asarray(sp.so3_log(jnp.asarray(sp.quat_to_matrix(hq[-1]) @ sp.quat_to_matrix(hq[0]).T)))))), 4)
@@ -377,6 +438,10 @@ def replay_run(task_file: TaskFile, cup: Any, run: HardwareRun, *, estimator: st
         out["paper_final_angle_deg"] = round(float(np.degrees(pap[-1])), 4)
         out["max_abs_difference_deg"] = round(float(np.degrees(np.max(np.abs(diff)))), 4)
         out["final_difference_deg"] = round(float(np.degrees(diff[-1])), 4)
+        # the paper's code logs at step t the estimate it made *before* moving, i.e. for the
+        # robot pose of step t − 1 (docs/replay.md §Timing): compare ours at t − 1 with it
+        lag = est[:-1] - pap[1:]
+        out["max_abs_difference_lagged_deg"] = round(float(np.degrees(np.max(np.abs(lag)))), 4) if lag.size else None
     else:
         out["paper_final_angle_deg"] = out["max_abs_difference_deg"] = None
     if per_step:

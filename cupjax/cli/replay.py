@@ -33,6 +33,7 @@ def main(
     calibration: Annotated[Path | None, tyro.conf.arg(help="cup data for the local model: the paper's cup_calibration.json (mm, N·mm) or a CupDataset checkpoint (SI); default ../shared/data/paper-hardware/calibration/cup_calibration.json")] = None,
     estimator: Annotated[Literal["energy", "paper", "fit"], tyro.conf.arg(help="estimation QP formulation (no unit)")] = "energy",
     k: Annotated[int, tyro.conf.arg(help="neighbours of the local cup model (count)")] = 20,
+    observer: Annotated[bool, tyro.conf.arg(help="run the controller's online estimator: the estimation QP with the height observer (table height, contact offset, offset across the edge, contact compliance; prior 2 mm, 4 mm, 0.5 mm, 0.5 mm/N as `cupjax tilt`)")] = False,
     align_start: Annotated[bool, tyro.conf.arg(help="shift the tool point (mm, tool frame) so the first step's geometric deformation equals the cup model's at the first wrench")] = True,
     per_step: Annotated[bool, tyro.conf.arg(help="include per-step arrays (angles deg, wrench N and N·m, deformation mm and deg)")] = False,
     plot: Annotated[Path | None, tyro.conf.arg(help="write a PNG: estimated vs paper tilt (deg) per step and the wrench per axis (N, N·mm)")] = None,
@@ -52,7 +53,7 @@ def main(
         cup = load_cup(calibration, k) if run.has_pose else None
         if not json and run.has_pose:
             print(f"replaying {run.steps} steps of {run.name} (first call compiles the scan, ~20 s)…", file=sys.stderr)
-        s = replay_run(tf, cup, run, estimator=estimator, align_start=align_start,
+        s = replay_run(tf, cup, run, estimator=estimator, align_start=align_start, observe=observer,
                        per_step=per_step or plot is not None)
     except (ValueError, FileNotFoundError) as e:
         print(f"cupjax replay: {e}", file=sys.stderr)
@@ -64,7 +65,8 @@ def main(
     if json:
         print(_json.dumps(s, indent=1))
         return 0
-    print(f"{s['run']} ({s['kind']}, {s['steps']} steps, {s['wrench_summary']['duration_s']:.1f} s), estimator {estimator}")
+    print(f"{s['run']} ({s['kind']}, {s['steps']} steps, {s['wrench_summary']['duration_s']:.1f} s), estimator {estimator}"
+          + (" + height observer" if observer else ""))
     if not s["pose_available"]:
         print(f"  {s['note']}")
         ws = s["wrench_summary"]
@@ -75,6 +77,10 @@ def main(
         if s["paper_final_angle_deg"] is not None:
             print(f"  paper's final tilt     {s['paper_final_angle_deg']:8.2f}°")
             print(f"  max |difference|       {s['max_abs_difference_deg']:8.2f}°")
+            print(f"  max |diff|, paper lag  {s['max_abs_difference_lagged_deg']:8.2f}°  (ours at t−1 vs the paper's log at t)")
+        print(f"  largest step           {s['max_step_jump_deg']:8.2f}°")
+        if s.get("height_estimate_mm") is not None:
+            print(f"  height observer (mm)   {s['height_estimate_mm']}  (δ, ε, ξ mm, κ mm/N)")
         print(f"  hand rotation          {s['hand_rotation_final_deg']:8.2f}°")
         print(f"  start offset (mm)      {s['start_offset_mm']}")
         print(f"  QP failures            {s['qp_failures']}")
