@@ -15,7 +15,7 @@ cupjax's w-first ``(w, x, y, z)`` (``docs/conventions.md``).
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import NamedTuple
 
@@ -82,19 +82,17 @@ def _reader(paths: Sequence[Path]):
     try:
         r = AnyReader(list(paths))
         r.open()
-    except Exception as e:  # noqa: BLE001 — rosbags raises its own error classes (and struct/Unicode errors)
+    except Exception as e:  # rosbags raises its own error classes (and struct/Unicode errors)
         raise BagError(f"{names}: not a readable ROS 1 bag ({_one_line(e)})") from e
     try:
         yield r
     except ValueError:
         raise
-    except Exception as e:  # noqa: BLE001
+    except Exception as e:
         raise BagError(f"{names}: reading the bag failed ({_one_line(e)}); the file may be truncated") from e
     finally:
-        try:
+        with suppress(Exception):  # closing a damaged reader must not mask the error above
             r.close()
-        except Exception:  # noqa: BLE001
-            pass
 
 
 def _as_paths(path: str | Path | Iterable[str | Path]) -> list[Path]:

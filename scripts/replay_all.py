@@ -2,6 +2,7 @@
 
     python scripts/replay_all.py [--runs ../shared/data/paper-hardware/runs] [--out FILE.md]
                                  [--estimators energy paper fit] [--json FILE.json]
+    python scripts/replay_all.py --results docs/replay_results.md   # against the paper's measured angles
 
 Table 1: per run, the paper's recorded final tilt and, per estimator mode, our final
 tilt and the largest per-step |ours − paper's| (deg).  Table 2: frame/unit evidence read
@@ -92,6 +93,73 @@ def statics_fit(tf, run) -> dict:
             "tau_g_max_Nmm": tg[sel].max() * 1e3, "scale_at_124": float(M @ tg[sel] / (M @ M))}
 
 
+#: what the paper measured by hand (§7.4): the metal block's actual final angle over 10 runs
+#: (deg, mean and standard deviation); the calibration-error runs are not among the bags here
+MEASURED = {"heavy": (62.19, 2.11)}
+GROUPS = [("heavy", "metal block, `heavy_1..11`", lambda n: n.startswith("heavy")),
+          ("contact", "wooden cube, `normal_contact1..6`", lambda n: n.startswith("normal_contact")),
+          ("fast", "wooden cube, fast, `normal_fast_*`", lambda n: n.startswith("normal_fast")),
+          ("largedeform", "wooden cube, large deformation, `normal_largedeform_*`",
+           lambda n: n.startswith("normal_largedeform"))]
+#: the estimators of the results table: (column label, estimation QP mode, height observer)
+VARIANTS = [("energy", "energy", False), ("energy + observer (online, as the controller)", "energy", True),
+            ("fit", "fit", False)]
+
+
+RESULTS_HEADER = """## Replay against the paper's measured angles
+
+Every closed-loop run of `../shared/data/paper-hardware/runs/` through three estimators with one
+set of defaults (no per-run setting): `energy` (the library's estimation QP, as `cupjax replay`),
+`energy + observer` (the controller's online estimator: the same QP with the height observer,
+`cupjax replay --observer`) and `fit` (our reading of the paper's hardware code). "max step": the
+largest change of the estimate between two steps; "max |Δ paper|": the largest |ours − the
+paper's logged estimate| along the run, the log taken one step late (`docs/replay.md` §Timing).
+The truth is the paper's hand measurement (§7.4: metal block, 10 runs); the paper gives none for
+the wooden cube's final angles. Why the estimates end where they do: `docs/replay.md`
+§ "Against the measured angles". Regenerate (about 3 minutes on the shared 2-core x86_64 VM):
+
+    python scripts/replay_all.py --results docs/replay_results.md
+
+"""
+
+
+def results_table(summaries: dict, variants=VARIANTS) -> str:
+    """Markdown for docs/replay_results.md: per run the final estimates and the paper's logged
+    final; per group mean ± sample sd of the finals, against the measured truth where the paper
+    gives one, the largest step-to-step change and the largest |ours − paper's| along the run
+    (the paper's log compared one step late, docs/replay.md §Timing)."""
+    labels = [v[0] for v in variants]
+    head = ("| run | paper's logged final (°) | " + " | ".join(f"{lab}: final (°) / max step (°) / max \\|Δ paper\\| (°)"
+                                                              for lab in labels) + " |")
+    lines = [head, "|" + "---|" * (2 + len(labels))]
+    closed = {n: s for n, s in summaries.items() if s[labels[0]]["pose_available"]}
+    for n, s in closed.items():
+        cells = [f"{s[lab]['estimated_final_angle_deg']:.2f} / {s[lab]['max_step_jump_deg']:.2f} / "
+                 f"{s[lab]['max_abs_difference_lagged_deg']:.2f}" for lab in labels]
+        lines.append(f"| {n} | {s[labels[0]]['paper_final_angle_deg']:.2f} | " + " | ".join(cells) + " |")
+    lines += ["", "| group | runs | measured truth (°) | paper's logged final (°) | "
+              + " | ".join(f"{lab}: final mean ± sd (°), mean − truth, max step, max \\|Δ paper\\|" for lab in labels)
+              + " |", "|" + "---|" * (4 + len(labels))]
+    for key, title, sel in GROUPS:
+        names = [n for n in closed if sel(n)]
+        if not names:
+            continue
+        pap = np.array([closed[n][labels[0]]["paper_final_angle_deg"] for n in names])
+        truth = MEASURED.get(key)
+        cells = []
+        for lab in labels:
+            fin = np.array([closed[n][lab]["estimated_final_angle_deg"] for n in names])
+            jump = max(closed[n][lab]["max_step_jump_deg"] for n in names)
+            dev = max(closed[n][lab]["max_abs_difference_lagged_deg"] for n in names)
+            sd = fin.std(ddof=1) if fin.size > 1 else 0.0
+            bias = f"{fin.mean() - truth[0]:+.2f}" if truth else "–"
+            cells.append(f"{fin.mean():.2f} ± {sd:.2f} (range {fin.min():.2f}–{fin.max():.2f}), {bias}, {jump:.2f}, {dev:.2f}")
+        tr = f"{truth[0]:.2f} ± {truth[1]:.2f}" if truth else "not measured"
+        lines.append(f"| {title} | {len(names)} | {tr} | {pap.mean():.2f} ± {pap.std(ddof=1) if pap.size > 1 else 0:.2f} | "
+                     + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def R_paper_tilt(task, run):
     from cupjax.replay import paper_tilt
 
@@ -108,6 +176,9 @@ def main(argv=None) -> int:
     ap.add_argument("--k", type=int, default=20, help="neighbours of the local cup model (count)")
     ap.add_argument("--out", type=Path, default=None, help="also write the markdown here")
     ap.add_argument("--json", type=Path, default=None, help="also write all summaries as JSON here")
+    ap.add_argument("--results", type=Path, default=None,
+                    help="write the estimator comparison against the paper's measured angles (the table of "
+                         "docs/replay_results.md: energy, energy + height observer, fit) to this markdown file")
     ap.add_argument("--study", action="store_true",
                     help="also compare wrench conventions (sign ±1, moment about the lip or the flange) and the "
                          "start alignment, energy mode, over the closed-loop runs")
@@ -128,6 +199,18 @@ def main(argv=None) -> int:
 
     cup = load_cup(a.calibration, a.k)
     bags = sorted(a.runs.glob("*.bag"))
+    if a.results is not None:
+        res: dict = {}
+        for bag in tqdm(bags, desc="results", unit="run"):
+            tf = load_task_file(a.tasks / task_for(bag.stem))
+            run = load_bag_run(bag, tf)
+            res[bag.stem] = {lab: replay_run(tf, cup, run, estimator=m, observe=o) for lab, m, o in VARIANTS}
+        text = RESULTS_HEADER + results_table(res)
+        print(text)
+        a.results.write_text(text + "\n")
+        if a.json:
+            a.json.write_text(json.dumps(res, indent=1))
+        return 0
     rows, ev, summaries = [], [], {}
     for bag in tqdm(bags, desc="replay", unit="run"):
         tf = load_task_file(a.tasks / task_for(bag.stem))

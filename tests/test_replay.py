@@ -286,6 +286,46 @@ def test_cli_refuses_bad_input(tmp_path, capsys):
     assert out["pose_available"] is False and out["steps"] == 5
 
 
+def test_unreadable_bags_refused_in_one_line(tmp_path, capsys):
+    """A truncated, an empty and a foreign file given as a bag: a ValueError naming the file
+    from the loader, and from the CLI one line on stderr and exit code 2 (no traceback)."""
+    from cupjax.cli import main
+
+    _write_bag(tmp_path / "good.bag", n=20)
+    raw = (tmp_path / "good.bag").read_bytes()
+    (tmp_path / "truncated.bag").write_bytes(raw[: len(raw) // 2])
+    (tmp_path / "empty.bag").write_bytes(b"")
+    good_task = _task_json(tmp_path)
+    (tmp_path / "foreign.bag").write_text(good_task.read_text())  # a JSON file with a .bag name
+    tf = load_task_file(good_task)
+    assert R.load_bag_run(tmp_path / "good.bag", tf).steps == 20
+    for name in ("truncated", "empty", "foreign"):
+        bag = tmp_path / f"{name}.bag"
+        with pytest.raises(ValueError, match="not a readable ROS 1 bag") as ei:
+            R.load_bag_run(bag, tf)
+        assert str(bag) in str(ei.value) and "\n" not in str(ei.value)
+        assert main(["replay", "--task", str(good_task), "--bag", str(bag)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and str(bag) in err and "Traceback" not in err
+
+
+def test_observer_replay_of_a_consistent_tilt():
+    """The controller's online estimator (QP + height observer) on a run whose cup model is exact:
+    the measured contact point is where the estimate puts it, so β̂ stays at zero and the tilt is
+    the truth; the paper-lag comparison and the step jumps are reported."""
+    task = _task()
+    cup = S.LinearCup.default()
+    X_rest = np.asarray(cup.local_fit(jnp.zeros(6))[1])
+    hp, hq, W, op, oq, th = _truth(task, cup, lambda t: X_rest)
+    s = R.replay_run(_TF(task), cup, _run(hp, hq, W, op, oq), estimator="energy", observe=True)
+    assert s["observer"] and s["qp_failures"] == 0
+    assert abs(s["estimated_final_angle_deg"] - np.degrees(th[-1])) < 0.3
+    assert np.max(np.abs(s["height_estimate_mm"])) < 0.05
+    assert s["max_step_jump_deg"] == pytest.approx(1.0, abs=0.3)
+    # ours at t − 1 against a log one step ahead of the truth differs by one step (1°)
+    assert s["max_abs_difference_lagged_deg"] == pytest.approx(1.0, abs=0.3)
+
+
 # ---------------------------------------------------------------------------------------
 # the paper's hardware logs
 
@@ -317,3 +357,49 @@ def test_hardware_open_loop_bag(hardware_dir):
     run = R.load_bag_run(hardware_dir / "runs" / "openloop_0mm_1558820442.bag", tf)
     assert not run.has_pose and run.steps == 51
     assert run.meta["wrench_frame_id"] == "contact_frame"
+
+
+def _replay_group(hardware_dir, names, task_of, **kw):
+    from cupjax.cli.replay import load_cup
+
+    cup = load_cup(hardware_dir / "calibration" / "cup_calibration.json", 20)
+    out = []
+    for n in names:
+        tf = load_task_file(hardware_dir / "tasks" / task_of(n))
+        out.append(R.replay_run(tf, cup, R.load_bag_run(hardware_dir / "runs" / f"{n}.bag", tf), **kw))
+    return out
+
+
+HEAVY = [f"heavy_{i}" for i in range(1, 12)]
+CONTACT = [f"normal_contact{i}" for i in range(1, 7)]
+
+
+@pytest.mark.hardware_data
+def test_hardware_observer_replay_heavy(hardware_dir):
+    """The online estimator (QP + height observer) on the metal block: no QP failure, the paper's
+    logged estimate is below the measured truth (the paper's own finding), and β̂ stays inside the
+    observer's clip (10 mm)."""
+    (s,) = _replay_group(hardware_dir, ["heavy_2"], lambda n: "task_heavy.json", observe=True)
+    assert s["qp_failures"] == 0 and s["observer"]
+    assert s["paper_final_angle_deg"] < 62.19 - 2.11
+    assert np.all(np.abs(s["height_estimate_mm"]) <= 10.0 + 1e-9)
+    assert s["max_abs_difference_lagged_deg"] < 8.0
+
+
+@pytest.mark.hardware_data
+@pytest.mark.xfail(strict=True, reason="issue 17 goal not reached: the default estimator ends the heavy runs at "
+                   "57.67 ± 2.06° (the paper measured 62.19°), its tilt pinned by the cup model's rigid torsion "
+                   "row; see docs/replay.md § Against the measured angles")
+@pytest.mark.parametrize("observe", [False, True], ids=["energy", "energy+observer"])
+def test_hardware_goal_against_the_measured_angles(hardware_dir, observe):
+    """Issue 17's goal, one set of defaults for every run: the 11 metal-block runs end within 1.5° of
+    the measured 62.19° (sd ≤ 2.5°), no step jumps by more than 3°, every step within 8° of the
+    paper's logged estimate; the wooden cube's six contact runs agree within 3°."""
+    heavy = _replay_group(hardware_dir, HEAVY, lambda n: "task_heavy.json", observe=observe)
+    fin = np.array([s["estimated_final_angle_deg"] for s in heavy])
+    assert abs(fin.mean() - 62.19) <= 1.5 and fin.std(ddof=1) <= 2.5
+    assert max(s["max_step_jump_deg"] for s in heavy) <= 3.0
+    assert max(s["max_abs_difference_lagged_deg"] for s in heavy) <= 8.0
+    contact = _replay_group(hardware_dir, CONTACT, lambda n: f"task_{n}.json", observe=observe)
+    cf = np.array([s["estimated_final_angle_deg"] for s in contact])
+    assert cf.max() - cf.min() <= 3.0
