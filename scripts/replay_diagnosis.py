@@ -67,14 +67,18 @@ def main(argv=None) -> int:
     sys.path.insert(0, str(REPO / "scripts"))
     from replay_all import task_for
 
-    from cupjax import CupDataset, LocalLinearCup
-    from cupjax import estimate as E
-    from cupjax import spatial as sp
-    from cupjax import system as S
-    from cupjax.replay import cup_wrench, load_bag_run, paper_tilt, replay_run, replay_scan, start_offset
-    from cupjax.task import load_task_file
+    from cupjax.config import configure
+    from cupjax.core import estimate as E
+    from cupjax.core import spatial as sp
+    from cupjax.core import system as S
+    from cupjax.core.cup import LocalLinearCup
+    from cupjax.core.task import load_task_file
+    from cupjax.experiments.replay import cup_wrench, load_bag_run, paper_tilt, replay_run, replay_scan, start_offset
+    from cupjax.io.datasets import read_paper_json
 
-    ds = CupDataset.from_paper_json(HW / "calibration" / "cup_calibration.json")
+    configure()  # float64 and the compile cache (importing cupjax changes no JAX setting)
+
+    ds = read_paper_json(HW / "calibration" / "cup_calibration.json")
     cup = LocalLinearCup.fit(ds, k=20)
     X, Wd = np.asarray(ds.X), np.asarray(ds.W)
     k_t = float(np.linalg.lstsq(np.c_[X, np.ones(len(X))], Wd[:, 5], rcond=None)[0][5])  # N·m/rad
@@ -194,10 +198,10 @@ def axes_table(hw, cup, task_for, tilted) -> None:
     import jax
     import jax.numpy as jnp
 
-    from cupjax import spatial as sp
-    from cupjax import system as S
-    from cupjax.replay import cup_wrench, load_bag_run, paper_tilt
-    from cupjax.task import load_task_file
+    from cupjax.core import spatial as sp
+    from cupjax.core import system as S
+    from cupjax.core.task import load_task_file
+    from cupjax.experiments.replay import cup_wrench, load_bag_run, paper_tilt
 
     names = [f"heavy_{i}" for i in range(1, 12)] + [f"normal_contact{i}" for i in range(1, 7)]
     runs = []

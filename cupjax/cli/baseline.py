@@ -4,17 +4,19 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated
 
+import jax.numpy as jnp
 import tyro
 
 from cupjax.cli._scenario import Scenario, ScenarioArgs
+from cupjax.experiments.baseline import BaselineWeights, plot_open_loop, run_open_loop
 
 SUMMARY = "open-loop baseline: max-margin wrench plan + cup inversion offline, executed without feedback; angle (deg), forces (N), offline (s)"
 
 
 def main(
-    scenario: Scenario = ScenarioArgs(),
+    scenario: Scenario = ScenarioArgs(),  # noqa: B008  (tyro reads the frozen default's fields)
     settle_steps: Annotated[int, tyro.conf.arg(help="control periods (0.1 s each) the last pose is held after the plan")] = 10,
     s_cap: Annotated[float, tyro.conf.arg(help="robustness margin asked of the plan (N); beyond it the plan minimises the cup's elastic energy")] = 0.25,
     plot: Annotated[Path | None, tyro.conf.arg(help="write a PNG: tilt true/planned per step and the cup wrench per axis (true vs planned)")] = None,
@@ -22,9 +24,7 @@ def main(
 ) -> int:
     """Plan the whole tilt offline (max-margin wrenches + cup inversion), then execute it on the
     MuJoCo plant with no feedback (the paper's §7.4 open-loop baseline)."""
-    import jax.numpy as jnp
 
-    from cupjax.baseline import BaselineWeights, plot_open_loop, run_open_loop
 
     cfg = scenario.config(settle_steps=settle_steps)
     res = run_open_loop(cfg, progress=not json_out, weights=BaselineWeights(s_cap=jnp.asarray(float(s_cap))))

@@ -6,7 +6,19 @@ import json
 from pathlib import Path
 from typing import Annotated, Literal
 
+import numpy as np
 import tyro
+
+from cupjax.core.controller import ControllerParams
+from cupjax.core.plan import TiltPlan
+from cupjax.experiments import sweep as SW
+from cupjax.experiments.config import TiltConfig, height_prior_si, make_task
+from cupjax.experiments.rollout import (
+    default_cup_model,
+    main_job_scenario,
+    make_episode,
+)
+from cupjax.sim.mjx_plant import MjxSolver
 
 SUMMARY = "robustness sweep of closed-loop tilts on the MJX plant (vmap over scenarios); success fraction, scenarios/s"
 
@@ -32,16 +44,16 @@ def main(
     init_height: Annotated[Literal["off", "table", "pad", "observe"] | None, tyro.conf.arg(
         help="controller's height correction (controller.ControllerParams.init_height; heights in m): off (the "
              "paper's method), table / pad (the first wrench's height error), observe (table height and contact "
-             "offset estimated online); default: the main job's (experiment.TiltConfig)")] = None,
+             "offset estimated online); default: the main job's (experiments.config.TiltConfig)")] = None,
     height_prior_mm: Annotated[tuple[float, ...] | None, tyro.conf.arg(
         help="height observer's prior std devs: table height (mm), contact offset (mm), block offset across the "
              "pivot edge (mm), contact compliance (mm/N); fewer values drop the last unknowns (two = the "
-             "two-unknown observer); default: the main job's (experiment.TiltConfig)")] = None,
+             "two-unknown observer); default: the main job's (experiments.config.TiltConfig)")] = None,
     dataset: Annotated[Path | None, tyro.conf.arg(help="cup dataset checkpoint; default: shipped data/cup_dataset, "
                                                        "else a synthetic one from the nominal cup law")] = None,
     cup_coords: Annotated[Literal["conjugate", "physical"] | None, tyro.conf.arg(
         help="wrench coordinates of the cup model's SPD fit (docs/cup_model.md); default: the main job's "
-             "(experiment.TiltConfig: conjugate)")] = None,
+             "(experiments.config.TiltConfig: conjugate)")] = None,
     plant_contact: Annotated[Literal["sticky", "soft"], tyro.conf.arg(
         help="plant's block–table contact: sticky = the main job's (elliptic cones, impratio 10, "
              "solimp 0.99/0.9999/1 mm; pivot creep 0.2 mm over 60°), soft = MuJoCo's pyramidal default (4.7 mm)")] = "sticky",
@@ -55,18 +67,6 @@ def main(
     json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the summary as JSON")] = False,
 ) -> int:
     """Run closed-loop tilts over a grid (or a random set) of plant errors the controller is not told."""
-    import contextlib
-    import sys
-
-    with contextlib.redirect_stdout(sys.stderr):  # mujoco.mjx prints warp import failures on stdout
-        import mujoco.mjx  # noqa: F401
-    import numpy as np
-
-    from cupjax import sweep as SW
-    from cupjax.controller import ControllerParams
-    from cupjax.experiment import TiltConfig, height_prior_si, make_task
-    from cupjax.plan import TiltPlan
-    from cupjax.rollout import default_cup_model, main_job_scenario, make_episode
 
     given = dict(table_offset=(table_offset_mm, 1e-3), pad=(pad_mm, 1e-3), mass_scale=(mass_scale, 1.0),
                  stiffness_scale=(stiffness_scale, 1.0), friction=(friction, 1.0))
@@ -87,7 +87,6 @@ def main(
     hp = TiltConfig().height_prior_mm if height_prior_mm is None else tuple(height_prior_mm)
     params = ControllerParams.make(make_task(base), cup, plan, estimator=estimator, backend=backend,
                                     init_height=init_height, height_prior=height_prior_si(hp))
-    from cupjax.sim.mjx_plant import MjxSolver
 
     solver = MjxSolver(mjx_iterations, mjx_ls_iterations, mjx_tolerance)
     episode = make_episode(base, params=params, settle_steps=settle_steps, solver=solver)
