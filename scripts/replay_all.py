@@ -118,9 +118,10 @@ largest change of the estimate between two steps; "max |Δ paper|": the largest 
 paper's logged estimate| along the run, the log taken one step late (`docs/replay.md` §Timing).
 The truth is the paper's hand measurement (§7.4: metal block, 10 runs); the paper gives none for
 the wooden cube's final angles. Why the estimates end where they do: `docs/replay.md`
-§ "Against the measured angles". Regenerate (about 3 minutes on the shared 2-core x86_64 VM):
+§ "Against the measured angles". Regenerate (about 9 minutes on the shared 2-core x86_64 VM at a load average of ≈ 15):
 
     python scripts/replay_all.py --results docs/replay_results.md
+    python scripts/replay_diagnosis.py --axes >> docs/replay_results.md    # § Diagnosis (≈ 6 minutes)
 
 """
 

@@ -2,7 +2,8 @@
 final tilt each independent channel of information gives (deg), for docs/replay.md
 § "Against the measured angles".
 
-    python scripts/replay_diagnosis.py [--runs heavy_1 heavy_2 ...] [--json FILE]
+    python scripts/replay_diagnosis.py [--runs heavy_1 heavy_2 ...] [--axes] [--json FILE]
+    python scripts/replay_diagnosis.py --axes >> docs/replay_results.md   # its § Diagnosis
 
 Channels (all at the last recorded step, the paper's measured truth for the metal block being
 62.19° ± 2.11°):
@@ -165,12 +166,17 @@ def main(argv=None) -> int:
                      "fit_axes_turned_max_dev_deg": float(np.max(np.abs(np.degrees(trf.tilt[:-1]) - pt[1:]))),
                      "knn_bend_at_rest_deg": bend0})
     G = np.linalg.lstsq(np.c_[X, np.ones(len(X))], Wd, rcond=None)[0]
+    print("\n## Diagnosis\n\nWhich channel of information sets the tilt (`docs/replay.md` § \"Against the measured "
+          "angles\"; columns: the docstring of `scripts/replay_diagnosis.py`). Regenerate:\n\n"
+          "    python scripts/replay_diagnosis.py --axes >> docs/replay_results.md\n")
     print(f"torsion stiffness measured on the calibration (τ_z on X, least squares): {k_t:.4f} N·m/rad; "
           f"shear stiffness f_x/x, f_y/y: {G[0, 0]:.0f}, {G[1, 1]:.0f} N/m")
+    print()
     for r in rows:
-        print(f"{r['run']}: the local model's torsion stiffness (median over the run) "
+        print(f"- {r['run']}: the local model's torsion stiffness (median over the run) "
               f"{r['torsion_stiffness_median_Nm_per_rad']:.3g} N·m/rad; the tilt's component along the cup axis "
               f"{r['twist_component_range'][0]:.3f}–{r['twist_component_range'][1]:.3f}")
+    print()
     print("| run | paper's logged final (°) | `energy` final (°) | twist share of the QP curvature (median) | "
           "`energy`, measured torsion, final (°) | translation only, final (°) | statics only, final (°) | "
           "shear at 62°: geometry / cup model (mm) | `fit`, axes turned: final / max \\|Δ paper\\| (°) | "

@@ -386,9 +386,9 @@ def test_hardware_observer_replay_heavy(hardware_dir):
 
 
 @pytest.mark.hardware_data
-@pytest.mark.xfail(strict=True, reason="issue 17 goal not reached: the default estimator ends the heavy runs at "
-                   "57.67 ± 2.06° (the paper measured 62.19°), its tilt pinned by the cup model's rigid torsion "
-                   "row; see docs/replay.md § Against the measured angles")
+@pytest.mark.xfail(strict=True, reason="issue 17 goal not reached: the heavy runs end at 57.85 ± 2.14° "
+                   "(57.67 ± 1.99° with the observer; the paper measured 62.19°), the tilt pinned by the cup "
+                   "model's rigid torsion row; see docs/replay.md § Against the measured angles")
 @pytest.mark.parametrize("observe", [False, True], ids=["energy", "energy+observer"])
 def test_hardware_goal_against_the_measured_angles(hardware_dir, observe):
     """Issue 17's goal, one set of defaults for every run: the 11 metal-block runs end within 1.5° of

@@ -317,7 +317,7 @@ def replay_scan(task: Task, cup: Any, weights: _E.EstimatorWeights, hand_p, hand
     controller's fault logic; its status is recorded.
 
     observer: None (the bare estimation QP) or :func:`observer_params` — then the step is
-    the controller's online estimator (``controller.init`` / ``controller.step`` items 1–3
+    the controller's online estimator (``core.controller.init`` / ``step`` items 1–3
     and the height observer): β̂ learnt from the first wrench at the initial state and
     after every solved step (``core.observer.height_update``), applied to the table height,
     C' on the object, the estimate and its anchors (``core.observer.apply_height``)."""
