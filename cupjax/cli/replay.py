@@ -49,6 +49,7 @@ def main(
     dataset: Annotated[Path | None, O.arg("dataset", "default: with --bag, calibration/cup_calibration.json of the recordings the bag comes from; with --log, the shipped data/cup_dataset")] = None,
     estimator: O.Estimator = "energy",
     k: O.K = 20,
+    observer: Annotated[bool, tyro.conf.arg(help="run the controller's online estimator: the estimation QP with the height observer (table height, contact offset, offset across the edge, contact compliance; prior 2 mm, 4 mm, 0.5 mm, 0.5 mm/N as `cupjax tilt`)")] = False,
     align_start: Annotated[bool, tyro.conf.arg(help="shift the tool point (mm, tool frame) so the first step's geometric deformation equals the cup model's at the first wrench")] = True,
     per_step: Annotated[bool, tyro.conf.arg(help="include per-step arrays (angles deg, wrench N and N·m, deformation mm and deg)")] = False,
     out: O.Out = None,
@@ -68,7 +69,7 @@ def main(
     if not json_out and run.has_pose:
         print(f"replaying {run.steps} steps of {run.name} (first call compiles the scan, ~20 s)…", file=sys.stderr)
     png = plot if plot is not None else results.path(".png") if results is not None and run.has_pose else None
-    s = replay_run(tf, cup, run, estimator=estimator, align_start=align_start,
+    s = replay_run(tf, cup, run, estimator=estimator, align_start=align_start, observe=observer,
                    per_step=per_step or png is not None)
     if png is not None:
         s["plot"] = str(plot_replay(s, png))
@@ -78,7 +79,8 @@ def main(
     if json_out:
         print(_json.dumps(s, indent=1))
         return O.EXIT_OK
-    print(f"{s['run']} ({s['kind']}, {s['steps']} steps, {s['wrench_summary']['duration_s']:.1f} s), estimator {estimator}")
+    print(f"{s['run']} ({s['kind']}, {s['steps']} steps, {s['wrench_summary']['duration_s']:.1f} s), estimator {estimator}"
+          + (" + height observer" if observer else ""))
     if not s["pose_available"]:
         print(f"  {s['note']}")
         ws = s["wrench_summary"]
@@ -89,6 +91,10 @@ def main(
         if s["paper_final_angle_deg"] is not None:
             print(f"  paper's final tilt     {s['paper_final_angle_deg']:8.2f}°")
             print(f"  max |difference|       {s['max_abs_difference_deg']:8.2f}°")
+            print(f"  max |diff|, paper lag  {s['max_abs_difference_lagged_deg']:8.2f}°  (ours at t−1 vs the paper's log at t)")
+        print(f"  largest step           {s['max_step_jump_deg']:8.2f}°")
+        if s.get("height_estimate_mm") is not None:
+            print(f"  height observer (mm)   {s['height_estimate_mm']}  (δ, ε, ξ mm, κ mm/N)")
         print(f"  hand rotation          {s['hand_rotation_final_deg']:8.2f}°")
         print(f"  start offset (mm)      {s['start_offset_mm']}")
         print(f"  QP failures            {s['qp_failures']}")

@@ -15,13 +15,14 @@ cupjax's w-first ``(w, x, y, z)`` (``docs/conventions.md``).
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 from rosbags.highlevel import AnyReader
 
-__all__ = ["PoseTrack", "WrenchTrack", "read_bag", "read_topic", "list_topics", "pair_by_time"]
+__all__ = ["BagError", "PoseTrack", "WrenchTrack", "read_bag", "read_topic", "list_topics", "pair_by_time"]
 
 POSE_TYPES = {"geometry_msgs/msg/PoseStamped"}
 WRENCH_TYPES = {"geometry_msgs/msg/WrenchStamped"}
@@ -62,9 +63,36 @@ class WrenchTrack(NamedTuple):
         return np.concatenate([self.force, self.torque], axis=-1)
 
 
-def _reader(paths: Sequence[Path]):
+class BagError(ValueError):
+    """A file that is not a readable ROS 1 bag (empty, truncated, or another format); the
+    message is one line and names the file."""
 
-    return AnyReader(list(paths))
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split()) or type(e).__name__
+
+
+@contextmanager
+def _reader(paths: Sequence[Path]):
+    """rosbags' ``AnyReader`` over ``paths``; any failure of the reader itself (empty file,
+    damaged index of a truncated bag, wrong file magic, a message that does not
+    deserialize) becomes a :class:`BagError` naming the file(s)."""
+
+    names = ", ".join(str(p) for p in paths)
+    try:
+        r = AnyReader(list(paths))
+        r.open()
+    except Exception as e:  # rosbags raises its own error classes (and struct/Unicode errors)
+        raise BagError(f"{names}: not a readable ROS 1 bag ({_one_line(e)})") from e
+    try:
+        yield r
+    except ValueError:
+        raise
+    except Exception as e:
+        raise BagError(f"{names}: reading the bag failed ({_one_line(e)}); the file may be truncated") from e
+    finally:
+        with suppress(Exception):  # closing a damaged reader must not mask the error above
+            r.close()
 
 
 def _as_paths(path: str | Path | Iterable[str | Path]) -> list[Path]:
