@@ -71,7 +71,7 @@ class TiltConfig:
         (``cupjax.core.seal_id``, docs/seal.md; never the plant's seal); "paper" (the paper's
         published box, ``cupjax.core.seal.PAPER_BOX``); or "auto" (box for the wooden cube; ring
         for the metal block, which only the ring's push-for-shear allowance can tilt: see
-        docs/results.md §Metal block).
+        docs/results.md, experiment 2).
     seal_data: the collection (CupDataset checkpoint with a slip record) the seal is identified
         from; default: the cup dataset if it records its slips, else the shipped
         ``data/seal_dataset`` (a collection of the same plant with its slips).
