@@ -81,7 +81,7 @@ def test_nominal_run_tracks_the_policy_and_logs(rigs, tmp_path, rate, robot_rate
     assert res.final_state == State.RUNNING and res.fault_counts == {}
     assert res.cycles_run == 300 and res.timing["deadline_misses"] == 0
     a = res.log.arrays()
-    np.testing.assert_allclose(a["cmd_p"], a["policy_p"])  # clean run: the policy's command is what was sent
+    np.testing.assert_allclose(a["cmd_p"], a["policy_p"], atol=1e-12)  # clean run: the policy's command is sent
     # the fake robot follows the references (one EGM cycle behind at most)
     assert np.linalg.norm(rig.fake_robot.pose[0] - a["cmd_p"][-1]) < 2e-3 * 2 * np.pi / 0.4 / robot_rate + 1e-9
     assert res.counters["robot"]["lost"] == 0 and res.counters["sensor"]["lost"] == 0
@@ -608,8 +608,16 @@ def test_slew_limit_follows_a_far_target_at_the_speed_limit_and_still_refuses_na
 
     res = drive(rig, jump, cycles=60, slew_limit=True)
     a = res.log.arrays()
-    x = a["cmd_p"][:, 0] - a["cmd_p"][0, 0] + lim.max_speed_m_s * 0.004
-    np.testing.assert_allclose(x[:10], lim.max_speed_m_s * 0.004 * np.arange(1, 11), atol=1e-12)  # 1 mm per cycle
+    T = 0.004
+    p0 = a["robot_p"][0]
+    x = a["cmd_p"][:, 0] - p0[0]
+    # from rest the speed grows by max_accel · T per cycle: x_k = a T² k (k + 1) / 2 (closed form)
+    k = np.arange(1, 6)
+    np.testing.assert_allclose(x[:5], lim.max_accel_m_s2 * T * T * k * (k + 1) / 2, atol=1e-12)
+    v = np.diff(np.concatenate([[0.0], x[:30]])) / T
+    assert np.all(np.abs(v) <= lim.max_speed_m_s * (1 + 1e-9))
+    assert np.all(np.abs(np.diff(np.concatenate([[0.0], v]))) <= lim.max_accel_m_s2 * T * (1 + 1e-9))
+    assert np.max(x) <= 0.01 + 1e-9 and x[-1] == pytest.approx(0.01, abs=1e-6)  # arrives, no overshoot
     assert res.fault_counts == {"invalid_command": 2} and res.first_fault["invalid_command"] == 30
     assert np.all(np.isfinite(a["cmd_p"])) and res.final_state == State.RUNNING
     without = drive(rigs(), jump, cycles=20)

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cupjax.hw._udp import DatagramQueue, SequenceTracker, seq_delta
+from cupjax.hw._udp import DatagramQueue, SequenceTracker, count_foreign, local_address_towards, resolve_ipv4, seq_delta
 from cupjax.hw.protocols import LinkCounters, RobotState
 
 __all__ = [
@@ -165,7 +165,19 @@ class EGMRobot:
 
     port: the local UDP port the robot controller sends to (its ``UDPUC`` remote
         port; 6510 by default, 0 = ephemeral, for tests).
-    bind_host: local interface to listen on.
+    robot_host: the robot controller's address (IPv4 or name).  Set: only datagrams from
+        it are read, and the socket binds to the interface that routes to it.  None:
+        the first sender is taken as the robot (and the socket listens on ``bind_host``,
+        default all interfaces) — for tests and a trusted network only.
+    robot_port: the controller's source UDP port, if known; None = latch the port of the
+        first accepted datagram.
+    bind_host: local interface to listen on (default: towards ``robot_host``, else 0.0.0.0).
+
+    Peer authentication: datagrams from any other address, or from another port once the
+    peer's port is known, are dropped and counted in ``counters.extra["foreign"]``
+    (``foreign_last`` names the last sender); commands and :meth:`stop` go to the peer only.
+    A genuine restart of the controller's sequence (from the peer) re-synchronises
+    (:class:`~cupjax.hw._udp.SequenceTracker`, ``extra["resync"]``).
 
     :meth:`read` drains all waiting datagrams and returns the newest in-order one;
     duplicates (same ``seqno``), out-of-order (older ``seqno``) and stale (``tm``
@@ -175,13 +187,20 @@ class EGMRobot:
     while the robot is not running, after :meth:`stop`, or for a non-finite pose.
     """
 
-    def __init__(self, port: int = EGM_DEFAULT_PORT, bind_host: str = "0.0.0.0") -> None:
+    def __init__(self, port: int = EGM_DEFAULT_PORT, bind_host: str | None = None, *,
+                 robot_host: str | None = None, robot_port: int | None = None) -> None:
+        self.robot_ip = None if robot_host is None else resolve_ipv4(robot_host, "robot_host")
+        if robot_port is not None and not 0 < int(robot_port) < 65536:
+            raise ValueError(f"robot_port must be a UDP port number (1..65535), got {robot_port}")
+        self.robot_port = None if robot_port is None else int(robot_port)
+        if bind_host is None:
+            bind_host = "0.0.0.0" if self.robot_ip is None else local_address_towards(self.robot_ip)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((bind_host, int(port)))
         self._rx = DatagramQueue(self.sock)
         self.peer: tuple[str, int] | None = None
         self.counters = LinkCounters()
-        self.counters.extra.update(stale=0, sent=0, refused=0)
+        self.counters.extra.update(stale=0, sent=0, refused=0, foreign=0)
         self._seq = SequenceTracker(self.counters)
         self._last_tm: int | None = None
         self._last: EgmFeedback | None = None
@@ -213,6 +232,9 @@ class EGMRobot:
         c = self.counters
         best = None
         for buf, addr, _t in self._rx.pop_all():
+            if not self._from_peer(addr):
+                count_foreign(c, addr)
+                continue
             try:
                 fb = decode_feedback(buf)
             except ValueError:
@@ -222,13 +244,21 @@ class EGMRobot:
             if not self._seq.accept(fb.seq, stale=stale):  # duplicate, out of order, or robot clock stuck
                 continue
             self._last_tm = fb.tm_ms
-            self.peer = addr
+            self.peer = (addr[0], addr[1])  # latched: later datagrams must come from here
             best = fb
         if best is None:
             return None
         self._last = best
         return RobotState(best.pose_p, best.pose_q, stamp=best.tm_ms / 1000.0, seq=best.seq,
                           running=best.motors_on and best.rapid_running)
+
+    def _from_peer(self, addr) -> bool:
+        """Whether a datagram from ``addr`` may be the robot (see the class doc)."""
+        if self.peer is not None:
+            return (addr[0], addr[1]) == self.peer
+        if self.robot_ip is not None and addr[0] != self.robot_ip:
+            return False
+        return self.robot_port is None or addr[1] == self.robot_port
 
     def command(self, pose_p: np.ndarray, pose_q: np.ndarray) -> bool:
         """Send a flange pose reference (m, w-first quaternion); False if refused or not sent."""

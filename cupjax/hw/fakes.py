@@ -502,18 +502,34 @@ class PlantArm:
 
 
 class FakeVacuum:
-    """In-process vacuum sensor: ``sealed`` / ``pressure_pa`` attributes, or ``vacuum_fn(t)``."""
+    """In-process vacuum sensor: ``sealed`` / ``pressure_pa`` attributes.
 
-    def __init__(self, pressure_pa: float = 60_000.0, sealed: bool = True) -> None:
+    Its stamp is its own clock (``advance(dt)``, lock-step) or, with ``realtime=True``,
+    ``time.monotonic()``.  Faults: ``mute`` (``read`` returns None: a dead sensor),
+    ``freeze`` (the stamp stops advancing: a stale sample)."""
+
+    def __init__(self, pressure_pa: float = 60_000.0, sealed: bool = True, realtime: bool = False) -> None:
         self.pressure_pa = float(pressure_pa)
         self.sealed = bool(sealed)
+        self.realtime = bool(realtime)
+        self.mute = False
+        self.freeze = False
         self.t = 0.0
+        self._frozen_t: float | None = None
 
     def advance(self, dt: float) -> None:
         self.t += dt
 
-    def read(self) -> VacuumSample:
-        return VacuumSample(self.pressure_pa, self.sealed, self.t)
+    def read(self) -> VacuumSample | None:
+        if self.mute:
+            return None
+        t = time.monotonic() if self.realtime else self.t
+        if self.freeze:
+            self._frozen_t = t if self._frozen_t is None else self._frozen_t
+            t = self._frozen_t
+        else:
+            self._frozen_t = None
+        return VacuumSample(self.pressure_pa, self.sealed, t)
 
 
 class LoopbackRig:
@@ -551,7 +567,7 @@ class LoopbackRig:
                                      pose_source=lambda: self.fake_robot.pose, faults=sensor_faults, seed=seed + 1)
         host, port = self.fake_sensor.address
         self.sensor = NetFT(host, port, bind_host="127.0.0.1", **(netft_kwargs or {}))
-        self.vacuum = self.arm if self.arm is not None else FakeVacuum()
+        self.vacuum = self.arm if self.arm is not None else FakeVacuum(realtime=not lockstep)
         self._sent_refs = 0
         self.sensor.start()
         if lockstep:
@@ -683,7 +699,7 @@ class FakeProcess:
         self.start_p, self.start_q = np.asarray(sp, float), np.asarray(sq, float)
         self.sensor = NetFT(host, port, bind_host="127.0.0.1", **(netft_kwargs or {}))
         self.sensor.start()
-        self.vacuum = _SharedVacuum(*vac) if vac is not None else FakeVacuum()
+        self.vacuum = _SharedVacuum(*vac) if vac is not None else FakeVacuum(realtime=True)
         if vac is not None:
             vac[0].value = 1.0  # until the first relayed reading: sealed, unknown pressure
         self.final_truth: dict | None = None

@@ -44,10 +44,12 @@ from cupjax.hw.safety import (
     SafetyLimits,
     SafetyMonitor,
     State,
+    limit_accel,
     limit_step,
     quat_angle,
     validate_command,
 )
+from cupjax.hw.seal_watch import SealWatch
 
 __all__ = [
     "PolicyOutput",
@@ -61,6 +63,7 @@ __all__ = [
     "make_hold_policy",
     "circle_policy",
     "JaxCompileCounter",
+    "StopRequest",
 ]
 
 
@@ -215,6 +218,114 @@ class JaxCompileCounter:
             pass
 
 
+class StopRequest:
+    """An external stop request for :func:`run_loop` (``stop=...``): thread- and signal-safe.
+
+    :meth:`request_stop` (any thread, a signal handler), a ``stop_file`` that appears
+    (polled at most every ``poll_s`` s of wall time), or SIGINT / SIGTERM while
+    :meth:`signals` is active end the loop through the ``stop_requested`` fault: the last
+    safe command is sent once more and ``robot.stop()`` is called, as for any STOP (a
+    BACKOFF retreat in progress completes first); the run log is the loop's usual result.
+    """
+
+    def __init__(self, stop_file=None, poll_s: float = 0.05) -> None:
+        self._ev = threading.Event()
+        self.reason: str | None = None
+        self.stop_file = None if stop_file is None else str(stop_file)
+        self.poll_s = float(poll_s)
+        self._next_poll = 0.0
+
+    def request_stop(self, reason: str = "request_stop()") -> None:
+        if not self._ev.is_set():
+            self.reason = reason
+            self._ev.set()
+
+    def is_set(self) -> bool:
+        if not self._ev.is_set() and self.stop_file is not None:
+            t = time.monotonic()
+            if t >= self._next_poll:
+                self._next_poll = t + self.poll_s
+                import os
+
+                if os.path.exists(self.stop_file):
+                    self.request_stop(f"stop file {self.stop_file}")
+        return self._ev.is_set()
+
+    def signals(self):
+        """Context manager: SIGINT and SIGTERM request the stop (main thread only); restored on exit."""
+        import contextlib
+        import signal
+
+        @contextlib.contextmanager
+        def cm():
+            if threading.current_thread() is not threading.main_thread():
+                yield self
+                return
+            saved = {}
+
+            def handler(signum, frame):
+                self.request_stop(signal.Signals(signum).name)
+
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                saved[sig] = signal.signal(sig, handler)
+            try:
+                yield self
+            finally:
+                for sig, h in saved.items():
+                    signal.signal(sig, h)
+
+        return cm()
+
+
+class _Watchdog:
+    """While the policy runs past ``deadline`` (s, monotonic), re-send the hold command every
+    period from a helper thread (the robot keeps getting a reference: the last safe pose)."""
+
+    def __init__(self, robot, lock: threading.Lock, period: float) -> None:
+        self.robot, self.lock, self.period = robot, lock, float(period)
+        self.sends = 0
+        self._armed: tuple[float, np.ndarray, np.ndarray] | None = None
+        self._cv = threading.Condition()
+        self._quit = False
+        self._t = threading.Thread(target=self._run, daemon=True, name="cupjax-loop-watchdog")
+        self._t.start()
+
+    def arm(self, deadline: float, p, q) -> None:
+        with self._cv:
+            self._armed = (float(deadline), np.asarray(p, float).copy(), np.asarray(q, float).copy())
+            self._cv.notify()
+
+    def disarm(self) -> None:
+        with self._cv:
+            self._armed = None
+
+    def close(self) -> None:
+        with self._cv:
+            self._quit = True
+            self._cv.notify()
+        self._t.join(timeout=1.0)
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while not self._quit and self._armed is None:
+                    self._cv.wait()
+                if self._quit:
+                    return
+                deadline, p, q = self._armed
+                left = deadline - time.monotonic()
+                if left > 0:
+                    self._cv.wait(left)
+                    continue
+                self._armed = (deadline + self.period, p, q)
+            with self.lock:
+                try:
+                    self.robot.command(p, q)
+                    self.sends += 1
+                except Exception:  # noqa: BLE001 - the loop reports robot faults
+                    pass
+
+
 @dataclass(frozen=True)
 class LoopConfig:
     """Loop settings.
@@ -235,6 +346,9 @@ class LoopConfig:
         collector for the run (reference counting still frees memory); restored after.
         A full collection over the heap of a JAX + MuJoCo process takes ~0.35 s, which
         is 90 missed cycles at 250 Hz (measured with the tilt policy: docs/hardware.md).
+    watchdog_periods: real clock only: when the policy call has not returned this many
+        periods after its cycle's deadline, a helper thread re-sends the last safe command
+        every period until it returns (``LoopResult.watchdog_sends``); None = no watchdog.
     """
 
     rate_hz: float = 250.0
@@ -244,6 +358,7 @@ class LoopConfig:
     start_timeout_s: float = 2.0
     slew_limit: bool = False
     pause_gc: bool = True
+    watchdog_periods: float | None = 2.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
@@ -282,9 +397,11 @@ class LoopResult:
     modes: dict
     log: RunLog
     counters_run: dict = field(default_factory=dict)
+    watchdog_sends: int = 0
 
     def summary(self) -> dict:
         return {
+            "watchdog_sends": self.watchdog_sends,
             "counters_run": self.counters_run,
             "final_state": self.final_state.name,
             "stop_reason": self.stop_reason,
@@ -352,6 +469,7 @@ def run_loop(
     compile_count: Callable[[], int] | None = None,
     on_cycle: Callable[[int], None] | None = None,
     progress: Callable[[int], None] | None = None,
+    stop: "StopRequest | threading.Event | None" = None,
 ) -> LoopResult:
     """Run the fixed-rate loop until ``config.cycles`` scheduled cycles passed or STOP.
 
@@ -365,6 +483,11 @@ def run_loop(
         is used too.  An increase after ``warmup_cycles`` is the ``recompiled`` fault.
     on_cycle: called with k at the start of every executed cycle (fault injection, tests).
     progress: called with the number of cycles advanced (progress bars).
+    stop: a :class:`StopRequest` (or anything with ``is_set()``, e.g. a ``threading.Event``):
+        once set, the run ends through the ``stop_requested`` STOP.
+
+    Any exception escaping the loop (a KeyboardInterrupt, a driver error) calls
+    ``robot.stop()`` before it propagates.
     """
     cfg = config or LoopConfig()
     clock = clock or RealClock()
@@ -379,7 +502,13 @@ def run_loop(
         gc.disable()
     clock.begin()
     try:
-        return _run(robot, sensor, policy, vacuum, cfg, clock, plant, compile_count, on_cycle, progress)
+        return _run(robot, sensor, policy, vacuum, cfg, clock, plant, compile_count, on_cycle, progress, stop)
+    except BaseException:
+        try:
+            robot.stop()
+        except Exception:  # noqa: BLE001 - keep the original exception
+            pass
+        raise
     finally:
         clock.end()
         if cfg.pause_gc:
@@ -388,7 +517,29 @@ def run_loop(
                 gc.enable()
 
 
-def _run(robot, sensor, policy, vacuum, cfg, clock, plant, compile_count, on_cycle, progress) -> LoopResult:
+def _resyncs(obj) -> int:
+    c = getattr(obj, "counters", None)
+    extra = getattr(c, "extra", None) or {}
+    return int(extra.get("resync", 0))
+
+
+def _run(robot, sensor, policy, vacuum, cfg, clock, plant, compile_count, on_cycle, progress, stop) -> LoopResult:
+    lim = cfg.limits
+    T = cfg.period
+    lock = threading.Lock()
+    wd = None
+    if not clock.simulated and cfg.watchdog_periods is not None:
+        wd = _Watchdog(robot, lock, T)
+    try:
+        return _run_cycles(robot, sensor, policy, vacuum, cfg, clock, plant, compile_count, on_cycle, progress, stop,
+                           lock, wd)
+    finally:
+        if wd is not None:
+            wd.close()
+
+
+def _run_cycles(robot, sensor, policy, vacuum, cfg, clock, plant, compile_count, on_cycle, progress, stop, lock,
+                wd) -> LoopResult:
     lim = cfg.limits
     T = cfg.period
     log = RunLog(capacity=(cfg.cycles or 4096) + 1)
@@ -407,6 +558,12 @@ def _run(robot, sensor, policy, vacuum, cfg, clock, plant, compile_count, on_cyc
     wrench_last: WrenchSample | None = None
     wrench_gap = 0
     vac_last: VacuumSample | None = None
+    vac_gap = 0
+    watch = None
+    if lim.wrench_seal_check == "on" or (lim.wrench_seal_check == "auto" and vacuum is None):
+        watch = SealWatch(lim.seal_watch)
+    resync_r, resync_s = _resyncs(robot), _resyncs(sensor)
+    tgt_prev, tgt_v = None, np.zeros(3)  # the policy's last position target (m) and its velocity (m/s)
     sent_p, sent_q = None, None
     compiles0: int | None = None
     modes: dict[str, int] = {}
@@ -436,11 +593,20 @@ def _run(robot, sensor, policy, vacuum, cfg, clock, plant, compile_count, on_cyc
             on_cycle(k)
         wall0 = time.perf_counter()
         i = log.row()
+        if stop is not None and mon.state != State.BACKOFF and stop.is_set():
+            mon.fault("stop_requested", k)
+            mon.stop_reason = f"stop_requested: {getattr(stop, 'reason', None) or 'stop event set'}"
         # ---------------- robot feedback
-        rs = robot.read()
+        with lock:
+            rs = robot.read()
         fresh_robot = False
         if rs is not None:
-            if rs.seq <= robot_last.seq and cycles_run > 0:
+            n_rs = _resyncs(robot)
+            if n_rs != resync_r:  # the driver adopted a restarted sequence: start over from it
+                resync_r = n_rs
+                mon.fault("link_resync", k)
+                robot_last = rs
+            elif rs.seq <= robot_last.seq and cycles_run > 0:
                 mon.fault("robot_stale", k)
             else:
                 robot_last, fresh_robot = rs, True
@@ -458,6 +624,10 @@ def _run(robot, sensor, policy, vacuum, cfg, clock, plant, compile_count, on_cyc
         # ---------------- wrench
         ws_in = sensor.read() if sensor is not None else None
         ws = None
+        if ws_in is not None and _resyncs(sensor) != resync_s:
+            resync_s = _resyncs(sensor)
+            mon.fault("link_resync", k)
+            wrench_last = None  # the new sequence starts over
         if ws_in is not None:
             w = np.asarray(ws_in.wrench, dtype=np.float64)
             if w.shape != (6,) or not np.all(np.isfinite(w)):
@@ -473,27 +643,40 @@ def _run(robot, sensor, policy, vacuum, cfg, clock, plant, compile_count, on_cyc
                 wrench_last = ws_in
                 if np.linalg.norm(w[:3]) > lim.max_force_n or np.linalg.norm(w[3:]) > lim.max_torque_nm:
                     mon.fault("overforce", k)
+                if watch is not None and watch.update(ws_in.stamp, w):
+                    mon.fault("seal_lost_wrench", k)
         if sensor is not None:
             wrench_gap = 0 if ws is not None else wrench_gap + 1
             if wrench_gap > lim.wrench_gap_cycles:
                 mon.fault("wrench_dropout", k)
         # ---------------- vacuum
         vs = vacuum.read() if vacuum is not None else None
+        if vs is not None and vac_last is not None and not (vs.stamp > vac_last.stamp):
+            vs = None  # stale: not newer than the last sample
         if vs is not None:
             vac_last = vs
             low = lim.seal_min_pressure_pa is not None and not (vs.pressure_pa >= lim.seal_min_pressure_pa)
             if not vs.sealed or low:
                 mon.fault("seal_lost", k)
+        if vacuum is not None:  # a missing or stale sample is never "sealed"
+            vac_gap = 0 if vs is not None else vac_gap + 1
+            if vac_gap > lim.vacuum_gap_cycles or vac_last is None:
+                mon.fault("vacuum_dropout", k)
         # ---------------- policy
         out = None
         valid = False
         if mon.state in (State.RUNNING, State.HOLD):
+            if wd is not None:  # hold command from a helper thread if the policy overruns
+                wd.arm(t0 + (k + 1 + cfg.watchdog_periods) * T - clock.now() + time.monotonic(), mon.last_p, mon.last_q)
             try:
                 out = policy(robot_last, ws, vs, now - t0)
             except Exception as e:  # noqa: BLE001 - any policy failure is a STOP
                 mon.fault("policy_exception", k)
                 mon.stop_reason = f"policy_exception: {type(e).__name__}: {e}"
                 out = None
+            finally:
+                if wd is not None:
+                    wd.disarm()
             if out is not None:
                 modes[out.mode] = modes.get(out.mode, 0) + 1
                 c = compile_count() if compile_count is not None else out.info.get("compiles")
@@ -507,20 +690,30 @@ def _run(robot, sensor, policy, vacuum, cfg, clock, plant, compile_count, on_cyc
                 dt_send = T * (1 + min(skipped, lim.max_skip_cycles))
                 if not out.ok:
                     mon.fault("policy_not_ok", k)
-                elif validate_command(out.pose_p, out.pose_q, mon.last_p, mon.last_q, lim, dt_send,
-                                      check_step=not cfg.slew_limit) is not None:
+                # the step check compares the policy's target with its previous valid one (the sent
+                # command is shaped and may lag it); the box, finiteness and unit norm are absolute
+                elif validate_command(out.pose_p, out.pose_q, mon.last_p if tgt_prev is None else tgt_prev,
+                                      mon.last_q, lim, dt_send, check_step=not cfg.slew_limit) is not None:
                     mon.fault("invalid_command", k)
                 else:
                     valid = True
+                    p_out = np.asarray(out.pose_p, dtype=np.float64)
+                    tgt_v = np.zeros(3) if tgt_prev is None else (p_out - tgt_prev) / dt_send
+                    tgt_prev = p_out.copy()
             if valid and mon.clean:
                 acc_p, acc_q = out.pose_p, out.pose_q
-                if cfg.slew_limit:
-                    acc_p, acc_q = limit_step(acc_p, acc_q / np.linalg.norm(acc_q), mon.last_p, mon.last_q,
-                                              lim.max_speed_m_s * dt_send, lim.max_rot_speed_rad_s * dt_send)
-                mon.accept(acc_p, acc_q)
+                if cfg.slew_limit:  # rotation: followed at the rotational speed limit
+                    _, acc_q = limit_step(acc_p, acc_q / np.linalg.norm(acc_q), mon.last_p, mon.last_q,
+                                          lim.max_speed_m_s * dt_send, lim.max_rot_speed_rad_s * dt_send)
+                # translation: shaped to the speed and acceleration (and jerk) limits, both modes
+                acc_p, _ = limit_accel(acc_p, mon.last_p, mon.last_v, dt_send, lim.max_speed_m_s,
+                                       lim.max_accel_m_s2, target_v=tgt_v, last_a=mon.last_a,
+                                       max_jerk=lim.max_jerk_m_s3)
+                mon.accept(acc_p, acc_q, dt_send)
         # ---------------- command
         cmd_p, cmd_q = mon.command(k)
-        sent = bool(robot.command(cmd_p, cmd_q))
+        with lock:
+            sent = bool(robot.command(cmd_p, cmd_q))
         if mon.state != State.STOP:
             mon.note_refused(not sent, k)
         if sent:
@@ -553,7 +746,8 @@ def _run(robot, sensor, policy, vacuum, cfg, clock, plant, compile_count, on_cyc
         if progress is not None:
             progress(1 + skipped)
         if mon.state == State.STOP:
-            robot.stop()
+            with lock:
+                robot.stop()
             break
         # ---------------- wait for the next period
         k += 1
@@ -578,6 +772,7 @@ def _run(robot, sensor, policy, vacuum, cfg, clock, plant, compile_count, on_cyc
         modes=modes,
         log=log,
         counters_run={link: _counter_delta(counters[link], counters0[link]) for link in counters},
+        watchdog_sends=0 if wd is None else wd.sends,
     )
 
 

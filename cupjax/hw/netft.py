@@ -45,11 +45,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cupjax.hw._udp import DatagramQueue, SequenceTracker
+from cupjax.hw._udp import DatagramQueue, SequenceTracker, count_foreign, local_address_towards, resolve_ipv4
 from cupjax.hw.protocols import LinkCounters, WrenchSample
 
 __all__ = [
     "RDT_PORT",
+    "MINI40_SI_40_2_FORCE_N",
+    "MINI40_SI_40_2_TORQUE_NM",
     "RDT_HEADER",
     "RDT_RECORD_SIZE",
     "CMD_STOP",
@@ -65,6 +67,13 @@ __all__ = [
     "NetFT",
     "TareRefused",
 ]
+
+#: Rated (calibrated) range of the paper's sensor, an ATI Mini40 with calibration SI-40-2:
+#: |Fx|, |Fy| ≤ 40 N, |Fz| ≤ 120 N, |Tx|, |Ty|, |Tz| ≤ 2 N·m (ATI's Mini40 specification;
+#: the same ranges as the simulated sensor, ``cupjax.sim.sensor.SATURATION``).  ``cupjax run
+#: --sensor netft`` passes them to :class:`NetFT` unless told otherwise.
+MINI40_SI_40_2_FORCE_N = (40.0, 40.0, 120.0)
+MINI40_SI_40_2_TORQUE_NM = (2.0, 2.0, 2.0)
 
 RDT_PORT = 49152
 RDT_HEADER = 0x1234
@@ -150,7 +159,13 @@ class NetFT:
         passed through in ``WrenchSample.status``.
     tare_max_force_n, tare_max_torque_nm: :meth:`tare` refuses (TareRefused) when
         the unbiased reading exceeds these norms (N, N·m): something is touching.
-    bind_host: local address to bind (default all interfaces, ephemeral port).
+    bind_host: local address to bind (default: the interface that routes to ``host``;
+        ephemeral port).
+
+    Peer authentication: only records from the sensor's address and port
+    (``host``, ``port``, resolved once) are read; any other datagram is dropped and
+    counted in ``counters.extra["foreign"]`` (``foreign_last`` names the sender).  A
+    sensor that restarts its ``rdt_sequence`` is re-synchronised (``extra["resync"]``).
 
     ``stamp`` of a sample is the host's ``time.monotonic()`` at reception (s): RDT
     records carry no time; ``ft_sequence`` is kept in ``counters.extra``.
@@ -169,14 +184,16 @@ class NetFT:
         saturation_status_mask: int = 0,
         tare_max_force_n: float = 5.0,
         tare_max_torque_nm: float = 0.5,
-        bind_host: str = "0.0.0.0",
+        bind_host: str | None = None,
         buffered: bool = False,
     ) -> None:
         if not (np.isfinite(counts_per_force) and counts_per_force > 0):
             raise ValueError(f"counts_per_force must be a positive finite number (counts/N), got {counts_per_force}")
         if not (np.isfinite(counts_per_torque) and counts_per_torque > 0):
             raise ValueError(f"counts_per_torque must be a positive finite number (counts/N·m), got {counts_per_torque}")
-        self.address = (host, int(port))
+        if not 0 < int(port) < 65536:
+            raise ValueError(f"Net F/T port must be a UDP port number (1..65535), got {port}")
+        self.address = (resolve_ipv4(host, "Net F/T host"), int(port))
         self.scale = np.array([1.0 / counts_per_force] * 3 + [1.0 / counts_per_torque] * 3)
         try:
             rated = np.concatenate([np.broadcast_to(np.asarray(rated_force_n, float), (3,)),
@@ -192,11 +209,11 @@ class NetFT:
         self.adjoint = _sensor_to_flange(sensor_in_flange)
         self.bias = np.zeros(6)
         self.counters = LinkCounters()
-        self.counters.extra.update(status_errors=0, saturated=0, ft_sequence=0)
+        self.counters.extra.update(status_errors=0, saturated=0, ft_sequence=0, foreign=0)
         self._seq = SequenceTracker(self.counters)
         self._latest_raw: np.ndarray | None = None
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind((bind_host, 0))
+        self.sock.bind((local_address_towards(self.address[0]) if bind_host is None else bind_host, 0))
         self._rx = DatagramQueue(self.sock)
         self._buffered = bool(buffered)
         self.streaming = False
@@ -239,7 +256,10 @@ class NetFT:
         """Newest valid record since the last call as a flange-frame wrench (N, N·m), else None."""
         best: tuple[RdtRecord, float] | None = None
         c = self.counters
-        for buf, _addr, t in self._rx.pop_all():
+        for buf, addr, t in self._rx.pop_all():
+            if (addr[0], addr[1]) != self.address:
+                count_foreign(c, addr)
+                continue
             try:
                 recs = unpack_records(buf)
             except ValueError:

@@ -28,8 +28,10 @@ from enum import IntEnum
 
 import numpy as np
 
+from cupjax.hw.seal_watch import SealWatchConfig
+
 __all__ = ["State", "FAULTS", "FAULT_CODES", "SafetyLimits", "SafetyMonitor", "validate_command", "quat_angle",
-           "tool_axis", "slerp_limited", "limit_step"]
+           "tool_axis", "slerp_limited", "limit_step", "limit_accel", "workspace_for_task"]
 
 
 class State(IntEnum):
@@ -54,8 +56,12 @@ FAULTS: dict[str, tuple[State, str]] = {
     "tracking_error": (State.STOP, "measured pose further than max_tracking_error_m/_rad from the last command"),
     "policy_not_ok": (State.HOLD, "policy returned ok=False (infeasible or unconverged QP)"),
     "policy_exception": (State.STOP, "policy raised an exception"),
-    "invalid_command": (State.HOLD, "command not finite, quaternion not unit, outside the workspace box, or a step over the per-cycle limits"),
+    "invalid_command": (State.HOLD, "command not finite, quaternion not unit, outside the workspace box, or a step over the per-cycle speed / acceleration / jerk limits"),
     "seal_lost": (State.BACKOFF, "vacuum sensor reports no seal (or pressure below seal_min_pressure_pa)"),
+    "seal_lost_wrench": (State.BACKOFF, "the cup's axial pull collapsed (cupjax.hw.seal_watch: F_z dropped by ≥ seal_watch.drop_n within window_s, for confirm_s)"),
+    "vacuum_dropout": (State.HOLD, "vacuum sensor configured but no new (newer-stamped) sample for more than vacuum_gap_cycles cycles: never taken as sealed"),
+    "link_resync": (State.HOLD, "a driver re-synchronised to a peer that restarted its sequence (one cycle held, then the new sequence is used)"),
+    "stop_requested": (State.STOP, "SIGINT / SIGTERM, StopRequest.request_stop() or the stop file (a BACKOFF retreat in progress completes first)"),
     "recompiled": (State.STOP, "the compile counter increased after warm-up"),
     "clock_backwards": (State.STOP, "the loop clock went backwards"),
     "clock_jump": (State.HOLD, "the loop woke more than max_skip_cycles periods late (cycles are skipped, never burst)"),
@@ -82,9 +88,20 @@ class SafetyLimits:
     backoff_distance_m, backoff_speed_m_s: seal-loss retreat along −z of the flange.
     seal_min_pressure_pa: if set, vacuum below this gauge pressure (Pa) = seal lost.
     max_skip_cycles: a wake-up later than this many periods is a clock fault.
+    max_accel_m_s2: commanded translational acceleration limit (m/s²): the change of the
+        commanded velocity between two sent commands (policy commands; HOLD and STOP re-send
+        the last safe pose, an immediate stop).  With the loop's slew limit the command is
+        shaped to it (braking included); without, a command over it is refused.
+    max_jerk_m_s3: commanded translational jerk limit (m/s³) or None (off): a command whose
+        acceleration changes by more than ``max_jerk_m_s3 · T`` is refused (checked, not shaped).
+    vacuum_gap_cycles: cycles without a new vacuum sample tolerated when a vacuum sensor is
+        configured (a missing or stale sample is never "sealed").
+    wrench_seal_check: the wrench-only seal-loss detector (``cupjax.hw.seal_watch``): "auto"
+        (on when the loop has no vacuum sensor), "on", "off".
+    seal_watch: its settings (``SealWatchConfig``: drop N, window s, confirm s).
     """
 
-    workspace_lo: tuple[float, float, float] = (-1.0, -1.0, -0.2)
+    workspace_lo: tuple[float, float, float] = (-1.0, -1.0, -0.005)
     workspace_hi: tuple[float, float, float] = (1.0, 1.0, 1.5)
     max_speed_m_s: float = 0.25
     max_rot_speed_rad_s: float = 1.5
@@ -101,19 +118,31 @@ class SafetyLimits:
     backoff_speed_m_s: float = 0.05
     seal_min_pressure_pa: float | None = None
     max_skip_cycles: int = 5
+    max_accel_m_s2: float = 2.5
+    max_jerk_m_s3: float | None = None
+    vacuum_gap_cycles: int = 3
+    wrench_seal_check: str = "auto"
+    seal_watch: SealWatchConfig = field(default_factory=SealWatchConfig)
 
     def __post_init__(self) -> None:
         lo, hi = np.asarray(self.workspace_lo, float), np.asarray(self.workspace_hi, float)
         if lo.shape != (3,) or hi.shape != (3,) or np.any(lo >= hi):
             raise ValueError(f"workspace box must satisfy lo < hi on each axis (m), got {self.workspace_lo} / {self.workspace_hi}")
-        for name in ("max_speed_m_s", "max_rot_speed_rad_s", "max_force_n", "max_torque_nm",
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            raise ValueError(f"workspace box must be finite (m), got {self.workspace_lo} / {self.workspace_hi}")
+        if self.wrench_seal_check not in ("auto", "on", "off"):
+            raise ValueError(f"wrench_seal_check must be 'auto', 'on' or 'off', got {self.wrench_seal_check!r}")
+        if self.max_jerk_m_s3 is not None and not (np.isfinite(self.max_jerk_m_s3) and self.max_jerk_m_s3 > 0):
+            raise ValueError(f"SafetyLimits.max_jerk_m_s3 must be positive (m/s³) or None, got {self.max_jerk_m_s3}")
+        for name in ("max_speed_m_s", "max_rot_speed_rad_s", "max_force_n", "max_torque_nm", "max_accel_m_s2",
                      "backoff_speed_m_s", "max_tracking_error_m", "max_tracking_error_rad"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"SafetyLimits.{name} must be positive and finite, got {v}")
         if self.backoff_distance_m < 0:
             raise ValueError(f"backoff_distance_m must be ≥ 0 (m), got {self.backoff_distance_m}")
-        for name in ("wrench_gap_cycles", "robot_gap_cycles", "hold_max_cycles", "refuse_max_cycles", "max_skip_cycles"):
+        for name in ("wrench_gap_cycles", "robot_gap_cycles", "hold_max_cycles", "refuse_max_cycles", "max_skip_cycles",
+                     "vacuum_gap_cycles"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"SafetyLimits.{name} must be ≥ 0 cycles")
 
@@ -168,12 +197,74 @@ def limit_step(p, q, last_p, last_q, max_step_m: float, max_angle_rad: float) ->
     return p, slerp_limited(np.asarray(last_q, dtype=np.float64), np.asarray(q, dtype=np.float64), max_angle_rad)
 
 
-def validate_command(p, q, last_p, last_q, limits: SafetyLimits, period: float, check_step: bool = True) -> str | None:
+#: how far below the task's table top (z = 0 of the task frame) the flange may be commanded (m)
+TABLE_MARGIN_M = 0.005
+
+
+def workspace_for_task(table_z: float = 0.0, margin_m: float = TABLE_MARGIN_M, lo_xy=(-1.0, -1.0),
+                       hi=(1.0, 1.0, 1.5)) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """The workspace box of a task (task frame, m): nothing below the table top ``table_z``
+    minus ``margin_m``; ``lo_xy`` / ``hi`` bound the rest.  ValueError for an empty box."""
+    if not (np.isfinite(margin_m) and margin_m >= 0):
+        raise ValueError(f"table margin must be ≥ 0 (m), got {margin_m}")
+    lo = (float(lo_xy[0]), float(lo_xy[1]), float(table_z) - float(margin_m))
+    hi = tuple(float(x) for x in hi)
+    if not all(a < b for a, b in zip(lo, hi)):
+        raise ValueError(f"workspace box must satisfy lo < hi on each axis (m), got {lo} / {hi}")
+    return lo, hi  # type: ignore[return-value]
+
+
+def limit_accel(p, last_p, last_v, dt: float, max_speed: float, max_accel: float, target_v=None,
+                last_a=None, max_jerk: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Position reached in ``dt`` (s) from ``last_p`` (m) moving at ``last_v`` (m/s) towards the
+    target ``p`` (m) moving at ``target_v`` (m/s, default 0); returns ``(p_new, v_new)``.
+
+    Desired velocity: ``target_v`` plus a correction towards the residual error ``r = p −
+    (last_p + target_v · dt)`` of magnitude ``min(|r| / dt, sqrt(max_accel · |r|))`` (the speed
+    from which a ``max_accel / 2`` deceleration stops within ``|r|``: no overshoot of a still
+    target), capped at ``max_speed``; the velocity then moves towards it by at most
+    ``max_accel · dt``.  The new velocity lies between the old one and the (capped) desired
+    one, so ``|v_new| ≤ max_speed`` and ``|v_new − last_v| ≤ max_accel · dt`` hold exactly, and
+    a target followed at constant velocity within the limits is reproduced exactly.
+    ``max_jerk`` (m/s³, with ``last_a`` m/s²): the acceleration first moves towards the
+    desired one by at most ``max_jerk · dt`` (then the two bounds above are applied, and the
+    jerk bound holds in every cycle where they do not bind).  Plain numpy."""
+    p = np.asarray(p, dtype=np.float64)
+    last_p = np.asarray(last_p, dtype=np.float64)
+    v = np.asarray(last_v, dtype=np.float64)
+    vt = np.zeros(3) if target_v is None else np.asarray(target_v, dtype=np.float64)
+    r = p - (last_p + vt * dt)
+    n = float(np.linalg.norm(r))
+    v_d = vt + (r * (min(n / dt, float(np.sqrt(max_accel * n))) / n) if n > 0 else 0.0)
+    m = float(np.linalg.norm(v_d))
+    if m > max_speed:
+        v_d = v_d * (max_speed / m)
+    dv = v_d - v
+    if max_jerk is not None and last_a is not None:
+        a0 = np.asarray(last_a, dtype=np.float64)
+        da = dv / dt - a0
+        mj = float(np.linalg.norm(da))
+        if mj > max_jerk * dt:
+            dv = (a0 + da * (max_jerk * dt / mj)) * dt
+    m = float(np.linalg.norm(dv))
+    if m > max_accel * dt:
+        dv = dv * (max_accel * dt / m)
+    v_new = v + dv
+    m = float(np.linalg.norm(v_new))
+    if m > max_speed:
+        v_new = v_new * (max_speed / m)
+    return last_p + v_new * dt, v_new
+
+
+def validate_command(p, q, last_p, last_q, limits: SafetyLimits, period: float, check_step: bool = True,
+                     last_v=None, last_a=None) -> str | None:
     """Why a command (m, w-first quaternion) must not be sent, or None if it is safe.
 
     Checks: shapes, finiteness, unit quaternion, workspace box, and (``check_step``) the
     step from the last sent command against ``max_speed_m_s · period`` and
-    ``max_rot_speed_rad_s · period``.
+    ``max_rot_speed_rad_s · period``; with ``last_v`` (m/s, the last command's velocity) the
+    velocity change against ``max_accel_m_s2 · period``, and with ``last_a`` (m/s²) and
+    ``max_jerk_m_s3`` set the acceleration change against ``max_jerk_m_s3 · period``.
     """
     p = np.asarray(p, dtype=np.float64)
     q = np.asarray(q, dtype=np.float64)
@@ -194,6 +285,15 @@ def validate_command(p, q, last_p, last_q, limits: SafetyLimits, period: float, 
     ang = quat_angle(q, last_q)
     if ang > limits.max_rot_speed_rad_s * period * (1 + 1e-9):
         return f"rotation step {np.degrees(ang):.3g}° > {np.degrees(limits.max_rot_speed_rad_s * period):.3g}° per cycle"
+    if last_v is not None:
+        v = (p - np.asarray(last_p, dtype=np.float64)) / period
+        a = (v - np.asarray(last_v, dtype=np.float64)) / period
+        if float(np.linalg.norm(a)) > limits.max_accel_m_s2 * (1 + 1e-9):
+            return f"acceleration {np.linalg.norm(a):.3g} m/s² > {limits.max_accel_m_s2:.3g} m/s²"
+        if last_a is not None and limits.max_jerk_m_s3 is not None:
+            j = float(np.linalg.norm(a - np.asarray(last_a, dtype=np.float64))) / period
+            if j > limits.max_jerk_m_s3 * (1 + 1e-9):
+                return f"jerk {j:.3g} m/s³ > {limits.max_jerk_m_s3:.3g} m/s³"
     return None
 
 
@@ -216,6 +316,8 @@ class SafetyMonitor:
     first_fault: dict[str, int] = field(default_factory=dict)
     fault_counts: dict[str, int] = field(default_factory=dict)
     stop_reason: str | None = None
+    last_v: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    last_a: np.ndarray = field(default_factory=lambda: np.zeros(3))
     _backoff_target: np.ndarray | None = None
 
     def begin_cycle(self) -> None:
@@ -264,9 +366,14 @@ class SafetyMonitor:
         else:
             self.refusals = 0
 
-    def accept(self, p: np.ndarray, q: np.ndarray) -> None:
-        """A clean cycle with a validated command: it becomes the last safe command."""
+    def accept(self, p: np.ndarray, q: np.ndarray, dt: float | None = None) -> None:
+        """A clean cycle with a validated command: it becomes the last safe command.
+        ``dt`` (s): time since the last send (updates the commanded velocity and acceleration)."""
         if self.state in (State.RUNNING, State.HOLD):
+            if dt is not None and dt > 0:
+                v = (np.asarray(p, dtype=np.float64) - self.last_p) / dt
+                self.last_a = (v - self.last_v) / dt
+                self.last_v = v
             self.last_p = np.asarray(p, dtype=np.float64)
             self.last_q = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
             self.state = State.RUNNING
@@ -274,6 +381,9 @@ class SafetyMonitor:
 
     def command(self, cycle: int) -> tuple[np.ndarray, np.ndarray]:
         """The pose to send this cycle, after the state machine has advanced."""
+        if self.state != State.RUNNING:  # the last safe pose again (or the retreat): not a policy motion
+            self.last_v = np.zeros(3)
+            self.last_a = np.zeros(3)
         if self.state == State.HOLD:
             self.hold_cycles += 1
             if self.hold_cycles > self.limits.hold_max_cycles:
