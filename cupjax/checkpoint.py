@@ -10,14 +10,23 @@ Layout of a checkpoint directory ``PATH``::
     PATH/arrays/         an orbax (``StandardCheckpointer``) checkpoint of the arrays
 
 Saving is atomic: everything is written into a hidden sibling temporary directory, and
-only a complete checkpoint is renamed onto ``PATH`` (an existing ``PATH`` is moved aside
-first and deleted afterwards), so an interrupted save never leaves a half-written
-checkpoint under ``PATH``. Loading checks the header (format, kind, the keys and shapes it
-promises) and raises ``ValueError`` naming what is wrong; the caller validates the values.
+only a complete checkpoint takes the place of ``PATH`` — by an atomic exchange of the two
+directories (Linux ``renameat2(RENAME_EXCHANGE)``; elsewhere the old one is renamed aside
+for the instant of the swap), after which the previous checkpoint is deleted, so ``PATH``
+always holds either the old or the new complete checkpoint and nothing is left beside it.
+Only a previous checkpoint **of the same kind** is ever replaced: a file, a directory
+that is not a cupjax checkpoint, or a checkpoint of another kind at ``PATH`` is refused
+(``FileExistsError``), whatever ``overwrite`` says.
+
+Integrity: the header stores a SHA-256 of every array (dtype, shape and C-order bytes);
+:func:`load_arrays` recomputes them and raises ``ValueError`` naming the file and the
+array on a mismatch (a flipped bit), as for any other problem (format, kind, the keys and
+shapes the header promises); the caller validates the values.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -28,7 +37,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["save_arrays", "load_arrays", "is_checkpoint", "HEADER", "FORMAT", "VERSION"]
+__all__ = ["save_arrays", "load_arrays", "is_checkpoint", "checkpoint_kind", "array_digest", "HEADER", "FORMAT",
+           "VERSION"]
 
 HEADER = "cupjax.json"
 ARRAYS = "arrays"
@@ -39,6 +49,45 @@ VERSION = 1
 def is_checkpoint(path: str | Path) -> bool:
     """Whether ``path`` is a directory holding a cupjax checkpoint header."""
     return (Path(path) / HEADER).is_file()
+
+
+def checkpoint_kind(path: str | Path) -> str | None:
+    """The ``kind`` of the cupjax checkpoint at ``path``, or None if it is not one."""
+    try:
+        header = json.loads((Path(path) / HEADER).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(header, dict) or header.get("format") != FORMAT:
+        return None
+    return header.get("kind")
+
+
+def array_digest(a: np.ndarray) -> str:
+    """SHA-256 (hex) of an array's dtype, shape and C-order bytes."""
+    a = np.ascontiguousarray(a)
+    h = hashlib.sha256()
+    h.update(f"{a.dtype.str}{a.shape}".encode())
+    h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Atomically swap two paths (Linux renameat2 RENAME_EXCHANGE); False where unsupported."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    AT_FDCWD, RENAME_EXCHANGE = -100, 2
+    if fn(AT_FDCWD, os.fsencode(a), AT_FDCWD, os.fsencode(b), RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (22, 38, 95):  # EINVAL / ENOSYS / EOPNOTSUPP: the file system cannot exchange
+        return False
+    raise OSError(err, os.strerror(err), str(b))
 
 
 def save_arrays(
@@ -52,13 +101,23 @@ def save_arrays(
     """Atomically save ``arrays`` (name → array-like) and JSON-able ``meta`` under ``path``.
 
     ``kind`` names what is stored (e.g. ``"CupDataset"``); :func:`load_arrays` checks it.
-    Returns the checkpoint path. ``overwrite=False`` refuses an existing ``path``.
+    Returns the checkpoint path. ``overwrite=False`` refuses an existing ``path``; with
+    ``overwrite=True`` only a previous checkpoint of the same ``kind`` is replaced (anything
+    else at ``path`` is refused with ``FileExistsError``, never deleted).
     """
     import orbax.checkpoint as ocp
 
     path = Path(path).absolute()
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"checkpoint {path} exists (overwrite=False)")
+    if path.exists() or path.is_symlink():
+        if not overwrite:
+            raise FileExistsError(f"checkpoint {path} exists (overwrite=False)")
+        if path.is_symlink() or not path.is_dir():
+            raise FileExistsError(f"{path} exists and is not a checkpoint directory: refusing to replace it")
+        old_kind = checkpoint_kind(path)
+        if old_kind is None:
+            raise FileExistsError(f"{path} exists and is not a cupjax checkpoint: refusing to replace it")
+        if old_kind != kind:
+            raise FileExistsError(f"{path} holds a {old_kind!r} checkpoint, not a {kind!r}: refusing to replace it")
     arrays = {str(k): np.asarray(v) for k, v in arrays.items()}
     header = {
         "format": FORMAT,
@@ -67,6 +126,7 @@ def save_arrays(
         "keys": sorted(arrays),
         "shapes": {k: list(v.shape) for k, v in arrays.items()},
         "dtypes": {k: str(v.dtype) for k, v in arrays.items()},
+        "sha256": {k: array_digest(v) for k, v in arrays.items()},
         "meta": dict(meta or {}),
     }
     text = json.dumps(header, indent=1, sort_keys=True)  # fail before touching the disk
@@ -84,15 +144,20 @@ def save_arrays(
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
-        if path.exists():
+        if not path.exists():
+            os.rename(tmp, path)
+        elif _exchange(tmp, path):  # tmp now holds the previous checkpoint
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
             os.rename(path, old)
-        os.rename(tmp, path)
+            os.rename(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         if old.exists() and not path.exists():
             os.rename(old, path)
+        shutil.rmtree(old, ignore_errors=True)
         raise
-    shutil.rmtree(old, ignore_errors=True)
     return path
 
 
@@ -152,4 +217,7 @@ def load_arrays(
     for k, shape in (header.get("shapes") or {}).items():
         if k in arrays and list(arrays[k].shape) != list(shape):
             raise ValueError(f"{path}: array {k!r} has shape {arrays[k].shape}, header says {tuple(shape)}")
+    for k, digest in (header.get("sha256") or {}).items():  # absent in checkpoints written before checksums
+        if k in arrays and array_digest(arrays[k]) != digest:
+            raise ValueError(f"{path}: array {k!r} fails its SHA-256 check: the checkpoint is damaged")
     return arrays, dict(header.get("meta") or {})

@@ -10,7 +10,7 @@ One step (pure JAX, compiled once, vmap-able, differentiable where smooth):
 
 Fault logic (``docs/estimation_control.md`` §Faults).  A step is *good* when the
 wrench is valid (flag set, finite, within ``wrench_limit``), the hand pose is
-finite, both QPs are SOLVED and validated, and the command is finite.
+finite and within ``MAX_HAND_JUMP_M`` (20 mm) of the last good one, both QPs are SOLVED and validated, and the command is finite.
 
 * good → mode RUN, the command is the control QP's; it becomes the last safe command.
 * not good → mode HOLD: the last safe command again, for at most ``max_hold``
@@ -62,9 +62,12 @@ from cupjax.spatial import Pose
 from cupjax.task import Task
 
 __all__ = ["ControllerParams", "State", "Observation", "Command", "Info", "init", "step", "specialize",
-           "RUN", "HOLD", "STOP", "BACKOFF"]
+           "RUN", "HOLD", "STOP", "BACKOFF", "MAX_HAND_JUMP_M"]
 
 RUN, HOLD, STOP, BACKOFF = 0, 1, 2, 3
+#: largest plausible change of the measured hand position between two steps (m): four times the
+#: control QP's per-step bound (3 mm per axis, ≈ 5.2 mm) — a larger jump is a bad measurement (HOLD)
+MAX_HAND_JUMP_M = 0.02
 MODE_NAMES = {RUN: "RUN", HOLD: "HOLD", STOP: "STOP", BACKOFF: "BACKOFF"}
 
 
@@ -608,6 +611,9 @@ def step(params: ControllerParams, state: State, obs: Observation) -> tuple[Stat
     g_h_obs = sp.pose_from_quat(obs.p, obs.q)
     q2 = obs.q[0] * obs.q[0] + obs.q[1] * obs.q[1] + obs.q[2] * obs.q[2] + obs.q[3] * obs.q[3]
     pose_ok = _all(jnp.isfinite(obs.p)) & _all(jnp.isfinite(obs.q)) & (q2 > 0.25)  # |q| > 0.5
+    # a measured hand position further than MAX_HAND_JUMP_M from the last good one is not trusted (HOLD)
+    jump = obs.p - state.g_h_prev.p
+    pose_ok = pose_ok & (jnp.sum(jump * jump) <= MAX_HAND_JUMP_M * MAX_HAND_JUMP_M)
     g_h = _sel(pose_ok, g_h_obs, state.g_h_prev)
     W_raw = S.flange_to_cup_wrench(task, jnp.where(jnp.isfinite(obs.wrench), obs.wrench, 0.0))
     wrench_ok = (obs.wrench_valid & _all(jnp.isfinite(obs.wrench))

@@ -211,12 +211,15 @@ class ControllerPolicy:
         jax.block_until_ready(out)
         self.compile_s = time.perf_counter() - t0
         self._last_wrench = wrench0
+        self._last_vacuum = vacuum0  # a vacuum sensor that stops answering is never "sealed"
         self.infos: list[dict] = []
         self.step_ms: list[float] = []
 
     def _obs(self, robot, wrench, vacuum):
         w = np.zeros(6) if wrench is None else np.asarray(wrench.wrench, float)
         valid = wrench is not None and not wrench.saturated and wrench.status == 0
+        # without any vacuum sensor the seal is watched by the loop (wrench-only detector,
+        # cupjax.hw.seal_watch); with one, the last sample it gave
         sealed = True if vacuum is None else bool(vacuum.sealed)
         # host numpy with the dtypes of Observation.make (float64 / bool): the jitted step takes
         # them as they are, without the five eager device transfers of jnp.asarray (≈ 1 ms/cycle)
@@ -227,6 +230,9 @@ class ControllerPolicy:
     def __call__(self, robot, wrench, vacuum, now):
         from cupjax.hw.loop import PolicyOutput
 
+        if vacuum is None:  # no new vacuum sample: the last one (the loop faults a dead sensor)
+            vacuum = self._last_vacuum
+        self._last_vacuum = vacuum
         if wrench is None:  # no new sample this cycle: the step treats it as invalid
             wrench_use = self._last_wrench
             obs = self._obs(robot, wrench_use, vacuum)._replace(wrench_valid=np.asarray(False))
@@ -275,17 +281,19 @@ class TiltResult:
         err = deg(np.abs(self.est_tilt - self.true_tilt)) if len(self.true_tilt) else np.array([np.nan])
         fails = int(np.sum((self.est_status != 1) | (self.ctl_status != 1)))
         f_cup = np.linalg.norm(self.cup_wrench[:, :3], axis=1) if len(self.cup_wrench) else np.array([np.nan])
+        last = lambda a: float(deg(a[-1])) if len(a) else None  # noqa: E731 - a STOP at cycle 0 leaves none
+        step_ms = self.step_ms if len(self.step_ms) else np.array([np.nan])
         return {
-            "final_angle_deg": float(deg(self.true_tilt[-1])),
-            "estimated_final_angle_deg": float(deg(self.est_tilt[-1])),
+            "final_angle_deg": last(self.true_tilt),
+            "estimated_final_angle_deg": last(self.est_tilt),
             "goal_deg": float(self.config.goal_deg),
             "max_abs_estimation_error_deg": float(np.max(err)),
             "seal_lost": bool(not np.all(self.sealed)),
             "steps": int(len(self.true_tilt)),
-            "step_ms_median": float(np.median(self.step_ms)),
-            "step_ms_p99": float(np.percentile(self.step_ms, 99)),
+            "step_ms_median": float(np.median(step_ms)),
+            "step_ms_p99": float(np.percentile(step_ms, 99)),
             "compile_s": float(self.compile_s),
-            "peak_env_normal_force_N": float(np.max(self.env_normal)),
+            "peak_env_normal_force_N": float(np.max(self.env_normal)) if len(self.env_normal) else None,
             "peak_cup_force_N": float(np.max(f_cup)),
             "qp_failures": fails,
             "final_mode": str(self.loop.get("final_state")),

@@ -482,3 +482,20 @@ def test_height_observer_closed_loop(delta, eps):
     # at 20° the observer still holds the prior's split of δ + ε: the geometry test above
     # checks the separation; docs/results.md §Height observer the full 60° tilts)
     np.testing.assert_array_equal(np.asarray(out["off"][2].height), 0.0)
+
+
+def test_measured_hand_pose_jump_is_held_not_followed(params_ip):
+    """A 0.3 m jump of the measured hand position (beyond MAX_HAND_JUMP_M) is a bad measurement:
+    HOLD on the last safe command; the true pose again resumes RUN."""
+    g_h = start_hand()
+    _, W = plant(g_h, 0.0)
+    state = C.init(params_ip, observe(g_h, W))
+    state, cmd, _ = JSTEP(params_ip, state, observe(g_h, W))
+    assert int(cmd.mode) == C.RUN
+    far = sp.Pose(g_h.R, g_h.p + jnp.array([0.3, 0.0, 0.0]))
+    assert float(jnp.linalg.norm(far.p - g_h.p)) > C.MAX_HAND_JUMP_M
+    state, held, _ = JSTEP(params_ip, state, observe(far, W))
+    assert int(held.mode) == C.HOLD
+    np.testing.assert_allclose(held.p, cmd.p)  # the last safe command, not one towards the jump
+    state, back, _ = JSTEP(params_ip, state, observe(g_h, W))
+    assert int(back.mode) == C.RUN

@@ -31,6 +31,35 @@ class ScenarioArgs:
     height_prior_mm: Annotated[tuple[float, ...], tyro.conf.arg(help="height observer's prior std devs: table height δ (mm), contact offset ε along the face normal (mm), block offset ξ across the pivot edge (mm), contact compliance κ along the normal (mm/N); fewer values drop the last unknowns (two = δ, ε only)")] = (2.0, 4.0, 0.5, 0.5)
     seal: Annotated[Literal["auto", "box", "ring"], tyro.conf.arg(help="controller's seal limits: box = the paper's bounds (N, N·m), ring = Dex-Net ring with this cup's identified μ, V (N), r (m), κ (N); auto = box for wood, ring for metal")] = "auto"
 
+    def validate(self) -> None:
+        """Physical ranges of the options (``OptionError``: one line, option, value, unit).
+
+        Goal in (0, 90) deg; tilt per step in (0, 10] deg; table offset within ±20 mm (the
+        cup's compression range is 7–22 mm: a larger error leaves it off the block or crushed);
+        pad [0, 20] mm; mass and stiffness scales in (0, 10]; friction [0, 5]; k ≥ 1;
+        low-pass [0, 500] Hz (the 1 kHz sensor's Nyquist); prior std devs positive, 2–4 values."""
+        from cupjax.cli._validate import OptionError, check_int_range, check_range
+
+        check_range("--goal-deg", self.goal_deg, 0.0, 90.0, "deg", lo_open=True, hi_open=True)
+        check_range("--rate-deg", self.rate_deg, 0.0, 10.0, "deg/step", lo_open=True)
+        check_range("--table-offset-mm", self.table_offset_mm, -20.0, 20.0, "mm")
+        check_range("--pad-mm", self.pad_mm, 0.0, 20.0, "mm")
+        check_range("--mass-scale", self.mass_scale, 0.0, 10.0, "(dimensionless)", lo_open=True)
+        check_range("--stiffness-scale", self.stiffness_scale, 0.0, 10.0, "(dimensionless)", lo_open=True)
+        if self.friction is not None:
+            check_range("--friction", self.friction, 0.0, 5.0, "(friction coefficient)")
+        check_int_range("--contact", self.contact, 0, 6, "(preset index)")
+        check_int_range("--k", self.k, 1, 100_000, "(neighbours)")
+        check_range("--ft-lowpass-hz", self.ft_lowpass_hz, 0.0, 500.0, "Hz")
+        if not 2 <= len(self.height_prior_mm) <= 4:
+            raise OptionError(f"--height-prior-mm takes 2 to 4 values (mm, mm, mm, mm/N), got {len(self.height_prior_mm)}")
+        for v in self.height_prior_mm:
+            check_range("--height-prior-mm", v, 0.0, 1000.0, "mm (mm/N for the fourth)", lo_open=True)
+        if self.task is not None and not self.task.is_file():
+            raise OptionError(f"--task {self.task} is not a readable file (paper task JSON)")
+        if self.dataset is not None and not self.dataset.exists():
+            raise OptionError(f"--dataset {self.dataset} does not exist (cup dataset checkpoint directory)")
+
     def config(self, **extra):
         """The :class:`cupjax.experiment.TiltConfig` of these options (+ verb-specific fields)."""
         from cupjax.experiment import TiltConfig

@@ -22,17 +22,35 @@ def main(
 ) -> int:
     """Plan the whole tilt offline (max-margin wrenches + cup inversion), then execute it on the
     MuJoCo plant with no feedback (the paper's §7.4 open-loop baseline)."""
+    import sys
+
+    from cupjax.cli._validate import check_int_range, check_range
+
+    try:
+        scenario.validate()
+        check_int_range("--settle-steps", settle_steps, 0, 10_000, "(control periods)")
+        check_range("--s-cap", s_cap, 0.0, 100.0, "N", lo_open=True)
+        cfg = scenario.config(settle_steps=settle_steps)
+    except ValueError as e:
+        print(f"cupjax baseline: {e}", file=sys.stderr)
+        return 2
     import jax.numpy as jnp
 
     from cupjax.baseline import BaselineWeights, plot_open_loop, run_open_loop
 
-    cfg = scenario.config(settle_steps=settle_steps)
-    res = run_open_loop(cfg, progress=not json_out, weights=BaselineWeights(s_cap=jnp.asarray(float(s_cap))))
+    try:
+        res = run_open_loop(cfg, progress=not json_out, weights=BaselineWeights(s_cap=jnp.asarray(float(s_cap))))
+    except (ValueError, FileNotFoundError) as e:
+        print(f"cupjax baseline: {e}", file=sys.stderr)
+        return 2
     s = res.summary()
-    if plot is not None:
+    if plot is not None and s["steps"]:
         s["plot"] = str(plot_open_loop(res, plot))
     if json_out:
         print(json.dumps(s, indent=2))
+    elif not s["steps"]:
+        print(f"{cfg.block} block, goal {cfg.goal_deg:.1f}°: stopped before the first step: {s['stop_reason']}")
+        return 1
     else:
         ok = abs(s["final_angle_deg"] - cfg.goal_deg) <= 1.0 and not s["seal_lost"]
         print(f"{cfg.block} block, goal {cfg.goal_deg:.1f}°, table offset {cfg.table_offset_mm:+.1f} mm, pad {cfg.pad_mm:.1f} mm")

@@ -20,11 +20,14 @@ def _arg(help: str):
 def main(
     robot: Annotated[Literal["egm", "sim", "fake-egm"], _arg("robot link: 'egm' = ABB controller over EGM/UDP, 'sim' = the MuJoCo plant (cupjax.sim.plant), 'fake-egm' = a loopback fake EGM controller on 127.0.0.1 (no unit)")] = "fake-egm",
     robot_port: Annotated[int, _arg("local UDP port the robot controller sends EGM feedback to (UDP port number; the ABB UDPUC remote port)")] = 6510,
+    robot_host: Annotated[str | None, _arg("--robot egm: the robot controller's address (IPv4 address or host name); only its datagrams are read and the socket binds to the interface towards it. Default: the first sender is taken as the robot (trusted network only)")] = None,
     sensor: Annotated[Literal["netft", "sim", "fake-netft", "none"], _arg("wrench sensor: 'netft' = ATI Net F/T over RDT/UDP, 'sim' = the plant's wrist sensor, 'fake-netft' = a loopback fake on 127.0.0.1, 'none' (no unit)")] = "fake-netft",
     sensor_host: Annotated[str, _arg("Net F/T address (IPv4 address or host name)")] = "192.168.1.1",
     sensor_port: Annotated[int, _arg("Net F/T RDT port (UDP port number)")] = 49152,
     counts_per_force: Annotated[float, _arg("Net F/T calibration: counts per newton (counts/N)")] = 1_000_000.0,
     counts_per_torque: Annotated[float, _arg("Net F/T calibration: counts per newton-metre (counts/(N·m))")] = 1_000_000.0,
+    rated_force_n: Annotated[str, _arg("Net F/T calibration's rated range 'Fx,Fy,Fz' (N); a reading beyond it is saturated (immediate STOP). Default: ATI Mini40 SI-40-2")] = "40,40,120",
+    rated_torque_nm: Annotated[str, _arg("Net F/T calibration's rated range 'Tx,Ty,Tz' (N·m). Default: ATI Mini40 SI-40-2")] = "2,2,2",
     tare: Annotated[bool, _arg("tare the wrench sensor before starting, refusing if the reading is larger than --tare-max-force-n (flag); never with --policy tilt, where the cup starts pressed on the block: bias the sensor in free space before the approach")] = True,
     tare_max_force_n: Annotated[float, _arg("largest |f| accepted as free space when taring (N)")] = 5.0,
     rate_hz: Annotated[float, _arg("loop rate (Hz); 250 matches EGM, 500 is supported")] = 250.0,
@@ -49,6 +52,14 @@ def main(
     max_speed_mm_s: Annotated[float, _arg("safety: largest commanded translational speed (mm/s)")] = 250.0,
     max_rot_speed_deg_s: Annotated[float, _arg("safety: largest commanded rotational speed (deg/s)")] = 90.0,
     hold_max_cycles: Annotated[int, _arg("safety: longest HOLD before STOP (cycles)")] = 25,
+    max_accel_mm_s2: Annotated[float, _arg("safety: largest commanded translational acceleration (mm/s²); commands are shaped to it")] = 2500.0,
+    max_jerk_mm_s3: Annotated[float, _arg("safety: largest commanded translational jerk (mm/s³; 0 = off); commands are shaped to it")] = 0.0,
+    table_margin_mm: Annotated[float, _arg("safety: the flange is never commanded below the task's table top (z = 0 of the task frame) minus this (mm)")] = 5.0,
+    workspace_lo_mm: Annotated[str, _arg("safety: lower x,y corner of the workspace box, task frame 'X,Y' (mm); its z is -(--table-margin-mm)")] = "-1000,-1000",
+    workspace_hi_mm: Annotated[str, _arg("safety: upper corner of the workspace box, task frame 'X,Y,Z' (mm)")] = "1000,1000,1500",
+    wrench_seal_check: Annotated[Literal["auto", "on", "off"], _arg("safety: seal loss from the wrench alone (cupjax.hw.seal_watch): 'auto' = on when there is no vacuum sensor (--robot egm) (no unit)")] = "auto",
+    seal_drop_n: Annotated[float, _arg("safety: axial-force drop that means seal loss (N; default half the paper cup's 12 N suction)")] = 6.0,
+    stop_file: Annotated[Path | None, _arg("end the run safely (hold, robot stop, log written) as soon as this file exists (path); SIGINT / SIGTERM do the same")] = None,
     fake_drop: Annotated[float, _arg("fakes only: probability of dropping each datagram (0..1)")] = 0.0,
     fake_duplicate: Annotated[float, _arg("fakes only: probability of duplicating each datagram (0..1)")] = 0.0,
     fake_reorder: Annotated[float, _arg("fakes only: probability of reordering each datagram with the next (0..1)")] = 0.0,
@@ -64,17 +75,62 @@ def main(
     from cupjax.hw.loop import LoopConfig, RealClock, SimClock, circle_policy, make_hold_policy, run_loop
     from cupjax.hw.safety import SafetyLimits
 
+    from cupjax.cli._validate import OptionError, check_int_range, check_range
+    from cupjax.hw.loop import StopRequest
+    from cupjax.hw.safety import workspace_for_task
+    from cupjax.hw.seal_watch import SealWatchConfig
+
     closers, rig = [], None
-    clock, plant, vacuum, counter, tilt_policy, truth_of = RealClock(rt_priority=rt_priority or None), None, None, None, None, None
-    try:
+    clock, plant, vacuum, counter, tilt_policy, truth_of = None, None, None, None, None, None
+    res = None
+    try:  # every option is checked before anything is opened or compiled
         for name, v in (("--fake-drop", fake_drop), ("--fake-duplicate", fake_duplicate),
                         ("--fake-reorder", fake_reorder), ("--fake-corrupt", fake_corrupt)):
-            if not 0.0 <= v <= 1.0:
-                raise ValueError(f"{name} is a probability in [0, 1], got {v}")
-        if not (fake_delay_ms >= 0.0):
-            raise ValueError(f"--fake-delay-ms must be ≥ 0 (ms), got {fake_delay_ms}")
+            check_range(name, v, 0.0, 1.0, "(probability)")
+        check_range("--fake-delay-ms", fake_delay_ms, 0.0, 10_000.0, "ms")
+        check_range("--rate-hz", rate_hz, 0.0, 2000.0, "Hz", lo_open=True)
+        check_int_range("--cycles", cycles, 1, None, "(cycles)")
+        check_int_range("--rt-priority", rt_priority, 0, 99, "(SCHED_FIFO priority; 0 = normal)")
+        check_int_range("--robot-port", robot_port, 1, 65535, "(UDP port)")
+        check_int_range("--sensor-port", sensor_port, 1, 65535, "(UDP port)")
+        check_range("--counts-per-force", counts_per_force, 0.0, 1e12, "counts/N", lo_open=True)
+        check_range("--counts-per-torque", counts_per_torque, 0.0, 1e12, "counts/(N·m)", lo_open=True)
+        check_range("--tare-max-force-n", tare_max_force_n, 0.0, 1000.0, "N", lo_open=True)
+        check_range("--circle-radius-mm", circle_radius_mm, 0.0, 100.0, "mm")
+        check_range("--circle-period-s", circle_period_s, 0.0, 3600.0, "s", lo_open=True)
+        check_range("--goal-deg", goal_deg, 0.0, 90.0, "deg", lo_open=True, hi_open=True)
+        check_range("--tilt-rate-deg-s", tilt_rate_deg_s, 0.0, 90.0, "deg/s", lo_open=True)
+        check_int_range("--contact", contact, 0, 6, "(preset index)")
+        check_int_range("--k", k, 1, 100_000, "(neighbours)")
+        check_range("--max-force-n", max_force_n, 0.0, 1000.0, "N", lo_open=True)
+        check_range("--max-torque-nm", max_torque_nm, 0.0, 100.0, "N·m", lo_open=True)
+        check_range("--max-speed-mm-s", max_speed_mm_s, 0.0, 2000.0, "mm/s", lo_open=True)
+        check_range("--max-rot-speed-deg-s", max_rot_speed_deg_s, 0.0, 720.0, "deg/s", lo_open=True)
+        check_range("--max-accel-mm-s2", max_accel_mm_s2, 0.0, 50_000.0, "mm/s²", lo_open=True)
+        check_range("--max-jerk-mm-s3", max_jerk_mm_s3, 0.0, 1e9, "mm/s³ (0 = off)")
+        check_int_range("--hold-max-cycles", hold_max_cycles, 0, 100_000, "(cycles)")
+        check_range("--table-margin-mm", table_margin_mm, 0.0, 100.0, "mm")
+        check_range("--seal-drop-n", seal_drop_n, 0.0, 100.0, "N", lo_open=True)
+        rated_f = _triple("--rated-force-n", rated_force_n, 3, "N")
+        rated_t = _triple("--rated-torque-nm", rated_torque_nm, 3, "N·m")
+        ws_lo = _triple("--workspace-lo-mm", workspace_lo_mm, 2, "mm")
+        ws_hi = _triple("--workspace-hi-mm", workspace_hi_mm, 3, "mm")
+        try:
+            box = workspace_for_task(0.0, table_margin_mm / 1e3, ws_lo / 1e3, ws_hi / 1e3)
+        except ValueError as e:
+            raise OptionError(f"--workspace-lo-mm / --workspace-hi-mm / --table-margin-mm: {e}") from None
+        if task_file is not None and not task_file.is_file():
+            raise OptionError(f"--task-file {task_file} is not a readable file (paper task JSON)")
+        if dataset is not None and not dataset.exists():
+            raise OptionError(f"--dataset {dataset} does not exist (cup dataset checkpoint directory)")
+        if robot_host is not None and robot != "egm":
+            raise OptionError("--robot-host applies to --robot egm only")
+        clock = RealClock(rt_priority=rt_priority or None)
         limits = SafetyLimits(max_force_n=max_force_n, max_torque_nm=max_torque_nm, max_speed_m_s=max_speed_mm_s / 1e3,
-                              max_rot_speed_rad_s=np.radians(max_rot_speed_deg_s), hold_max_cycles=hold_max_cycles)
+                              max_rot_speed_rad_s=np.radians(max_rot_speed_deg_s), hold_max_cycles=hold_max_cycles,
+                              max_accel_m_s2=max_accel_mm_s2 / 1e3,
+                              max_jerk_m_s3=(max_jerk_mm_s3 / 1e3) or None, workspace_lo=box[0], workspace_hi=box[1],
+                              wrench_seal_check=wrench_seal_check, seal_watch=SealWatchConfig(drop_n=seal_drop_n))
         cfg = LoopConfig(rate_hz=rate_hz, cycles=cycles, limits=limits, slew_limit=policy == "tilt")
         if (robot == "sim") != (sensor == "sim") and sensor != "none":
             raise ValueError("--robot sim and --sensor sim go together (the plant provides both)")
@@ -127,7 +183,7 @@ def main(
 
                 sen_faults = dataclasses.replace(faults)
                 nkw = {"counts_per_force": counts_per_force, "counts_per_torque": counts_per_torque,
-                       "tare_max_force_n": tare_max_force_n}
+                       "tare_max_force_n": tare_max_force_n, "rated_force_n": rated_f, "rated_torque_nm": rated_t}
                 if fake_clock == "sim":  # lock-step rig in this process, simulated clock
                     from cupjax.sim.plant import MujocoPlant
 
@@ -152,7 +208,7 @@ def main(
                 closers.append(fake_r.close)
                 closers.append(rob.close)
             else:
-                rob = EGMRobot(port=robot_port)
+                rob = EGMRobot(port=robot_port, robot_host=robot_host)
                 closers.append(rob.close)
             if rig is None:
                 sen = None
@@ -167,7 +223,7 @@ def main(
                         closers.append(fake_s.close)
                         host, port = fake_s.address
                     sen = NetFT(host, port, counts_per_force=counts_per_force, counts_per_torque=counts_per_torque,
-                                tare_max_force_n=tare_max_force_n)
+                                tare_max_force_n=tare_max_force_n, rated_force_n=rated_f, rated_torque_nm=rated_t)
                     sen.start()
                     closers.insert(0, sen.close)
             # no tare with --policy tilt (the cup is already on the block) nor on the lock-step
@@ -200,13 +256,18 @@ def main(
             flush_links(rob, sen)
         from tqdm import tqdm
 
-        with tqdm(total=cycles, desc="cycles", disable=json, file=sys.stderr) as bar:
+        stop = StopRequest(stop_file=stop_file)
+        with tqdm(total=cycles, desc="cycles", disable=json, file=sys.stderr) as bar, stop.signals():
             res = run_loop(rob, sen, pol, vacuum=vacuum, config=cfg, clock=clock, plant=plant,
-                           compile_count=counter, progress=bar.update)
+                           compile_count=counter, progress=bar.update, stop=stop)
         true_tilt = float(np.degrees(truth_of().tilt)) if truth_of is not None else None
     except (ValueError, OSError, RuntimeError, FileNotFoundError) as e:
         print(f"cupjax run: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # before or after the loop (inside it SIGINT is a stop request)
+        print("cupjax run: interrupted " + ("before the loop started: nothing was commanded" if res is None
+                                             else "after the loop"), file=sys.stderr)
+        return 130
     finally:
         if counter is not None:
             counter.close()
@@ -226,10 +287,11 @@ def main(
         print(_json.dumps(out, indent=1, default=str))
     else:
         t = res.timing
+        ms = lambda v: "–" if v is None else f"{v:.3f}"  # noqa: E731 - no cycle ran: no timing
         print(f"final state {out['final_state']}" + (f" (stop: {res.stop_reason})" if res.stop_reason else ""))
-        print(f"{res.cycles_run} cycles at {rate_hz:g} Hz: compute p50 {t['compute']['p50_ms']:.3f} ms, "
-              f"p99 {t['compute']['p99_ms']:.3f} ms, max {t['compute']['max_ms']:.3f} ms; "
-              f"lateness p99 {t['lateness']['p99_ms']:.3f} ms; deadline misses {t['deadline_misses']}, "
+        print(f"{res.cycles_run} cycles at {rate_hz:g} Hz: compute p50 {ms(t['compute']['p50_ms'])} ms, "
+              f"p99 {ms(t['compute']['p99_ms'])} ms, max {ms(t['compute']['max_ms'])} ms; "
+              f"lateness p99 {ms(t['lateness']['p99_ms'])} ms; deadline misses {t['deadline_misses']}, "
               f"skipped cycles {t['skipped_cycles']}")
         for link, c in out["counters_run"].items():  # during the loop
             if c:
@@ -241,12 +303,26 @@ def main(
         if "tilt" in out:
             tt = out["tilt"]
             true_s = "" if tt.get("true_final_deg") is None else f", plant truth {tt['true_final_deg']:.2f}°"
-            print(f"tilt: goal {tt['goal_deg']:g}°, estimated final {tt['estimated_final_deg']:.2f}°{true_s}; "
-                  f"controller modes {tt['controller_modes']}; step p50 {tt['step_ms_p50']:.3f} ms, "
-                  f"p99 {tt['step_ms_p99']:.3f} ms")
+            est_s = "–" if tt["estimated_final_deg"] is None else f"{tt['estimated_final_deg']:.2f}°"
+            print(f"tilt: goal {tt['goal_deg']:g}°, estimated final {est_s}{true_s}; "
+                  f"controller modes {tt['controller_modes']}; step p50 {ms(tt['step_ms_p50'])} ms, "
+                  f"p99 {ms(tt['step_ms_p99'])} ms")
         if log is not None:
             print(f"run log: {out['log']}")
     return 0 if res.final_state.name != "STOP" else 1
+
+
+def _triple(option: str, text: str, n: int, unit: str) -> np.ndarray:
+    """``"a,b[,c]"`` → (n,) floats, finite; OptionError naming the option otherwise."""
+    from cupjax.cli._validate import OptionError
+
+    try:
+        v = np.array([float(t) for t in str(text).replace(" ", "").split(",")])
+    except ValueError:
+        raise OptionError(f"{option} must be {n} comma-separated numbers in {unit}, got {text!r}") from None
+    if v.shape != (n,) or not np.all(np.isfinite(v)):
+        raise OptionError(f"{option} must be {n} comma-separated finite numbers in {unit}, got {text!r}")
+    return v
 
 
 def _tilt_summary(tcfg, pol, true_tilt_deg) -> dict:
@@ -257,7 +333,7 @@ def _tilt_summary(tcfg, pol, true_tilt_deg) -> dict:
     for rec in pol.infos:
         name = MODE_NAMES.get(int(rec["mode"]), str(int(rec["mode"])))
         modes[name] = modes.get(name, 0) + 1
-    est = float(np.degrees(pol.infos[-1]["tilt"])) if pol.infos else None
+    est = float(np.degrees(pol.infos[-1]["tilt"])) if pol.infos else None  # None: STOP before the first step
     step = np.asarray(pol.step_ms, float)
     return {
         "goal_deg": float(tcfg.goal_deg), "rate_deg_per_step": float(tcfg.rate_deg),

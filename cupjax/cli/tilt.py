@@ -23,18 +23,32 @@ def main(
     json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the summary as JSON")] = False,
 ) -> int:
     """Tilt a block about its bottom edge with the suction cup, in closed loop, on the MuJoCo plant."""
+    import sys
+
+    try:
+        scenario.validate()
+        cfg = scenario.config(estimator=estimator, backend=backend, finger=finger, cup_coords=cup_coords)
+    except ValueError as e:
+        print(f"cupjax tilt: {e}", file=sys.stderr)
+        return 2
     from cupjax.experiment import plot_tilt, run_tilt
 
-    cfg = scenario.config(estimator=estimator, backend=backend, finger=finger, cup_coords=cup_coords)
-    res = run_tilt(cfg, progress=not json_out)
+    try:
+        res = run_tilt(cfg, progress=not json_out)
+    except (ValueError, FileNotFoundError) as e:  # a dataset or task file that does not load
+        print(f"cupjax tilt: {e}", file=sys.stderr)
+        return 2
     s = res.summary()
-    if plot is not None:
+    if plot is not None and s["steps"]:
         s["plot"] = str(plot_tilt(res, plot))
     if json_out:
         print(json.dumps(s, indent=2))
-        return 0
-    ok = abs(s["final_angle_deg"] - cfg.goal_deg) <= 1.0 and not s["seal_lost"]
+        return 0 if s["final_mode"] != "STOP" else 1
     print(f"{cfg.block} block, goal {cfg.goal_deg:.1f}°, table offset {cfg.table_offset_mm:+.1f} mm, pad {cfg.pad_mm:.1f} mm")
+    if not s["steps"]:
+        print(f"  stopped before the first step: {s['stop_reason']}")
+        return 1
+    ok = abs(s["final_angle_deg"] - cfg.goal_deg) <= 1.0 and not s["seal_lost"]
     print(f"  final angle (plant truth)   {s['final_angle_deg']:7.2f}°   ({'within' if ok else 'NOT within'} 1° of the goal)")
     print(f"  estimated final angle       {s['estimated_final_angle_deg']:7.2f}°")
     print(f"  max |estimation error|      {s['max_abs_estimation_error_deg']:7.2f}°")
@@ -47,6 +61,8 @@ def main(
         more = (f", across the edge {h[2]:+.2f} mm" if len(h) > 2 else "") + (f", compliance {h[3]:+.3f} mm/N" if len(h) > 3 else "")
         print(f"  height observer             table {h[0]:+.2f} mm, contact offset {h[1]:+.2f} mm{more} (estimated)")
     print(f"  step time median / p99      {s['step_ms_median']:.3f} / {s['step_ms_p99']:.3f} ms   (compile {s['compile_s']:.1f} s)")
+    if s["stop_reason"]:
+        print(f"  stopped: {s['stop_reason']}")
     if plot is not None:
         print(f"  plot: {s['plot']}")
-    return 0
+    return 0 if s["final_mode"] != "STOP" else 1

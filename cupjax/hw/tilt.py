@@ -40,8 +40,8 @@ def tilt_config(*, rate_hz: float, goal_deg: float = 60.0, tilt_rate_deg_s: floa
         raise ValueError(f"rate_hz must be positive (Hz), got {rate_hz}")
     if not (np.isfinite(tilt_rate_deg_s) and tilt_rate_deg_s > 0):
         raise ValueError(f"--tilt-rate-deg-s must be positive (deg/s), got {tilt_rate_deg_s}")
-    if not (np.isfinite(goal_deg) and 0 < abs(goal_deg) <= 90):
-        raise ValueError(f"--goal-deg must be in (0, 90] in magnitude (deg), got {goal_deg}")
+    if not (np.isfinite(goal_deg) and 0 < goal_deg < 90):
+        raise ValueError(f"--goal-deg = {goal_deg} is outside (0, 90) deg")
     return TiltConfig(block=block, contact=int(contact), goal_deg=float(goal_deg),
                       rate_deg=float(tilt_rate_deg_s) / float(rate_hz), estimator=estimator, backend=backend,
                       finger=finger, dataset=dataset, k=int(k), cup_coords=cup_coords, seed=int(seed))

@@ -292,6 +292,14 @@ def worker_seeds(seed: int, workers: int) -> list[int]:
     return [int(c.generate_state(1)[0]) for c in np.random.SeedSequence(int(seed)).spawn(int(workers))]
 
 
+def _worker_init() -> None:  # pragma: no cover - runs in the worker processes
+    """Workers ignore SIGINT: the parent, which Ctrl-C reaches too, ends them (no tracebacks,
+    no worker left waiting on a result pipe nobody reads)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _collect_worker(args):
     cfg, = args
     ds, rep = collect_dataset(cfg, progress=False)
@@ -323,7 +331,8 @@ def collect_parallel(cfg: CollectConfig, workers: int, progress: bool = True):
 
         bar = tqdm(total=len(cfgs), desc=f"collect ({n} samples)", unit="worker")
     results = [None] * len(cfgs)
-    with ProcessPoolExecutor(len(cfgs), mp_context=mp.get_context("spawn")) as ex:
+    ex = ProcessPoolExecutor(len(cfgs), mp_context=mp.get_context("spawn"), initializer=_worker_init)
+    try:
         futs = {ex.submit(_collect_worker, (c,)): i for i, c in enumerate(cfgs)}
         from concurrent.futures import as_completed
 
@@ -331,8 +340,19 @@ def collect_parallel(cfg: CollectConfig, workers: int, progress: bool = True):
             results[futs[f]] = f.result()
             if bar is not None:
                 bar.update(1)
-    if bar is not None:
-        bar.close()
+    except BaseException:  # Ctrl-C, a worker's error: end the workers now, do not wait for them
+        procs = list((getattr(ex, "_processes", None) or {}).values())
+        for proc in procs:
+            proc.terminate()
+        ex.shutdown(wait=False, cancel_futures=True)
+        for proc in procs:
+            proc.join(timeout=2.0)
+        raise
+    else:
+        ex.shutdown(wait=True)
+    finally:
+        if bar is not None:
+            bar.close()
     keys = ("accepted", "attempts", "slipped", "true_breaks", "missed", "false_alarms", "sim_time_s")
     report = {k: sum(r[2][k] for r in results) for k in keys}
     report["sim_time_s"] = round(report["sim_time_s"], 3)
