@@ -10,7 +10,9 @@
 2. The paper's recordings (``../shared/data/paper-hardware``): every closed-loop and
    open-loop run (none lost its seal: any alarm is false) and the raw calibration bags
    (sparse: one sample per settled pose, so the detector compares consecutive samples,
-   the conservative reading of its window).  Bag torques are not used (only F_z).
+   the conservative reading of its window).  The runs record torques in N·mm (converted to
+   N·m here); the calibration bags in N·m (their moment arm |τ|/|f| is centimetres in N·m,
+   ``cupjax.replay.check_wrench_nmm``).
 
     python scripts/seal_watch_eval.py [--json out.json] [--quick]
 """
@@ -97,13 +99,32 @@ def evaluate_bags(cfg: SealWatchConfig) -> list[dict]:
     for f in sorted(glob.glob(str(HW / "runs" / "*.bag"))) + sorted(glob.glob(str(HW / "calibration" / "*.bag"))):
         b = read_bag(f)
         w = b.get("wrench") or b.get("/netft/data")
-        td = detect_seal_loss(w.t_bag, w.wrench, cfg)
-        d = np.diff(w.wrench[:, cfg.axis])
+        W = w.wrench.copy()
+        if "runs" in f:  # N·mm → N·m
+            W[:, 3:] /= 1e3
+        td = detect_seal_loss(w.t_bag, W, cfg)
+        n_alarms = _alarm_count(w.t_bag, W, cfg)
+        d = np.diff(W[:, 2])
         rows.append({"bag": str(Path(f).relative_to(HW)), "samples": int(len(w.t)),
                      "median_dt_s": float(np.median(np.diff(w.t_bag))), "largest_drop_n": float(-d.min()),
-                     "alarm_s": None if td is None else float(td - w.t_bag[0])})
+                     "largest_bend_change_nm": float(np.max(np.linalg.norm(np.diff(W[:, 3:5], axis=0), axis=1))),
+                     "first_alarm_s": None if td is None else float(td - w.t_bag[0]), "alarms": n_alarms})
         print(json.dumps(rows[-1]), flush=True)
     return rows
+
+
+def _alarm_count(t, W, cfg) -> int:
+    """Alarms over a whole recording, the detector restarted after each one (a latched alarm
+    would hide the later ones)."""
+    from cupjax.hw.seal_watch import SealWatch
+
+    n, w = 0, SealWatch(cfg)
+    for ti, wi in zip(t, W, strict=True):
+        if w.update(ti, wi):
+            n += 1
+            w = SealWatch(cfg)
+            w.update(ti, wi)
+    return n
 
 
 def main() -> None:

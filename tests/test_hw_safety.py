@@ -296,6 +296,10 @@ def test_seal_watch_step_is_detected_after_the_confirm_time_and_a_ramp_is_not():
     W[:, 2] = 2.0
     W[1000, 2] = -8.0
     assert detect_seal_loss(t, W, cfg) is None
+    # the bending torque springing back by more than bend_nm is a loss too (a bent, pushing cup)
+    W[:, 2] = -8.0
+    W[:, 3] = np.where(t < 1.0, 0.1, 0.1 + 1.2 * cfg.bend_nm)
+    assert detect_seal_loss(t, W, cfg) == pytest.approx(1.0 - 0.001 + cfg.confirm_s, abs=1.5e-3)
     # sparse stream: one sample after the drop is enough (the onset is the previous sample)
     w = SealWatch(cfg)
     assert not w.update(0.0, [0, 0, 2.0, 0, 0, 0]) and w.update(0.5, [0, 0, -5.0, 0, 0, 0])
@@ -310,7 +314,8 @@ def test_seal_watch_raises_no_alarm_on_the_papers_runs(hardware_dir):
     assert len(runs) >= 20
     for f in runs:
         w = read_topic(f, "wrench")
-        assert detect_seal_loss(w.t_bag, w.wrench) is None, f.name
+        W = w.wrench * np.r_[1, 1, 1, 1e-3, 1e-3, 1e-3]  # the runs' torques are N·mm
+        assert detect_seal_loss(w.t_bag, W) is None, f.name
 
 
 def test_loop_backs_off_on_a_wrench_only_seal_loss():

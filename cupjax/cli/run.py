@@ -52,7 +52,7 @@ def main(
     max_speed_mm_s: Annotated[float, _arg("safety: largest commanded translational speed (mm/s)")] = 250.0,
     max_rot_speed_deg_s: Annotated[float, _arg("safety: largest commanded rotational speed (deg/s)")] = 90.0,
     hold_max_cycles: Annotated[int, _arg("safety: longest HOLD before STOP (cycles)")] = 25,
-    max_accel_mm_s2: Annotated[float, _arg("safety: largest commanded translational acceleration (mm/s²); commands are shaped to it")] = 2500.0,
+    max_accel_mm_s2: Annotated[float, _arg("safety: largest commanded translational acceleration (mm/s²); commands are shaped to it")] = 10000.0,
     max_jerk_mm_s3: Annotated[float, _arg("safety: largest commanded translational jerk (mm/s³; 0 = off); commands are shaped to it")] = 0.0,
     table_margin_mm: Annotated[float, _arg("safety: the flange is never commanded below the task's table top (z = 0 of the task frame) minus this (mm)")] = 5.0,
     workspace_lo_mm: Annotated[str, _arg("safety: lower x,y corner of the workspace box, task frame 'X,Y' (mm); its z is -(--table-margin-mm)")] = "-1000,-1000",

@@ -524,7 +524,6 @@ def _resyncs(obj) -> int:
 
 
 def _run(robot, sensor, policy, vacuum, cfg, clock, plant, compile_count, on_cycle, progress, stop) -> LoopResult:
-    lim = cfg.limits
     T = cfg.period
     lock = threading.Lock()
     wd = None

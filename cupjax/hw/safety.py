@@ -118,7 +118,7 @@ class SafetyLimits:
     backoff_speed_m_s: float = 0.05
     seal_min_pressure_pa: float | None = None
     max_skip_cycles: int = 5
-    max_accel_m_s2: float = 2.5
+    max_accel_m_s2: float = 10.0
     max_jerk_m_s3: float | None = None
     vacuum_gap_cycles: int = 3
     wrench_seal_check: str = "auto"
