@@ -63,20 +63,37 @@ def pump(drv, n=1, timeout=0.5):
 
 
 # ------------------------------------------------------------------------------ EGM peer
-@pytest.fixture
-def egm_pair():
+def _pairs(build):
+    """A fixture body: ``make(**kw)`` builds a (fake, driver) pair; all are closed afterwards."""
     made = []
 
     def make(**kw):
-        drv = EGMRobot(port=0, bind_host="127.0.0.1", **kw)
-        fake = FakeEGMController(drv.local_port, (0.4, 0.1, 0.3), Q_DOWN)
-        made.append((fake, drv))
-        return fake, drv
+        made.append(build(**kw))
+        return made[-1]
 
     yield make
     for fake, drv in made:
         fake.close()
         drv.close()
+
+
+def _egm(**kw):
+    drv = EGMRobot(port=0, bind_host="127.0.0.1", **kw)
+    return FakeEGMController(drv.local_port, (0.4, 0.1, 0.3), Q_DOWN), drv
+
+
+def _netft(**kw):
+    fake = FakeNetFT(rate_hz=1000.0)
+    host, port = fake.address
+    drv = NetFT(host, port, bind_host="127.0.0.1", **kw)
+    drv.start()
+    fake.rx.wait(1)
+    return fake, drv
+
+
+@pytest.fixture
+def egm_pair():
+    yield from _pairs(_egm)
 
 
 def _step(fake, drv, n=1):
@@ -138,21 +155,7 @@ def test_egm_resynchronises_after_a_genuine_restart_only(egm_pair):
 # ------------------------------------------------------------------------------ Net F/T peer
 @pytest.fixture
 def ft_pair():
-    made = []
-
-    def make(**kw):
-        fake = FakeNetFT(rate_hz=1000.0)
-        host, port = fake.address
-        drv = NetFT(host, port, bind_host="127.0.0.1", **kw)
-        drv.start()
-        fake.rx.wait(1)
-        made.append((fake, drv))
-        return fake, drv
-
-    yield make
-    for fake, drv in made:
-        fake.close()
-        drv.close()
+    yield from _pairs(_netft)
 
 
 def _ft_step(fake, drv, n=1):
@@ -330,7 +333,9 @@ def test_loop_backs_off_on_a_wrench_only_seal_loss():
         res = run_loop(rig.robot, rig.sensor, circle_policy(p0, q0, 0.002, 0.4), vacuum=None, config=cfg,
                        clock=SimClock(), plant=rig,
                        on_cycle=lambda k: state.update(lost=True) if k == 50 else None)
-    assert res.first_fault["seal_lost_wrench"] in (51, 52, 53, 54)  # confirm_s = 3 cycles after the next sample
+    # the collapse is first read at cycle 51; the onset is the previous sample (cycle 50), and it
+    # must hold for confirm_s = 12 ms = 3 cycles: declared at cycle 53
+    assert res.first_fault["seal_lost_wrench"] == 53
     assert res.stop_reason == "seal_lost" and res.final_state == State.STOP
     a = res.log.arrays()
     assert a["cmd_p"][-1][2] > a["cmd_p"][50][2] + 0.019  # retreated 20 mm along −z of the flange (up)

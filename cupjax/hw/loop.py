@@ -642,7 +642,9 @@ def _run_cycles(robot, sensor, policy, vacuum, cfg, clock, plant, compile_count,
                 wrench_last = ws_in
                 if np.linalg.norm(w[:3]) > lim.max_force_n or np.linalg.norm(w[3:]) > lim.max_torque_nm:
                     mon.fault("overforce", k)
-                if watch is not None and watch.update(ws_in.stamp, w):
+                # the loop's own clock (simulated or real), not the sample stamp: a lock-step rig's
+                # stamps are wall time while its physics runs on the simulated clock
+                if watch is not None and watch.update(now - t0, w):
                     mon.fault("seal_lost_wrench", k)
         if sensor is not None:
             wrench_gap = 0 if ws is not None else wrench_gap + 1
