@@ -10,7 +10,8 @@ One step (pure JAX, compiled once, vmap-able, differentiable where smooth):
 
 Fault logic (``docs/estimation_control.md`` §Faults).  A step is *good* when the
 wrench is valid (flag set, finite, within ``wrench_limit``), the hand pose is
-finite and within ``MAX_HAND_JUMP_M`` (20 mm) of the last good one, both QPs are SOLVED and validated, and the command is finite.
+finite and within ``MAX_HAND_JUMP_M`` (20 mm) of the last good one, both QPs are
+SOLVED and validated, and the command is finite.
 
 * good → mode RUN, the command is the control QP's; it becomes the last safe command.
 * not good → mode HOLD: the last safe command again, for at most ``max_hold``
