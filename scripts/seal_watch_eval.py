@@ -12,7 +12,7 @@
    (sparse: one sample per settled pose, so the detector compares consecutive samples,
    the conservative reading of its window).  The runs record torques in N·mm (converted to
    N·m here); the calibration bags in N·m (their moment arm |τ|/|f| is centimetres in N·m,
-   ``cupjax.replay.check_wrench_nmm``).
+   ``cupjax.experiments.replay.check_wrench_nmm``).
 
     python scripts/seal_watch_eval.py [--json out.json] [--quick]
 """
@@ -33,7 +33,7 @@ HW = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "paper-har
 
 
 def sim_run(block: str, goal_deg: float, break_at: int | None, cycles: int | None = None, **errors):
-    from cupjax.experiment import ControllerPolicy, TiltConfig, make_controller, make_scenario
+    from cupjax.experiments.config import ControllerPolicy, TiltConfig, make_controller, make_scenario
     from cupjax.hw.loop import LoopConfig, SimClock, run_loop
     from cupjax.hw.safety import SafetyLimits
     from cupjax.sim import MujocoPlant
@@ -93,7 +93,7 @@ def evaluate_sim(quick: bool, cfg: SealWatchConfig) -> list[dict]:
 
 
 def evaluate_bags(cfg: SealWatchConfig) -> list[dict]:
-    from cupjax.bags import read_bag
+    from cupjax.io.bags import read_bag
 
     rows = []
     for f in sorted(glob.glob(str(HW / "runs" / "*.bag"))) + sorted(glob.glob(str(HW / "calibration" / "*.bag"))):

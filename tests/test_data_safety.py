@@ -14,8 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cupjax.checkpoint import save_arrays
-from cupjax.cup import CupDataset
+from cupjax.core.cup import CupDataset
+from cupjax.io.checkpoint import save_arrays
+from cupjax.io.datasets import load_dataset, save_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -38,40 +39,40 @@ def test_save_never_replaces_what_is_not_a_checkpoint_of_the_same_kind(tmp_path)
     other = save_arrays(tmp_path / "model", {"a": np.zeros(3)}, kind="ScenarioCalibration")
     for target in (f, d, other):
         with pytest.raises(FileExistsError, match="refusing to replace"):
-            CupDataset(X, W).save(target)  # overwrite=True by default, still refused
+            save_dataset(CupDataset(X, W), target)  # overwrite=True by default, still refused
     assert f.read_text() == "precious" and (d / "a.jpg").read_bytes() == b"\xff\xd8"
     assert sorted(os.listdir(tmp_path)) == ["model", "notes.txt", "photos"]  # nothing hidden left behind
-    p = CupDataset(X, W).save(tmp_path / "ds")
-    CupDataset(X[:7], W[:7]).save(p)  # a previous CupDataset is replaced
-    assert CupDataset.load(p).n == 7
+    p = save_dataset(CupDataset(X, W), tmp_path / "ds")
+    save_dataset(CupDataset(X[:7], W[:7]), p)  # a previous CupDataset is replaced
+    assert load_dataset(p).n == 7
     assert sorted(os.listdir(tmp_path)) == ["ds", "model", "notes.txt", "photos"]
 
 
 def test_a_flipped_bit_or_a_tampered_checksum_is_refused_naming_the_file(tmp_path):
     X, W = arrays()
-    p = CupDataset(X, W).save(tmp_path / "ds")
+    p = save_dataset(CupDataset(X, W), tmp_path / "ds")
     hdr = json.loads((p / "cupjax.json").read_text())
     assert set(hdr["sha256"]) == {"X", "W"}
     hdr["sha256"]["W"] = "0" * 64
     (p / "cupjax.json").write_text(json.dumps(hdr))
     with pytest.raises(ValueError, match=r"ds: array 'W' fails its SHA-256 check"):
-        CupDataset.load(p)
+        load_dataset(p)
     # a bit flipped inside the stored array data: refused (checksum or unreadable), naming the path
-    p = CupDataset(X, W).save(tmp_path / "ds2")
+    p = save_dataset(CupDataset(X, W), tmp_path / "ds2")
     files = sorted((f for f in (p / "arrays").rglob("*") if f.is_file()), key=lambda f: f.stat().st_size)
     big = files[-1]
     b = bytearray(big.read_bytes())
     b[len(b) // 2] ^= 0x10
     big.write_bytes(bytes(b))
     with pytest.raises(ValueError) as e:
-        CupDataset.load(p)
+        load_dataset(p)
     assert str(p) in str(e.value) and "\n" not in str(e.value)
 
 
 @pytest.mark.slow
 def test_interrupted_parallel_collection_exits_quickly_and_keeps_the_old_dataset(tmp_path):
     X, W = arrays()
-    out = CupDataset(X, W).save(tmp_path / "ds")
+    out = save_dataset(CupDataset(X, W), tmp_path / "ds")
     env = dict(os.environ, PYTHONPATH=str(REPO))
     proc = subprocess.Popen([sys.executable, "-m", "cupjax", "collect", "--workers", "2", "--samples", "400",
                              "--out", str(out), "--overwrite", "--json"], env=env, cwd=tmp_path,
@@ -85,7 +86,7 @@ def test_interrupted_parallel_collection_exits_quickly_and_keeps_the_old_dataset
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode != 0 and time.monotonic() - t0 < 30
-    assert CupDataset.load(out).n == 40  # the previous dataset, intact
+    assert load_dataset(out).n == 40  # the previous dataset, intact
     assert sorted(os.listdir(tmp_path)) == ["ds"]
 
 
@@ -117,7 +118,8 @@ def test_verbs_refuse_bad_values_in_one_line_with_exit_2(verb, argv, option, tmp
 
 
 def test_a_tilt_summary_of_a_run_stopped_at_cycle_zero_has_its_reason():
-    from cupjax.experiment import TiltConfig, TiltResult
+    from cupjax.experiments.config import TiltConfig
+    from cupjax.experiments.tilt import TiltResult
 
     e = np.zeros(0)
     res = TiltResult(config=TiltConfig(), true_tilt=e, est_tilt=e, plan_tilt=e, cup_wrench=np.zeros((0, 6)),

@@ -18,7 +18,6 @@ from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from cupjax.hw.egm import EGMRobot, decode_feedback, encode_feedback  # noqa: E402
-from cupjax.hw.fakes import FakeEGMController, FakeNetFT, LoopbackRig  # noqa: E402
 from cupjax.hw.loop import LoopConfig, PolicyOutput, RealClock, SimClock, StopRequest, circle_policy, run_loop  # noqa: E402
 from cupjax.hw.netft import (  # noqa: E402
     MINI40_SI_40_2_FORCE_N,
@@ -29,6 +28,7 @@ from cupjax.hw.netft import (  # noqa: E402
 )
 from cupjax.hw.safety import SafetyLimits, State, limit_accel, validate_command, workspace_for_task  # noqa: E402
 from cupjax.hw.seal_watch import SealWatch, SealWatchConfig, detect_seal_loss  # noqa: E402
+from cupjax.hw.testing import FakeEGMController, FakeNetFT, LoopbackRig  # noqa: E402
 
 T = 0.004
 Q_DOWN = np.array([0.0, 1.0, 0.0, 0.0])
@@ -311,7 +311,7 @@ def test_seal_watch_step_is_detected_after_the_confirm_time_and_a_ramp_is_not():
 @pytest.mark.hardware_data
 def test_seal_watch_raises_no_alarm_on_the_papers_runs(hardware_dir):
     """None of the paper's closed- and open-loop runs lost the seal: no alarm on any."""
-    from cupjax.bags import read_topic
+    from cupjax.io.bags import read_topic
 
     runs = sorted((hardware_dir / "runs").glob("*.bag"))
     assert len(runs) >= 20

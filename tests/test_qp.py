@@ -1,4 +1,4 @@
-"""cupjax.qp against CVXOPT; infeasibility; independent validation; jit/vmap/grad."""
+"""cupjax.core.qp against CVXOPT; infeasibility; independent validation; jit/vmap/grad."""
 
 from dataclasses import dataclass
 
@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cupjax import qp as Q
+from cupjax.core import linalg as LA
+from cupjax.core import qp as Q
 
 cvxopt = pytest.importorskip("cvxopt")
 cvxopt.solvers.options["show_progress"] = False
@@ -23,9 +24,11 @@ def cvx_solve(P, q, A, b, C, l, u):
     rows, h = [], []
     for i in range(C.shape[0]):
         if np.isfinite(u[i]):
-            rows.append(C[i]); h.append(u[i])
+            rows.append(C[i])
+            h.append(u[i])
         if np.isfinite(l[i]):
-            rows.append(-C[i]); h.append(-l[i])
+            rows.append(-C[i])
+            h.append(-l[i])
     G = np.array(rows)
     h = np.array(h)
     m = cvxopt.matrix
@@ -131,7 +134,7 @@ def test_vmap_and_warm_start():
     qps = [random_qp(s, redundant=False)[0] for s in range(3)]
     batch = jax.tree.map(lambda *a: jnp.stack(a), *qps)
     for backend in BACKENDS:
-        sols = jax.jit(jax.vmap(lambda p: Q.solve(p, backend)))(batch)
+        sols = jax.jit(jax.vmap(lambda p: Q.solve(p, backend)))(batch)  # noqa: B023  (used at once)
         assert np.all(np.asarray(sols.status) == Q.SOLVED)
         for i, p in enumerate(qps):
             np.testing.assert_allclose(sols.x[i], Q.solve(p, backend).x, atol=1e-7)
@@ -216,8 +219,8 @@ def test_gpu_linear_algebra_paths_match_lapack():
         if r < me:  # dependent rows: combinations of the first r
             A[r:] = rng.normal(size=(me - r, r)) @ A[:r]
         A /= np.linalg.norm(A, axis=1, keepdims=True)
-        Ql, pl = Q._pivoted_basis_lapack(jnp.asarray(A.T), r)
-        Qh, ph = jax.jit(Q._pivoted_basis_householder, static_argnums=1)(jnp.asarray(A.T), r)
+        Ql, pl = LA.pivoted_basis_lapack(jnp.asarray(A.T), r)
+        Qh, ph = jax.jit(LA.pivoted_basis_householder, static_argnums=1)(jnp.asarray(A.T), r)
         Ql, Qh = np.asarray(Ql), np.asarray(Qh)
         np.testing.assert_allclose(Qh.T @ Qh, np.eye(n), atol=1e-13)
         np.testing.assert_allclose(Qh[:, :r] @ Qh[:, :r].T, Ql[:, :r] @ Ql[:, :r].T, atol=1e-12)
@@ -231,10 +234,10 @@ def test_gpu_linear_algebra_paths_match_lapack():
         M = Mh @ Mh.T + 0.1 * np.eye(n)
         Bm = rng.normal(size=(n, 30))
         L = np.linalg.cholesky(M)
-        np.testing.assert_allclose(Q._cholesky_unrolled(jnp.asarray(M)), L, atol=1e-13)
-        np.testing.assert_allclose(Q._lower_solve_unrolled(jnp.asarray(L), jnp.asarray(Bm)),
+        np.testing.assert_allclose(LA.cholesky_unrolled(jnp.asarray(M)), L, atol=1e-13)
+        np.testing.assert_allclose(LA.lower_solve_unrolled(jnp.asarray(L), jnp.asarray(Bm)),
                                    np.linalg.solve(L, Bm), rtol=1e-11, atol=1e-12)
-    assert np.all(np.isnan(np.asarray(Q._cholesky_unrolled(-jnp.eye(3)))[:, 0]))  # not PD: NaN, as LAPACK
+    assert np.all(np.isnan(np.asarray(LA.cholesky_unrolled(-jnp.eye(3)))[:, 0]))  # not PD: NaN, as LAPACK
 
 
 def test_gpu_path_solves_the_same_qps(monkeypatch):
@@ -243,13 +246,29 @@ def test_gpu_path_solves_the_same_qps(monkeypatch):
     qps = [random_qp(s) for s in (0, 1, 2)]
     backend = Q.InteriorPointBackend(iters=30)
     ref = [np.asarray(jax.jit(Q.solve, static_argnums=1)(qp, backend).x) for qp, _, _ in qps]
-    monkeypatch.setattr(Q, "_pivoted_basis", Q._pivoted_basis_householder)
-    monkeypatch.setattr(Q, "_lower_solve", Q._lower_solve_unrolled)
-    monkeypatch.setattr(Q, "_cholesky_solve_factor", lambda M, Bm: Q._lower_solve_unrolled(Q._cholesky_unrolled(M), Bm))
+    monkeypatch.setattr(LA, "pivoted_basis", LA.pivoted_basis_householder)
+    monkeypatch.setattr(LA, "lower_solve", LA.lower_solve_unrolled)
+    monkeypatch.setattr(LA, "cholesky_solve_factor", lambda M, Bm: LA.lower_solve_unrolled(LA.cholesky_unrolled(M), Bm))
     batch = jax.tree.map(lambda *a: jnp.stack(a), *[qp for qp, _, _ in qps])
     sol = jax.jit(jax.vmap(lambda qp: Q.solve(qp, backend)))(batch)
     assert np.all(np.asarray(sol.status) == Q.SOLVED)
-    for i, (qp, data, scale) in enumerate(qps):
+    for i, (_, data, scale) in enumerate(qps):
         x = np.asarray(sol.x[i])
         np.testing.assert_allclose(x / scale, ref[i] / scale, atol=1e-7)
         np.testing.assert_allclose(x / scale, cvx_solve(*data) / scale, atol=1e-4)
+
+
+def test_parse_backend_names():
+    """One parser for every backend name (controller, benchmarks, command line); objects pass."""
+    assert Q.parse_backend(None) == Q.BoxOSQPBackend() == Q.parse_backend("boxosqp")
+    assert Q.parse_backend("boxosqp:1e-6") == Q.BoxOSQPBackend(tol=1e-6)
+    assert Q.parse_backend("interior") == Q.InteriorPointBackend()
+    assert Q.parse_backend("interior:12") == Q.InteriorPointBackend(iters=12)
+    assert Q.parse_backend("interior-fast") == Q.InteriorPointBackend(early_exit=True)
+    assert Q.parse_backend("interior-scan") == Q.InteriorPointBackend(early_exit=False)
+    assert Q.parse_backend("interior-scan:7") == Q.InteriorPointBackend(iters=7, early_exit=False)
+    b = Q.InteriorPointBackend(iters=3)
+    assert Q.parse_backend(b) is b
+    for bad in ("osqp", "interior:x", "boxosqp:", "interior-fast:3", ""):
+        with pytest.raises(ValueError, match="unknown QP backend"):
+            Q.parse_backend(bad)

@@ -6,7 +6,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
 
+import numpy as np
 import tyro
+
+from cupjax.cli._validate import OptionError, check_int_range, check_range
+from cupjax.core.task import load_task_file
+from cupjax.experiments.config import TiltConfig
+from cupjax.sim.scene import WOOD_CONTACT_X
 
 
 @dataclass(frozen=True)
@@ -38,8 +44,6 @@ class ScenarioArgs:
         cup's compression range is 7–22 mm: a larger error leaves it off the block or crushed);
         pad [0, 20] mm; mass and stiffness scales in (0, 10]; friction [0, 5]; k ≥ 1;
         low-pass [0, 500] Hz (the 1 kHz sensor's Nyquist); prior std devs positive, 2–4 values."""
-        from cupjax.cli._validate import OptionError, check_int_range, check_range
-
         check_range("--goal-deg", self.goal_deg, 0.0, 90.0, "deg", lo_open=True, hi_open=True)
         check_range("--rate-deg", self.rate_deg, 0.0, 10.0, "deg/step", lo_open=True)
         check_range("--table-offset-mm", self.table_offset_mm, -20.0, 20.0, "mm")
@@ -61,8 +65,7 @@ class ScenarioArgs:
             raise OptionError(f"--dataset {self.dataset} does not exist (cup dataset checkpoint directory)")
 
     def config(self, **extra):
-        """The :class:`cupjax.experiment.TiltConfig` of these options (+ verb-specific fields)."""
-        from cupjax.experiment import TiltConfig
+        """The :class:`cupjax.experiments.config.TiltConfig` of these options (+ verb-specific fields)."""
 
         block, contact = (self.block, self.contact) if self.task is None else preset_from_task(self.task)
         return TiltConfig(block=block, contact=contact, goal_deg=self.goal_deg, rate_deg=self.rate_deg,
@@ -78,10 +81,7 @@ Scenario = Annotated[ScenarioArgs, tyro.conf.OmitArgPrefixes, tyro.conf.arg(name
 
 def preset_from_task(path: Path) -> tuple[str, int]:
     """Map a paper task file onto the plant's presets (block and cup position)."""
-    import numpy as np
 
-    from cupjax.sim.scene import WOOD_CONTACT_X
-    from cupjax.task import load_task_file
 
     t = load_task_file(path).task
     if abs(float(t.mass) - 0.978) < 0.05:

@@ -10,6 +10,12 @@ from typing import Annotated
 import numpy as np
 import tyro
 
+from cupjax.cli._validate import check_int_range, check_range
+from cupjax.io.checkpoint import checkpoint_kind
+from cupjax.io.datasets import save_dataset
+from cupjax.sim.collect import CollectConfig, collect_parallel
+from cupjax.sim.scene import Scenario
+
 SUMMARY = "self-supervised cup dataset collection on the simulated plant; slips detected and discarded"
 
 
@@ -41,12 +47,6 @@ def main(
     record the sensed wrench, detect slips from the neutral-pose wrench before/after each
     sample (0.35, 0.35, 1.0 N; 0.035, 0.035, 0.02 N·m), re-engage after a slip, discard
     slipped samples, and save a CupDataset checkpoint (written only when complete)."""
-    from cupjax.sim.collect import CollectConfig, collect_parallel
-    from cupjax.sim.scene import Scenario
-
-    from cupjax.checkpoint import checkpoint_kind
-    from cupjax.cli._validate import check_int_range, check_range
-
     outp = Path(out)
     if outp.exists() and not overwrite:
         print(f"cupjax collect: {outp} exists; pass --overwrite to replace it", file=sys.stderr)
@@ -91,7 +91,7 @@ def main(
     except KeyboardInterrupt:
         print(f"cupjax collect: interrupted; nothing written to {outp}", file=sys.stderr)
         return 130
-    ds.save(outp, overwrite=True)
+    save_dataset(ds, outp, overwrite=True)
     rep = dict(rep, out=str(outp), seed=seed, block=block)
     if json:
         print(_json.dumps(rep, indent=1))

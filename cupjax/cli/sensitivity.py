@@ -5,7 +5,19 @@ from __future__ import annotations
 import json
 from typing import Annotated, Literal
 
+import numpy as np
 import tyro
+
+from cupjax.core.controller import ControllerParams
+from cupjax.core.plan import TiltPlan
+from cupjax.experiments.config import make_task
+from cupjax.experiments.rollout import (
+    SWEPT,
+    default_cup_model,
+    main_job_scenario,
+    make_episode,
+)
+from cupjax.experiments.sensitivity import OUTCOMES, sensitivities
 
 SUMMARY = "d(final tilt, peak forces)/d(table offset, pad, mass, stiffness, friction) by jacfwd through the closed loop, vs finite differences"
 
@@ -25,25 +37,13 @@ def main(
     ft_lowpass_hz: Annotated[float, tyro.conf.arg(help="wrist sensor's on-board low-pass cut-off (Hz; 0 = raw samples)")] = 10.0,
     cup_coords: Annotated[Literal["conjugate", "physical"] | None, tyro.conf.arg(
         help="wrench coordinates of the cup model's SPD fit (docs/cup_model.md); default: the main job's "
-             "(experiment.TiltConfig: conjugate)")] = None,
+             "(experiments.config.TiltConfig: conjugate)")] = None,
     rtol: Annotated[float, tyro.conf.arg(help="relative agreement tolerance vs finite differences (–)")] = 0.05,
     json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the result as JSON")] = False,
 ) -> int:
     """Jacobian of the final tilt (rad) and peak cup / table forces (N) w.r.t. the scenario (SI units), vs
     central differences at local steps (10 µm, 5 µm, 0.1 %, 0.1 %, 0.2 %: the derivative's check) and at
     coarse ones (0.1 mm, 0.5 mm, 1 %, 1 %, 2 %: is the closed loop smooth at the scale of the errors)."""
-    import contextlib
-    import sys
-
-    with contextlib.redirect_stdout(sys.stderr):  # mujoco.mjx prints warp import failures on stdout
-        import mujoco.mjx  # noqa: F401
-    import numpy as np
-
-    from cupjax.controller import ControllerParams
-    from cupjax.experiment import make_task
-    from cupjax.plan import TiltPlan
-    from cupjax.rollout import SWEPT, default_cup_model, main_job_scenario, make_episode
-    from cupjax.sensitivity import OUTCOMES, sensitivities
 
     base = main_job_scenario(block, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz)
     params = ControllerParams.make(make_task(base), default_cup_model(coords=cup_coords), TiltPlan.make(goal_deg=goal_deg, rate_deg=rate_deg),
