@@ -295,10 +295,12 @@ def worker_seeds(seed: int, workers: int) -> list[int]:
     return [int(c.generate_state(1)[0]) for c in np.random.SeedSequence(int(seed)).spawn(int(workers))]
 
 
-def _worker_init() -> None:  # pragma: no cover - runs in the worker processes
+def _worker_init(x64: bool) -> None:  # pragma: no cover - runs in the worker processes
     """Workers ignore SIGINT: the parent, which Ctrl-C reaches too, ends them (no tracebacks,
-    no worker left waiting on a result pipe nobody reads)."""
+    no worker left waiting on a result pipe nobody reads).  They compute in the parent's
+    precision (importing cupjax sets none; a spawned worker would otherwise run in float32)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    jax.config.update("jax_enable_x64", bool(x64))
 
 
 def _collect_worker(args):
@@ -327,7 +329,8 @@ def collect_parallel(cfg: CollectConfig, workers: int, progress: bool = True):
     if progress:
         bar = tqdm(total=len(cfgs), desc=f"collect ({n} samples)", unit="worker")
     results = [None] * len(cfgs)
-    ex = ProcessPoolExecutor(len(cfgs), mp_context=mp.get_context("spawn"), initializer=_worker_init)
+    ex = ProcessPoolExecutor(len(cfgs), mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                             initargs=(bool(jax.config.read("jax_enable_x64")),))
     try:
         futs = {ex.submit(_collect_worker, (c,)): i for i, c in enumerate(cfgs)}
         for f in as_completed(futs):
