@@ -5,11 +5,14 @@ from __future__ import annotations
 
 import math
 
+from cupjax.cli.options import UsageError
+
 __all__ = ["OptionError", "check_range", "check_int_range"]
 
 
-class OptionError(ValueError):
-    """A bad command-line value (the message is the one line the verb prints)."""
+class OptionError(UsageError):
+    """A bad command-line value (the message is the one line the verb prints), a
+    :class:`cupjax.cli.options.UsageError` (``cupjax.cli.main`` prints it and exits 2)."""
 
 
 def _fmt(x) -> str:

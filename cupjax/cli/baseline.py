@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import json
 import sys
-from pathlib import Path
 from typing import Annotated
 
 import jax.numpy as jnp
 import tyro
 
+from cupjax.cli import options as O
 from cupjax.cli._scenario import Scenario, ScenarioArgs
 from cupjax.cli._validate import check_int_range, check_range
 from cupjax.experiments.baseline import BaselineWeights, plot_open_loop, run_open_loop
@@ -19,13 +19,16 @@ SUMMARY = "open-loop baseline: max-margin wrench plan + cup inversion offline, e
 
 def main(
     scenario: Scenario = ScenarioArgs(),  # noqa: B008  (tyro reads the frozen default's fields)
-    settle_steps: Annotated[int, tyro.conf.arg(help="control periods (0.1 s each) the last pose is held after the plan")] = 10,
+    settle_steps: O.SettleSteps = 10,
     s_cap: Annotated[float, tyro.conf.arg(help="robustness margin asked of the plan (N); beyond it the plan minimises the cup's elastic energy")] = 0.25,
-    plot: Annotated[Path | None, tyro.conf.arg(help="write a PNG: tilt true/planned per step and the cup wrench per axis (true vs planned)")] = None,
-    json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the summary as JSON")] = False,
+    out: O.Out = None,
+    plot: O.Plot = None,
+    json_out: O.JsonFlag = False,
 ) -> int:
     """Plan the whole tilt offline (max-margin wrenches + cup inversion), then execute it on the
-    MuJoCo plant with no feedback (the paper's §7.4 open-loop baseline)."""
+    MuJoCo plant with no feedback (the paper's §7.4 open-loop baseline).  Exit code 0 when the
+    true final angle is within 1° of the goal with the seal held, else 1 (also when the run
+    stopped before its first step); 2 for a bad option value."""
     try:
         scenario.validate()
         check_int_range("--settle-steps", settle_steps, 0, 10_000, "(control periods)")
@@ -34,29 +37,29 @@ def main(
     except ValueError as e:
         print(f"cupjax baseline: {e}", file=sys.stderr)
         return 2
-    try:
-        res = run_open_loop(cfg, progress=not json_out, weights=BaselineWeights(s_cap=jnp.asarray(float(s_cap))))
-    except (ValueError, FileNotFoundError) as e:
-        print(f"cupjax baseline: {e}", file=sys.stderr)
-        return 2
+    results = O.Results.of(out, "baseline")
+    res = run_open_loop(cfg, progress=not json_out, weights=BaselineWeights(s_cap=jnp.asarray(float(s_cap))))
     s = res.summary()
-    if plot is not None and s["steps"]:
-        s["plot"] = str(plot_open_loop(res, plot))
+    if not s["steps"]:  # stopped at cycle 0: no angle to judge
+        s["goal_met"] = False
+        if json_out:
+            print(json.dumps(s, indent=2))
+        else:
+            print(f"{cfg.block} block, goal {cfg.goal_deg:.1f}°: stopped before the first step: {s['stop_reason']}")
+        return O.EXIT_FAILED
+    code = O.tilt_exit_code(s, cfg.goal_deg)
+    ok = s["goal_met"]
+    O.save_results(s, results, plot, lambda png: plot_open_loop(res, png))
     if json_out:
         print(json.dumps(s, indent=2))
-    elif not s["steps"]:
-        print(f"{cfg.block} block, goal {cfg.goal_deg:.1f}°: stopped before the first step: {s['stop_reason']}")
-        return 1
-    else:
-        ok = abs(s["final_angle_deg"] - cfg.goal_deg) <= 1.0 and not s["seal_lost"]
-        print(f"{cfg.block} block, goal {cfg.goal_deg:.1f}°, table offset {cfg.table_offset_mm:+.1f} mm, pad {cfg.pad_mm:.1f} mm")
-        print(f"  final angle (plant truth)   {s['final_angle_deg']:7.2f}°   ({'within' if ok else 'NOT within'} 1° of the goal)")
-        print(f"  max |plan − truth|          {s['max_abs_estimation_error_deg']:7.2f}°")
-        print(f"  plan: {s['plan_ok_steps']} of {s['plan_steps']} plan steps ok, min margin {s['plan_min_margin_N']:.3f} N")
-        print(f"  seal lost                   {s['seal_lost']}")
-        print(f"  peak table normal force     {s['peak_env_normal_force_N']:7.2f} N")
-        print(f"  peak cup force              {s['peak_cup_force_N']:7.2f} N")
-        print(f"  offline plan                {s['offline_s'] * 1e3:.1f} ms   (compile {s['compile_s']:.1f} s)")
-        if plot is not None:
-            print(f"  plot: {s['plot']}")
-    return 0
+        return code
+    print(f"{cfg.block} block, goal {cfg.goal_deg:.1f}°, table offset {cfg.table_offset_mm:+.1f} mm, pad {cfg.pad_mm:.1f} mm")
+    print(f"  final angle (plant truth)   {s['final_angle_deg']:7.2f}°   ({'within' if ok else 'NOT within'} 1° of the goal)")
+    print(f"  max |plan − truth|          {s['max_abs_estimation_error_deg']:7.2f}°")
+    print(f"  plan: {s['plan_ok_steps']} of {s['plan_steps']} plan steps ok, min margin {s['plan_min_margin_N']:.3f} N")
+    print(f"  seal lost                   {s['seal_lost']}")
+    print(f"  peak table normal force     {s['peak_env_normal_force_N']:7.2f} N")
+    print(f"  peak cup force              {s['peak_cup_force_N']:7.2f} N")
+    print(f"  offline plan                {s['offline_s'] * 1e3:.1f} ms   (compile {s['compile_s']:.1f} s)")
+    O.print_written(s, results)
+    return code
