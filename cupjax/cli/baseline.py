@@ -40,7 +40,7 @@ def main(
     results = O.Results.of(out, "baseline")
     res = run_open_loop(cfg, progress=not json_out, weights=BaselineWeights(s_cap=jnp.asarray(float(s_cap))))
     s = res.summary()
-    if not s["steps"]:  # stopped at cycle 0: no angle to judge
+    if s.get("final_angle_deg") is None:  # stopped at cycle 0: no angle to judge
         s["goal_met"] = False
         if json_out:
             print(json.dumps(s, indent=2))

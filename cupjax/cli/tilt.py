@@ -37,7 +37,7 @@ def main(
     results = O.Results.of(out, "tilt")
     res = run_tilt(cfg, progress=not json_out)
     s = res.summary()
-    if not s["steps"]:  # stopped at cycle 0: no angle to judge
+    if s.get("final_angle_deg") is None:  # stopped at cycle 0: no angle to judge
         s["goal_met"] = False
         if json_out:
             print(json.dumps(s, indent=2))
@@ -63,7 +63,7 @@ def main(
         more = (f", across the edge {h[2]:+.2f} mm" if len(h) > 2 else "") + (f", compliance {h[3]:+.3f} mm/N" if len(h) > 3 else "")
         print(f"  height observer             table {h[0]:+.2f} mm, contact offset {h[1]:+.2f} mm{more} (estimated)")
     print(f"  step time median / p99      {s['step_ms_median']:.3f} / {s['step_ms_p99']:.3f} ms   (compile {s['compile_s']:.1f} s)")
-    if s["stop_reason"]:
+    if s.get("stop_reason"):
         print(f"  stopped: {s['stop_reason']}")
     O.print_written(s, results)
     return code
