@@ -256,12 +256,15 @@ class ControllerPolicy:
         jax.block_until_ready(out)
         self.compile_s = time.perf_counter() - t0
         self._last_wrench = wrench0
+        self._last_vacuum = vacuum0  # a vacuum sensor that stops answering is never "sealed"
         self.infos: list[dict] = []
         self.step_ms: list[float] = []
 
     def _obs(self, robot, wrench, vacuum):
         w = np.zeros(6) if wrench is None else np.asarray(wrench.wrench, float)
         valid = wrench is not None and not wrench.saturated and wrench.status == 0
+        # without any vacuum sensor the seal is watched by the loop (wrench-only detector,
+        # cupjax.hw.seal_watch); with one, the last sample it gave
         sealed = True if vacuum is None else bool(vacuum.sealed)
         # host numpy with the dtypes of Observation.make (float64 / bool): the jitted step takes
         # them as they are, without the five eager device transfers of jnp.asarray (≈ 1 ms/cycle)
@@ -270,6 +273,9 @@ class ControllerPolicy:
                                    np.asarray(bool(valid)), np.asarray(bool(sealed)))
 
     def __call__(self, robot, wrench, vacuum, now):
+        if vacuum is None:  # no new vacuum sample: the last one (the loop faults a dead sensor)
+            vacuum = self._last_vacuum
+        self._last_vacuum = vacuum
         if wrench is None:  # no new sample this cycle: the step treats it as invalid
             wrench_use = self._last_wrench
             obs = self._obs(robot, wrench_use, vacuum)._replace(wrench_valid=np.asarray(False))

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import multiprocessing as mp
+import signal
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -357,6 +358,14 @@ def worker_seeds(seed: int, workers: int) -> list[int]:
     return [int(c.generate_state(1)[0]) for c in np.random.SeedSequence(int(seed)).spawn(int(workers))]
 
 
+def _worker_init(x64: bool) -> None:  # pragma: no cover - runs in the worker processes
+    """Workers ignore SIGINT: the parent, which Ctrl-C reaches too, ends them (no tracebacks,
+    no worker left waiting on a result pipe nobody reads).  They compute in the parent's
+    precision (importing cupjax sets none; a spawned worker would otherwise run in float32)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    jax.config.update("jax_enable_x64", bool(x64))
+
+
 def _collect_worker(args):
     cfg, = args
     ds, rep = collect_dataset(cfg, progress=False)
@@ -381,18 +390,29 @@ def collect_parallel(cfg: CollectConfig, workers: int, progress: bool = True):
     t0 = time.perf_counter()
     bar = None
     if progress:
-
         bar = tqdm(total=len(cfgs), desc=f"collect ({n} samples)", unit="worker")
     results = [None] * len(cfgs)
-    with ProcessPoolExecutor(len(cfgs), mp_context=mp.get_context("spawn")) as ex:
+    ex = ProcessPoolExecutor(len(cfgs), mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                             initargs=(bool(jax.config.read("jax_enable_x64")),))
+    try:
         futs = {ex.submit(_collect_worker, (c,)): i for i, c in enumerate(cfgs)}
-
         for f in as_completed(futs):
             results[futs[f]] = f.result()
             if bar is not None:
                 bar.update(1)
-    if bar is not None:
-        bar.close()
+    except BaseException:  # Ctrl-C, a worker's error: end the workers now, do not wait for them
+        procs = list((getattr(ex, "_processes", None) or {}).values())
+        for proc in procs:
+            proc.terminate()
+        ex.shutdown(wait=False, cancel_futures=True)
+        for proc in procs:
+            proc.join(timeout=2.0)
+        raise
+    else:
+        ex.shutdown(wait=True)
+    finally:
+        if bar is not None:
+            bar.close()
     keys = ("accepted", "attempts", "slipped", "slipped_seen_by_vacuum", "true_breaks", "missed", "false_alarms",
             "sim_time_s")
     report = {k: sum(r[2][k] for r in results) for k in keys}
