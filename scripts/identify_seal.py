@@ -1,6 +1,6 @@
 """The controller's identified seals on a collection, judged against the plant's true seal.
 
-    python scripts/identify_seal.py [--data DIR] [--json]
+    python scripts/identify_seal.py [--data DIR] [--json] [--write]
 
 Identifies the ring and the box (``cupjax.core.seal_id.identify``) from the kept and slipped
 samples of ``--data`` (default: the shipped ``data/seal_dataset``), then — evaluation only,
@@ -8,7 +8,9 @@ the controller never sees it — measures them against the plant's true seal
 (``Scenario().seal``; the collection's own scenario is the default plant): the true margins of
 the kept and slipped records, whether the identified ring lies inside the true one, and the
 true margin at the 64 corners of the identified box (negative: a corner the true seal does not
-hold).
+hold).  ``--write`` stores both identifications in the collection's folder
+(``identified_seals.json``, :mod:`cupjax.io.seals`), where the controller's set-up reads them
+instead of identifying again (the shipped ``data/seal_dataset`` carries them).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=None, help="CupDataset checkpoint with a slip record")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--write", action="store_true", help="store the identifications in the collection's folder")
     a = ap.parse_args(argv)
     import jax
     import jax.numpy as jnp
@@ -34,6 +37,7 @@ def main(argv=None) -> int:
     from cupjax.core import seal_id
     from cupjax.core.seal import margin
     from cupjax.io.datasets import load_dataset
+    from cupjax.io.seals import identified
     from cupjax.paths import shipped_seal_dataset
     from cupjax.sim.scene import Scenario
 
@@ -50,7 +54,7 @@ def main(argv=None) -> int:
                true_margin_kept_min_N=float(mt(true, lk).min()),
                true_margin_slipped_N=np.percentile(mt(true, ls), [0, 50, 100]).round(4).tolist())
     for model in ("ring", "box"):
-        r = seal_id.identify(ds, model)
+        r = identified(path, ds, model, write=a.write)
         d = dict(sigma_N=r.sigma, delta_N=r.delta, report=r.report)
         for k, s in (("fit", r.fit), ("seal", r.seal)):
             d[k] = {f: np.asarray(getattr(s, f)).round(6).tolist() for f in

@@ -82,6 +82,9 @@ MARGIN_SE = 2.0
 #: bootstrap resamples (kept and slipped resampled apart) for those standard errors, and their seed
 N_BOOT = 20
 BOOT_SEED = 0
+#: names the identification procedure; change it when :func:`identify` changes, so that stored
+#: identifications (:mod:`cupjax.io.seals`) made by an older procedure are not reused
+PROCEDURE = "probit-ml, bootstrap-se shrink of the faces the slips locate, v1"
 
 
 @dataclass(frozen=True)

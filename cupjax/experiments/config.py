@@ -36,6 +36,7 @@ from cupjax.core.plan import TiltPlan
 from cupjax.core.seal import PAPER_BOX, BoxSeal, RingSeal
 from cupjax.core.task import box_task
 from cupjax.io.datasets import load_dataset, read_dataset
+from cupjax.io.seals import identified
 from cupjax.paths import shipped_dataset, shipped_seal_dataset
 from cupjax.sim.scene import Scenario
 from cupjax.types import PolicyOutput
@@ -192,7 +193,9 @@ def identified_seal(model: str, seal_data: str | Path | None = None,
     :func:`cupjax.core.seal_id.identify` from a collection's kept and slipped samples:
     ``seal_data`` if given, else the cup ``dataset`` (default: the shipped one) if it records its
     slips, else the shipped ``data/seal_dataset`` (:func:`cupjax.paths.shipped_seal_dataset`).
-    Cached per (checkpoint, model) in this process.  FileNotFoundError naming a missing path."""
+    Read from the collection's stored identifications (:mod:`cupjax.io.seals`, keyed by its
+    arrays and the procedure's settings) when present, and cached per (checkpoint, model) in
+    this process.  FileNotFoundError naming a missing path."""
     if seal_data is not None:
         path = Path(seal_data)
     else:
@@ -204,7 +207,7 @@ def identified_seal(model: str, seal_data: str | Path | None = None,
                                 f"or pass --seal-data")
     key = (str(path.resolve()), path.stat().st_mtime, model)
     if key not in _SEAL_CACHE:
-        _SEAL_CACHE[key] = seal_id.identify(load_dataset(path), model)
+        _SEAL_CACHE[key] = identified(path, load_dataset(path), model)
     return _SEAL_CACHE[key]
 
 
