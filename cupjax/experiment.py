@@ -62,6 +62,9 @@ class TiltConfig:
     plant_contact: the plant's block–table contact model: "sticky" (elliptic friction cones,
         impratio 10, stiff solimp: the pivot edge creeps 0.2 mm over a 60° tilt) or "soft"
         (MuJoCo's pyramidal default of the original plant: 4.7 mm of creep).
+    plant_cup: the plant's cup law: "analytic" (``cup_truth``) or "fitted" (``cup_fitted``,
+        the law fitted to the paper's real cup, ``data/plant_cup``); None: the Scenario's
+        default (``cupjax.sim.cup_law.DEFAULT_PLANT_CUP``).
     """
 
     block: Literal["wood", "metal"] = "wood"
@@ -83,6 +86,7 @@ class TiltConfig:
     ft_lowpass_hz: float = 10.0
     cup_coords: str = "conjugate"
     plant_contact: str = "sticky"
+    plant_cup: str | None = None
     seal: str = "auto"
     init_height: str = "observe"
     height_prior_mm: tuple = (2.0, 4.0, 0.5, 0.5)
@@ -106,6 +110,10 @@ def make_scenario(cfg: TiltConfig):
         raise ValueError(f"plant_contact must be 'sticky' or 'soft', got {cfg.plant_contact!r}")
     if cfg.friction is not None:
         kw["friction"] = float(cfg.friction)
+    if cfg.plant_cup is not None:
+        from cupjax.sim.cup_law import plant_cup_params
+
+        kw["cup"] = plant_cup_params(cfg.plant_cup)
     if cfg.block == "wood":
         return Scenario.wood(contact=int(cfg.contact), **kw)
     if cfg.block == "metal":

@@ -21,6 +21,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "sensitivity": ("cupjax.cli.sensitivity", "d(final tilt (rad), peak forces (N))/d(scenario) by forward-mode autodiff through the closed loop, vs finite differences"),
     "calibrate": ("cupjax.cli.calibrate", "recover table offset (mm) and cup stiffness scale from a logged run by least squares through the MJX plant"),
     "baseline": ("cupjax.cli.baseline", "open-loop baseline (paper §7.4): max-margin wrench plan + cup inversion, no feedback; angle (deg), forces (N), offline (s)"),
+    "plant-cup": ("cupjax.cli.plant_cup", "fit the plant's cup law to a real calibration file (paper JSON, mm, N·mm) with a held-out split, or evaluate one; rel. RMS and correlation per axis"),
     "bench": ("cupjax.cli.bench", "speed of the jitted control step (ms) vs numpy+CVXOPT, per component, per QP backend, vmap throughput (steps/s)"),
 }
 

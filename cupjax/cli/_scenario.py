@@ -24,6 +24,7 @@ class ScenarioArgs:
     stiffness_scale: Annotated[float, tyro.conf.arg(help="true cup stiffness / nominal (–)")] = 1.0
     friction: Annotated[float | None, tyro.conf.arg(help="true block–table friction coefficient (–); default 1.0")] = None
     seed: Annotated[int, tyro.conf.arg(help="sensor-noise seed")] = 0
+    plant_cup: Annotated[Literal["analytic", "fitted"] | None, tyro.conf.arg(help="the plant's cup law: analytic (cup_truth) or fitted (to the paper's real cup, data/plant_cup); default: the plant's default (cupjax.sim.cup_law.DEFAULT_PLANT_CUP)")] = None
     dataset: Annotated[Path | None, tyro.conf.arg(help="cup dataset checkpoint (SI); default: the shipped data/cup_dataset")] = None
     k: Annotated[int, tyro.conf.arg(help="neighbours of the local cup model")] = 20
     ft_lowpass_hz: Annotated[float, tyro.conf.arg(help="wrist sensor's on-board low-pass filter cut-off (Hz; 0 = raw 1 kHz samples)")] = 10.0
@@ -41,7 +42,8 @@ class ScenarioArgs:
                           stiffness_scale=self.stiffness_scale, friction=self.friction, seed=self.seed,
                           dataset=str(self.dataset) if self.dataset else None, k=self.k,
                           ft_lowpass_hz=self.ft_lowpass_hz, seal=self.seal, init_height=self.init_height,
-                          height_prior_mm=tuple(float(x) for x in self.height_prior_mm), **extra)
+                          height_prior_mm=tuple(float(x) for x in self.height_prior_mm), plant_cup=self.plant_cup,
+                          **extra)
 
 
 Scenario = Annotated[ScenarioArgs, tyro.conf.OmitArgPrefixes, tyro.conf.arg(name="")]

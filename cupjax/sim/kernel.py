@@ -5,7 +5,8 @@ Each physics step, before the engine integrates:
 1. :func:`hand_step` moves the actual flange pose toward the streamed target through
    a first-order lag (time constant τ) with speed and rotation-rate limits — the
    ABB-style position-controlled robot (the engine's mocap body is set to it).
-2. :func:`coupling` evaluates the ground-truth cup (``cup_truth``) between the hand's
+2. :func:`coupling` evaluates the ground-truth cup (``cup_law``: the analytic or the
+   fitted law, whichever the scenario holds) between the hand's
    cup frame C and the block's contact frame C', adds viscous damping on their relative
    velocity, checks the true ring seal (``cupjax.seal``) and latches a break, and returns
    the wrench to apply to the block (world axes, about its centre of mass — MuJoCo's
@@ -25,23 +26,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cupjax import seal as seal_mod
 from cupjax import spatial
 from cupjax.seal import RingSeal
-from cupjax.sim.cup_truth import CupTruthParams, damping_wrench_world, object_wrench
+from cupjax.sim.cup_law import CupElement, CupParams, shift_wrench
 
-__all__ = ["KernelParams", "kernel_params", "hand_step", "coupling", "substep", "Coupling"]
+__all__ = ["Coupling", "KernelParams", "coupling", "hand_step", "kernel_params", "substep"]
 
 
 @dataclass(frozen=True)
 class KernelParams:
     """Arrays the per-step kernel needs (all traced: vmap/grad over any of them).
 
-    cup, seal: the true cup law and seal; R_oc, p_oc: true C' in the block body frame;
+    cup, seal: the true cup law (either :data:`~cupjax.sim.cup_law.CupParams`) and seal; R_oc, p_oc: true C' in the block body frame;
     L: gripper length (m); dt: physics step (s); tau (s), vmax (m/s), wmax (rad/s): hand lag.
     """
 
-    cup: CupTruthParams
+    cup: CupParams
     seal: RingSeal
     R_oc: jnp.ndarray
     p_oc: jnp.ndarray
@@ -62,7 +62,7 @@ def kernel_params(sc) -> KernelParams:
     R_oc, p_oc = sc.true_contact_in_object()
     cup = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), sc.true_cup())
     sl = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), sc.seal)
-    f = lambda x: jnp.asarray(x, jnp.float64)  # noqa: E731
+    f = lambda x: jnp.asarray(x, jnp.float64)
     return KernelParams(cup, sl, f(R_oc), f(p_oc), f(sc.gripper_length), f(sc.physics_dt), f(sc.hand_tau),
                         f(sc.hand_max_speed), f(sc.hand_max_rate))
 
@@ -101,22 +101,15 @@ def coupling(kp: KernelParams, p_h, R_h, v_h, w_h, p_o, R_o, v_o, w_o, sealed) -
     p_c1 = R_o @ kp.p_oc + p_o
     R_c = R_h
     p_c = p_h + R_h @ jnp.array([0.0, 0.0, 1.0]) * kp.L
-    rel = spatial.pose_relative(spatial.Pose(R_c, p_c), spatial.Pose(R_c1, p_c1))
-    X = jnp.concatenate([rel.p, spatial.so3_log(rel.R)])
-    lam_el = object_wrench(kp.cup, X, sealed)
-    # relative velocity at the material points that coincide at C' (world axes)
-    dv = (v_o + jnp.cross(w_o, p_c1 - p_o)) - (v_h + jnp.cross(w_h, p_c1 - p_h))
-    dwv = w_o - w_h
-    damp_w = damping_wrench_world(kp.cup, dv, dwv)  # world axes, about C'
-    f_w = R_c1 @ lam_el[:3] + damp_w[:3]
-    t_w = R_c1 @ lam_el[3:] + damp_w[3:]  # about C'
-    lam = jnp.concatenate([R_c1.T @ f_w, R_c1.T @ t_w])
-    m = seal_mod.margin(kp.seal, lam)
-    sealed_new = sealed * (m >= 0.0).astype(lam.dtype)
-    xfrc = jnp.concatenate([f_w, t_w + jnp.cross(p_c1 - p_o, f_w)])
-    # the hand receives (−f, −τ) at C'; carry to the flange origin, flange axes
-    t_h = -t_w + jnp.cross(p_c1 - p_h, -f_w)
-    flange = jnp.concatenate([R_h.T @ (-f_w), R_h.T @ t_h])
+    # the cup element between C (hand) and C' (block); velocities of the material points at C'
+    el = CupElement(kp.cup, kp.seal).wrenches(
+        spatial.Pose(R_c, p_c), spatial.Pose(R_c1, p_c1), v_base=v_h + jnp.cross(w_h, p_c1 - p_h), w_base=w_h,
+        v_lip=v_o + jnp.cross(w_o, p_c1 - p_o), w_lip=w_o, sealed=sealed)
+    X, lam, m, sealed_new = el.X, el.lam, el.margin, el.sealed
+    xfrc = shift_wrench(el.on_lip, p_c1, p_o)  # about the block's origin (its COM)
+    # the hand receives −(f, τ) at C'; carried to the flange origin, flange axes
+    t_h = shift_wrench(el.on_base, p_c1, p_h)
+    flange = jnp.concatenate([R_h.T @ t_h[:3], R_h.T @ t_h[3:]])
     return Coupling(X, lam, m, sealed_new, xfrc, flange)
 
 

@@ -27,14 +27,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cupjax.seal import RingSeal
+from cupjax.sim.cup_fitted import FittedCupParams
+from cupjax.sim.cup_law import CupParams, plant_cup_params
 from cupjax.sim.cup_truth import CupTruthParams
 
 __all__ = [
-    "Scenario",
+    "R_CONTACT",
     "WOOD_CONTACT_X",
+    "Scenario",
     "build_mjcf",
     "build_model",
-    "R_CONTACT",
 ]
 
 #: rotation of the contact frame C' in the object frame on the top face (z into the object)
@@ -66,7 +68,9 @@ class Scenario:
       mass_scale, size_scale (–): true mass / size = nominal × scale;
       friction (–): block–table Coulomb coefficient;
       cup_stiffness_scale (–): multiplies the cup's elastic energy;
-      cup: the true cup law; seal: the true (ring) seal limits;
+      cup: the true cup law: ``CupTruthParams`` (analytic) or ``FittedCupParams`` (fitted to the
+        real cup); default ``cup_law.plant_cup_params()`` (``cup_law.DEFAULT_PLANT_CUP``);
+      seal: the true (ring) seal limits;
       sensor_seed: noise seed of the wrist sensor.
     Sensor: ft_lowpass_hz (Hz): the F/T's on-board first-order low-pass filter (the Net F/T
       firmware offers one); 0 = off (raw samples).
@@ -96,7 +100,7 @@ class Scenario:
     size_scale: float = 1.0
     friction: float = 1.0
     cup_stiffness_scale: float = 1.0
-    cup: CupTruthParams = field(default_factory=CupTruthParams)
+    cup: CupParams = field(default_factory=plant_cup_params)
     seal: RingSeal = field(default_factory=_true_ring_seal)
     sensor_seed: int = 0
     ft_lowpass_hz: float = 0.0
@@ -113,7 +117,7 @@ class Scenario:
 
     # ------------------------------------------------------------------ presets
     @classmethod
-    def wood(cls, contact: int = 0, **kw) -> "Scenario":
+    def wood(cls, contact: int = 0, **kw) -> Scenario:
         """The paper's 76.8 mm, 108 g wooden cube; ``contact`` 0 = task_normal, 1..6 = contact1..6."""
         if not 0 <= int(contact) < len(WOOD_CONTACT_X):
             raise ValueError(f"contact must be 0..{len(WOOD_CONTACT_X) - 1}, got {contact}")
@@ -121,12 +125,12 @@ class Scenario:
                    contact_position=(WOOD_CONTACT_X[int(contact)], 0.0, 0.0384), **kw)
 
     @classmethod
-    def metal(cls, **kw) -> "Scenario":
+    def metal(cls, **kw) -> Scenario:
         """The paper's 54.5 × 62 × 50 mm, 0.978 kg metal block (task_heavy)."""
         return cls(block="metal", half_size=(0.02725, 0.031, 0.025), mass=0.978,
                    contact_position=(0.013625, 0.0, 0.025), **kw)
 
-    def replace(self, **kw) -> "Scenario":
+    def replace(self, **kw) -> Scenario:
         return dataclasses.replace(self, **kw)
 
     # ------------------------------------------------------------------ validation
@@ -194,8 +198,8 @@ class Scenario:
                 raise ValueError(f"Scenario.{name}={getattr(self, name)} must be a multiple of physics_dt={self.physics_dt}")
         if float(self.physics_dt) > 0.002:
             raise ValueError(f"Scenario.physics_dt={self.physics_dt} s is too large for the stiff cup (≤ 2 ms)")
-        if not isinstance(self.cup, CupTruthParams):
-            raise ValueError("Scenario.cup must be a CupTruthParams")
+        if not isinstance(self.cup, (CupTruthParams, FittedCupParams)):
+            raise ValueError("Scenario.cup must be a CupTruthParams or a FittedCupParams")
         self.cup.validate()
         if not isinstance(self.seal, RingSeal):
             raise ValueError("Scenario.seal must be a RingSeal (the plant's true seal model)")
@@ -219,12 +223,24 @@ class Scenario:
         """Physics steps per control period."""
         return int(round(self.control_dt / self.physics_dt))
 
-    def true_cup(self) -> CupTruthParams:
+    def true_cup(self) -> CupParams:
         """The cup law the plant applies: the scenario's cup, stiffness scaled, in series with the pad.
 
         The pad is modelled as a linear spring of stiffness ``pad_stiffness`` (N/m) in series
         axially, and ``pad_stiffness·r²/4`` (N·m/rad) in series in bending (r = seal radius).
+        Analytic law: its k_z, k_b (and k_c) are replaced by the series values; fitted law:
+        the exact series combination (an inner minimisation over the pad's deformation,
+        ``cup_fitted.sealed_energy``).
         """
+        if isinstance(self.cup, FittedCupParams):
+            import jax.numpy as jnp
+
+            cup = self.cup.replace(stiffness_scale=jnp.asarray(float(self.cup.stiffness_scale) * float(self.cup_stiffness_scale)))
+            if self.pad_thickness > 0:
+                kp = float(self.pad_stiffness)
+                kpb = kp * float(self.seal.radius) ** 2 / 4.0
+                cup = cup.replace(pad_compliance=jnp.asarray([1.0 / kp, 1.0 / kpb, 1.0 / kpb]), pad_iters=8)
+            return cup
         cup = dataclasses.replace(self.cup, stiffness_scale=float(self.cup.stiffness_scale) * float(self.cup_stiffness_scale))
         if self.pad_thickness > 0:
             kp = float(self.pad_stiffness)
