@@ -30,7 +30,8 @@ undeformed tip's depth below the object face (as ``cup_truth``) and ``c`` a smoo
 
 A compliant pad in series (``pad_compliance`` > 0: axial m/N, bending rad/(N·m) about
 x and y) is an inner minimisation ``E(X) = min_s E_cup(X − B s) + ½ sᵀ C⁻¹ s`` solved
-by ``pad_iters`` Newton steps (the gradient is the envelope's, exact at convergence).
+by ``pad_iters`` Newton steps with a line search (the gradient is the envelope's, exact at
+convergence).
 """
 
 from __future__ import annotations
@@ -228,10 +229,13 @@ def sealed_energy(P: FittedCupParams, X: jnp.ndarray) -> jnp.ndarray:
 
     Xs = jax.lax.stop_gradient(X)
     s = jnp.zeros(3, X.dtype)
+    ts = 0.5 ** jnp.arange(8.0)
     for _ in range(int(P.pad_iters)):
         g = jax.grad(phi)(s, Xs) * on
         H = jax.hessian(phi)(s, Xs) * jnp.outer(on, on) + jnp.diag(1.0 - on)
-        s = s - jnp.linalg.solve(H, g)
+        cand = s[None, :] - ts[:, None] * jnp.linalg.solve(H, g)[None, :]
+        e = jax.vmap(lambda c: phi(c, Xs))(cand)  # line search: the best of 8 halvings (φ is convex)
+        s = jnp.where(jnp.min(e) < phi(s, Xs), cand[jnp.argmin(e)], s)
     s = jax.lax.stop_gradient(s)
     return phi(s, X)
 

@@ -239,7 +239,7 @@ class Scenario:
             if self.pad_thickness > 0:
                 kp = float(self.pad_stiffness)
                 kpb = kp * float(self.seal.radius) ** 2 / 4.0
-                cup = cup.replace(pad_compliance=jnp.asarray([1.0 / kp, 1.0 / kpb, 1.0 / kpb]), pad_iters=8)
+                cup = cup.replace(pad_compliance=jnp.asarray([1.0 / kp, 1.0 / kpb, 1.0 / kpb]), pad_iters=12)
             return cup
         cup = dataclasses.replace(self.cup, stiffness_scale=float(self.cup.stiffness_scale) * float(self.cup_stiffness_scale))
         if self.pad_thickness > 0:
