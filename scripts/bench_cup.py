@@ -18,24 +18,24 @@ import os
 import platform
 import sys
 import time
-from pathlib import Path
 
-from cupjax._jaxconfig import low_latency_cpu
+import jax
+import numpy as np
 
-low_latency_cpu()
+from cupjax import CupDataset, LocalLinearCup
+from cupjax.config import configure, low_latency_cpu
+from cupjax.io.datasets import read_paper_json
+from cupjax.paths import paper_hardware
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
+low_latency_cpu()  # before the first computation (importing cupjax starts no backend)
 
-from cupjax import CupDataset, LocalLinearCup  # noqa: E402
-
-PAPER = Path(__file__).resolve().parents[1].parent / "shared/data/paper-hardware/calibration/cup_calibration.json"
+PAPER = paper_hardware("calibration", "cup_calibration.json")
 
 
 def dataset(n: int, seed: int = 0) -> tuple[CupDataset, str]:
     rng = np.random.default_rng(seed)
     if PAPER.exists():
-        base = CupDataset.from_paper_json(PAPER)
+        base = read_paper_json(PAPER)
         i = rng.integers(0, base.n, n)
         X = np.asarray(base.X)[i] + rng.normal(size=(n, 6)) * np.asarray(base.X).std(0) * 0.05
         W = np.asarray(base.W)[i] + rng.normal(size=(n, 6)) * np.asarray(base.W).std(0) * 0.05
@@ -69,6 +69,7 @@ def bench(model: LocalLinearCup, W: np.ndarray, batch: int, seconds: float) -> d
 
 
 def main(argv: list[str] | None = None) -> int:
+    configure()  # float64 and the compile cache (importing cupjax changes no JAX setting)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=10_000, help="dataset size (samples)")
     ap.add_argument("--k", type=int, default=20, help="neighbours (count)")

@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cupjax import spatial
-from cupjax.seal import RingSeal
+from cupjax.core import spatial
+from cupjax.core.seal import RingSeal
 from cupjax.sim import cup_fitted as cf
 from cupjax.sim import cup_law as cl
 from cupjax.sim import cup_truth as ct
@@ -159,7 +159,7 @@ def test_law_switch_and_analytic_dispatch():
 def test_fit_meets_the_knn_reference_on_held_out_real_pairs(fitted, hardware_dir):
     """The shipped law on its held-out real pairs against a kNN local-linear forward
     regression X → W trained on the same training pairs (computed here)."""
-    from cupjax.cup import CupDataset
+    from cupjax.core.cup import CupDataset
 
     P, meta = fitted
     path = hardware_dir / "calibration" / "cup_calibration.json"
@@ -183,7 +183,7 @@ def test_fit_is_far_better_than_the_analytic_law_on_held_out_real_pairs(fitted, 
     """What the fit does reach: on the held-out real pairs, every axis's error is below the
     analytic law's (which was not fitted) and below a global affine regression X → W
     fitted on the same training pairs."""
-    from cupjax.cup import CupDataset
+    from cupjax.core.cup import CupDataset
 
     P, meta = fitted
     ds = CupDataset.from_paper_json(hardware_dir / "calibration" / "cup_calibration.json")

@@ -32,7 +32,7 @@ class BadInput(ValueError):
 
 def read_pairs(path: Path, min_pairs: int):
     """The (X, W) pairs (SI) of a paper-format calibration JSON, with unit checks."""
-    from cupjax.cup import CupDataset
+    from cupjax.core.cup import CupDataset
 
     path = Path(path)
     if not path.exists():
@@ -88,7 +88,7 @@ def real_sample_ranges(params, X, W, bias=None) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from cupjax import spatial
+    from cupjax.core import spatial
     from cupjax.sim.cup_law import object_wrench
 
     Xj = jnp.asarray(X)

@@ -2,13 +2,38 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json as _json
 import sys
+import time
 from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
 import tyro
+from tqdm import tqdm
+
+from cupjax.cli import options as O
+from cupjax.core.controller import MODE_NAMES
+from cupjax.core.task import load_task_file
+from cupjax.experiments.config import make_scenario
+from cupjax.experiments.live import flush_links, make_tilt_policy, tilt_config
+from cupjax.hw.egm import EGMRobot
+from cupjax.hw.frames import TaskFrameRobot, parse_origin_mm
+from cupjax.hw.loop import (
+    JaxCompileCounter,
+    LoopConfig,
+    RealClock,
+    SimClock,
+    circle_policy,
+    make_hold_policy,
+    run_loop,
+)
+from cupjax.hw.netft import NetFT
+from cupjax.hw.safety import SafetyLimits
+from cupjax.hw.testing import FakeEGMController, FakeNetFT, FakeProcess, LinkFaults, LoopbackRig
+from cupjax.sim.plant import MujocoPlant
+from cupjax.sim.scene import Scenario
 
 SUMMARY = "run the real-time loop (EGM robot + Net F/T sensor, the MuJoCo plant, or loopback fakes); timing, faults, run log"
 
@@ -33,16 +58,16 @@ def main(
     policy: Annotated[Literal["hold", "circle", "tilt"], _arg("what to command: 'hold' the start pose, a horizontal 'circle', or 'tilt' = the jitted estimation-control step of `cupjax tilt` (no unit)")] = "hold",
     circle_radius_mm: Annotated[float, _arg("radius of the 'circle' policy (mm)")] = 2.0,
     circle_period_s: Annotated[float, _arg("period of the 'circle' policy (s)")] = 2.0,
-    goal_deg: Annotated[float, _arg("tilt policy: final tilt angle of the block (deg); after the plan the goal is held")] = 60.0,
+    goal_deg: Annotated[float, O.arg("goal-deg", "tilt policy; after the plan the goal is held")] = 60.0,
     tilt_rate_deg_s: Annotated[float, _arg("tilt policy: planned tilt rate (deg/s; the plan advances one step per cycle, rate_deg = this / rate_hz deg/step)")] = 5.0,
-    block: Annotated[Literal["wood", "metal"], _arg("tilt policy: the block of the controller's nominal task (and of the simulated plant): 'wood' 76.8 mm 108 g cube, 'metal' 54.5×62×50 mm 0.978 kg (no unit)")] = "wood",
-    contact: Annotated[int, _arg("tilt policy: cup position preset on the wooden cube (0 = task_normal, 1..6 = task_normal_contact1..6; index)")] = 0,
-    estimator: Annotated[Literal["energy", "paper", "fit"], _arg("tilt policy: state-estimation QP formulation (no unit)")] = "energy",
-    backend: Annotated[Literal["boxosqp", "interior", "interior-fast"], _arg("tilt policy: QP backend (no unit)")] = "boxosqp",
-    dataset: Annotated[Path | None, _arg("tilt policy: cup dataset checkpoint for the local cup model (directory; default: the shipped data/cup_dataset)")] = None,
-    k: Annotated[int, _arg("tilt policy: neighbours of the local cup model (count)")] = 20,
-    task_file: Annotated[Path | None, _arg("paper task JSON (mm, kg); its 'origin' (the task origin = block position in the robot base frame, mm) is the default of --task-origin-mm (the controller's geometry is --block/--contact)")] = None,
-    task_origin_mm: Annotated[str | None, _arg("task origin in the robot base frame 'X,Y,Z' (mm; frames axis-aligned, p_base = origin + p_task; see docs/hardware.md); default: --task-file's origin, else 0,0,0. Required with --robot egm --policy tilt; with fake-egm it is also the fakes' base offset; not allowed with --robot sim (the plant's world is the task frame)")] = None,
+    block: Annotated[Literal["wood", "metal"], O.arg("block", "tilt policy: the controller's nominal task (and the simulated plant's)")] = "wood",
+    contact: Annotated[int, O.arg("contact", "tilt policy")] = 0,
+    estimator: O.Estimator = "energy",
+    backend: O.Backend = "boxosqp",
+    dataset: O.Dataset = None,
+    k: O.K = 20,
+    task: Annotated[Path | None, O.arg("task", "its 'origin' (the block's position in the robot base frame, mm) is the default of --task-origin-mm; the controller's geometry is --block / --contact")] = None,
+    task_origin_mm: Annotated[str | None, _arg("task origin in the robot base frame 'X,Y,Z' (mm; frames axis-aligned, p_base = origin + p_task; see docs/hardware.md); default: --task's origin, else 0,0,0. Required with --robot egm --policy tilt; with fake-egm it is also the fakes' base offset; not allowed with --robot sim (the plant's world is the task frame)")] = None,
     fake_clock: Annotated[Literal["real", "sim"], _arg("fakes only: 'real' = the fakes run in real time (threads; with --policy tilt a child process running the MuJoCo plant behind them), 'sim' = lock-step with a simulated clock, deterministic and faster than real time, no tare (no unit)")] = "real",
     max_force_n: Annotated[float, _arg("safety: STOP above this force magnitude (N)")] = 60.0,
     max_torque_nm: Annotated[float, _arg("safety: STOP above this torque magnitude (N·m)")] = 5.0,
@@ -55,14 +80,11 @@ def main(
     fake_corrupt: Annotated[float, _arg("fakes only: probability of corrupting each datagram (0..1)")] = 0.0,
     fake_delay_ms: Annotated[float, _arg("fakes only: extra latency of every datagram (ms)")] = 0.0,
     log: Annotated[Path | None, _arg("write the per-cycle run log here (.npz, schema cupjax.runlog/1, task frame; `cupjax replay TASK --log PATH` reads it; see docs/hardware.md)")] = None,
-    json: Annotated[bool, _arg("print the summary as JSON (flag)")] = False,
+    json: O.JsonFlag = False,
 ) -> int:
     """Run the fixed-rate host loop with its safety state machine and report timing
     (p50/p99/max compute and lateness in ms, deadline misses), packet counters, the
     faults raised and the final state (RUNNING, HOLD, BACKOFF or STOP)."""
-    from cupjax.hw.frames import TaskFrameRobot, parse_origin_mm
-    from cupjax.hw.loop import LoopConfig, RealClock, SimClock, circle_policy, make_hold_policy, run_loop
-    from cupjax.hw.safety import SafetyLimits
 
     closers, rig = [], None
     clock, plant, vacuum, counter, tilt_policy, truth_of = RealClock(rt_priority=rt_priority or None), None, None, None, None, None
@@ -79,57 +101,39 @@ def main(
         if (robot == "sim") != (sensor == "sim") and sensor != "none":
             raise ValueError("--robot sim and --sensor sim go together (the plant provides both)")
         origin, origin_src = np.zeros(3), "default"
-        if task_file is not None:
-            from cupjax.task import load_task_file
-
-            origin, origin_src = np.asarray(load_task_file(task_file).origin, float), f"task file {task_file}"
+        if task is not None:
+            origin, origin_src = np.asarray(load_task_file(task).origin, float), f"task file {task}"
         if task_origin_mm is not None:
             origin, origin_src = parse_origin_mm(task_origin_mm), "--task-origin-mm"
         if robot == "sim" and origin_src != "default":
-            raise ValueError("--task-origin-mm / --task-file do not apply to --robot sim: the plant's world is the task frame")
+            raise ValueError("--task-origin-mm / --task do not apply to --robot sim: the plant's world is the task frame")
         tcfg = None
         if policy == "tilt":
-            from cupjax.hw.tilt import tilt_config
-
             pairs = {("sim", "sim"), ("egm", "netft"), ("fake-egm", "fake-netft")}
             if (robot, sensor) not in pairs:
                 raise ValueError(f"--policy tilt runs on --robot sim --sensor sim, --robot egm --sensor netft or "
                                  f"--robot fake-egm --sensor fake-netft, not --robot {robot} --sensor {sensor}")
             if robot == "egm" and origin_src == "default":
                 raise ValueError("--robot egm --policy tilt needs the task origin in the robot base frame: "
-                                 "pass --task-origin-mm X,Y,Z (mm) or --task-file PATH")
+                                 "pass --task-origin-mm X,Y,Z (mm) or --task PATH")
             tcfg = tilt_config(rate_hz=rate_hz, goal_deg=goal_deg, tilt_rate_deg_s=tilt_rate_deg_s, block=block,
                                contact=contact, estimator=estimator, backend=backend,
                                dataset=None if dataset is None else str(dataset), k=k)
         scenario = None
         if tcfg is not None and robot != "egm":
-            from cupjax.experiment import make_scenario
-
             scenario = make_scenario(tcfg)
         if robot == "sim":
-            try:
-                from cupjax.sim.plant import MujocoPlant
-                from cupjax.sim.scene import Scenario
-            except ImportError as e:
-                print(f"cupjax run: the simulated plant (cupjax.sim.plant) is not importable yet: {e}", file=sys.stderr)
-                return 2
             plant = MujocoPlant(scenario if scenario is not None else Scenario.wood())
             rob, sen, vacuum, clock = plant.robot, (plant.ft if sensor == "sim" else None), plant.vacuum, SimClock()
             truth_of = plant.truth
         else:
-            from cupjax.hw.fakes import FakeEGMController, FakeNetFT, FakeProcess, LinkFaults, LoopbackRig
-
             faults = LinkFaults(fake_drop, fake_duplicate, fake_reorder, fake_corrupt, fake_delay_ms / 1e3)
-            from cupjax.hw.egm import EGMRobot
 
             if robot == "fake-egm" and (fake_clock == "sim" or scenario is not None):
-                import dataclasses
-
                 sen_faults = dataclasses.replace(faults)
                 nkw = {"counts_per_force": counts_per_force, "counts_per_torque": counts_per_torque,
                        "tare_max_force_n": tare_max_force_n}
                 if fake_clock == "sim":  # lock-step rig in this process, simulated clock
-                    from cupjax.sim.plant import MujocoPlant
 
                     pl = MujocoPlant(scenario) if scenario is not None else None
                     rig = LoopbackRig(rate_hz=rate_hz, robot_rate_hz=250.0, sensor_rate_hz=1000.0, plant=pl,
@@ -157,8 +161,6 @@ def main(
             if rig is None:
                 sen = None
                 if sensor in ("netft", "fake-netft"):
-                    from cupjax.hw.netft import NetFT
-
                     host, port = sensor_host, sensor_port
                     if sensor == "fake-netft":
                         fake_s = FakeNetFT(rate_hz=max(1000.0, rate_hz), counts_per_force=counts_per_force,
@@ -176,9 +178,6 @@ def main(
                 sen.tare()
             rob = TaskFrameRobot(rob, origin)
         if tcfg is not None:
-            from cupjax.hw.loop import JaxCompileCounter
-            from cupjax.hw.tilt import make_tilt_policy
-
             if not json:
                 print("compiling the controller step (tens of seconds the first time) ...", file=sys.stderr)
             counter = JaxCompileCounter()
@@ -190,15 +189,13 @@ def main(
             if first is None:
                 print("cupjax run: no robot feedback within the start timeout (is EGM running and sending to "
                       f"port {robot_port}?)", file=sys.stderr)
-                return 3
+                return O.EXIT_FAILED
             p0, q0 = first
             pol = (make_hold_policy(p0, q0) if policy == "hold"
                    else circle_policy(p0, q0, circle_radius_mm / 1e3, circle_period_s))
         if not clock.simulated and tcfg is not None:  # drop what queued up while the controller compiled
-            from cupjax.hw.tilt import flush_links
 
             flush_links(rob, sen)
-        from tqdm import tqdm
 
         with tqdm(total=cycles, desc="cycles", disable=json, file=sys.stderr) as bar:
             res = run_loop(rob, sen, pol, vacuum=vacuum, config=cfg, clock=clock, plant=plant,
@@ -246,13 +243,12 @@ def main(
                   f"p99 {tt['step_ms_p99']:.3f} ms")
         if log is not None:
             print(f"run log: {out['log']}")
-    return 0 if res.final_state.name != "STOP" else 1
+    return O.EXIT_OK if res.final_state.name != "STOP" else O.EXIT_FAILED
 
 
 def _tilt_summary(tcfg, pol, true_tilt_deg) -> dict:
     """The controller's side of a tilt run (angles deg, times ms / s)."""
     modes: dict[str, int] = {}
-    from cupjax.controller import MODE_NAMES
 
     for rec in pol.infos:
         name = MODE_NAMES.get(int(rec["mode"]), str(int(rec["mode"])))
@@ -272,7 +268,6 @@ def _tilt_summary(tcfg, pol, true_tilt_deg) -> dict:
 
 def _first_pose(rob, plant, cfg):
     """The first robot pose (m, w-first), to anchor the policy (the loop then waits for the next one)."""
-    import time
 
     t_end = time.monotonic() + cfg.start_timeout_s
     while time.monotonic() < t_end:

@@ -44,7 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cupjax import spatial
+from cupjax.core import spatial
 
 __all__ = [
     "VACUUM_FORCE",
@@ -276,12 +276,14 @@ def rest_deformation(P: FittedCupParams, iters: int = 60, X0=None) -> jnp.ndarra
 # ----------------------------------------------------------------------------- files
 def default_path() -> Path:
     """The fitted parameters shipped with the repository: ``<repo>/data/plant_cup``."""
-    return Path(__file__).resolve().parents[2] / "data" / "plant_cup"
+    from cupjax.paths import shipped_plant_cup
+
+    return shipped_plant_cup()
 
 
 def save(path, params: FittedCupParams, meta: dict | None = None, overwrite: bool = False) -> Path:
     """Save the parameters as a cupjax orbax checkpoint (kind ``PlantCup``), atomically."""
-    from cupjax.checkpoint import save_arrays
+    from cupjax.io.checkpoint import save_arrays
 
     params.validate()
     return save_arrays(path, params.arrays(), kind=KIND, meta=dict(meta or {}), overwrite=overwrite)
@@ -293,7 +295,7 @@ _CACHE: dict = {}
 def load(path=None, with_meta: bool = False):
     """Load fitted parameters (default :func:`default_path`); validated.  ``with_meta``:
     also return the checkpoint's metadata (the fit report)."""
-    from cupjax.checkpoint import load_arrays
+    from cupjax.io.checkpoint import load_arrays
 
     p = Path(default_path() if path is None else path).absolute()
     key = (str(p), p.stat().st_mtime_ns if p.exists() else None)

@@ -30,8 +30,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from cupjax import seal as seal_mod
-from cupjax import spatial
+from cupjax.core import seal as seal_mod
+from cupjax.core import spatial
 from cupjax.sim import cup_fitted, cup_truth
 from cupjax.sim.cup_fitted import FittedCupParams
 from cupjax.sim.cup_truth import CupTruthParams
@@ -134,7 +134,7 @@ class CupElement(NamedTuple):
     """The suction cup as a reusable force element between two frames of any scene.
 
     ``cup``: a cup law (:class:`CupTruthParams` or :class:`FittedCupParams`); ``seal``: the
-    seal limits it breaks on (a :class:`cupjax.seal.RingSeal` or ``BoxSeal``).  A pytree (a
+    seal limits it breaks on (a :class:`cupjax.core.seal.RingSeal` or ``BoxSeal``).  A pytree (a
     NamedTuple): pass it into jit/vmap as an argument.
 
     :meth:`wrenches` takes the two frames in one parent (world) frame — the cup **base**

@@ -34,12 +34,13 @@ velocity of the two frames (:func:`damping_wrench_world`).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 
 import jax
 import jax.numpy as jnp
 
-from cupjax import spatial
+from cupjax.core import spatial
 
 __all__ = [
     "CupTruthParams",
@@ -85,9 +86,8 @@ class CupTruthParams:
     damping_angular: float | jnp.ndarray = 0.01
     stiffness_scale: float | jnp.ndarray = 1.0
 
-    def validate(self) -> "CupTruthParams":
+    def validate(self) -> CupTruthParams:
         """Raise ValueError naming the first bad parameter (non-finite, non-positive, non-convex)."""
-        import math
 
         for f in fields(self):
             v = getattr(self, f.name)

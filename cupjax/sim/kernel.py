@@ -8,7 +8,7 @@ Each physics step, before the engine integrates:
 2. :func:`coupling` evaluates the ground-truth cup (``cup_law``: the analytic or the
    fitted law, whichever the scenario holds) between the hand's
    cup frame C and the block's contact frame C', adds viscous damping on their relative
-   velocity, checks the true ring seal (``cupjax.seal``) and latches a break, and returns
+   velocity, checks the true ring seal (``cupjax.core.seal``) and latches a break, and returns
    the wrench to apply to the block (world axes, about its centre of mass — MuJoCo's
    ``xfrc_applied``) and the wrench the cup exerts on the flange (flange axes, at the
    flange origin — the wrist sensor's quantity before noise).
@@ -26,8 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cupjax import spatial
-from cupjax.seal import RingSeal
+from cupjax.core import spatial
+from cupjax.core.seal import RingSeal
 from cupjax.sim.cup_law import CupElement, CupParams, shift_wrench
 
 __all__ = ["Coupling", "KernelParams", "coupling", "hand_step", "kernel_params", "substep"]
