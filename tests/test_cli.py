@@ -30,6 +30,7 @@ CHOICES = {"block": O.BLOCKS, "estimator": O.ESTIMATORS, "backend": O.BACKENDS, 
 EXCEPTIONS = {
     ("bench", "backend"): "a list of backend specs to time (interior:ITERS, boxosqp:TOL, …)",
     ("collect", "out"): "collect's result is the dataset checkpoint directory itself",
+    ("plant-cup", "out"): "plant-cup fit's result is the parameter checkpoint directory itself",
 }
 # names that once said a shared concept in other words (must not come back)
 SYNONYMS = {"--coords", "--task-file", "--calibration", "--data", "--no-no-noise", "--json-out", "--dataset-dir"}

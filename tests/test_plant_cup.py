@@ -206,7 +206,7 @@ def test_shipped_parameters_reproduce_eval(fitted, hardware_dir, capsys):
 
     _, meta = fitted
     path = hardware_dir / "calibration" / "cup_calibration.json"
-    assert main(["plant-cup", "eval", "--data", str(path), "--json"]) == 0
+    assert main(["plant-cup", "eval", "--dataset", str(path), "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["n"] == meta["n"] == 1357
     rec = meta["held_out"]["law_plus_recording_bias"]
@@ -253,7 +253,7 @@ def test_cli_bad_input_one_line_exit_2(tmp_path, capsys, case, verb, needle):
     elif case == "few5":
         _paper_json(f, n=5)
     out = tmp_path / "model"
-    args = ["plant-cup", verb, "--data", str(f)] + (["--out", str(out)] if verb == "fit" else [])
+    args = ["plant-cup", verb, "--dataset", str(f)] + (["--out", str(out)] if verb == "fit" else [])
     assert main(args) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and needle in err and str(f) in err, err
@@ -267,11 +267,11 @@ def test_cli_fit_refuses_to_overwrite_and_eval_rejects_a_bad_model(tmp_path, cap
     out = tmp_path / "model"
     out.mkdir()
     (out / "keep").write_text("x")
-    assert main(["plant-cup", "fit", "--data", str(f), "--out", str(out)]) == 2
+    assert main(["plant-cup", "fit", "--dataset", str(f), "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "exists" in err and "--overwrite" in err
     assert (out / "keep").read_text() == "x"
-    assert main(["plant-cup", "eval", "--data", str(f), "--model", str(out)]) == 2
+    assert main(["plant-cup", "eval", "--dataset", str(f), "--model", str(out)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "not a cupjax checkpoint" in err
 

@@ -20,46 +20,45 @@ from typing import Annotated, Literal
 import numpy as np
 import tyro
 
+from cupjax.cli import options as O
+
 SUMMARY = "fit the plant's cup law to a real calibration file (paper JSON, mm, N·mm) and evaluate it: held-out rel. RMS and correlation per axis"
 AXES = ("fx", "fy", "fz", "tx", "ty", "tz")
 MIN_PAIRS_FIT = 100
 MIN_PAIRS_EVAL = 10
 
 
-class BadInput(ValueError):
-    """A one-line problem with the input file or an option."""
+BadInput = O.UsageError
 
 
 def read_pairs(path: Path, min_pairs: int):
     """The (X, W) pairs (SI) of a paper-format calibration JSON, with unit checks."""
-    from cupjax.core.cup import CupDataset
+    from cupjax.io.datasets import read_dataset
 
     path = Path(path)
     if not path.exists():
-        raise BadInput(f"--data {path}: no such file")
-    if not path.is_file():
-        raise BadInput(f"--data {path}: not a file (a paper-format calibration JSON is expected)")
+        raise BadInput(f"--dataset {path}: no such file")
     try:
-        ds = CupDataset.from_paper_json(path)
-    except ValueError as e:
+        ds = read_dataset(path, option="--dataset")
+    except (ValueError, FileNotFoundError) as e:
         msg = " ".join(str(e).split())
-        raise BadInput(msg if str(path) in msg else f"--data {path}: {msg}") from None
+        raise BadInput(msg if str(path) in msg else f"--dataset {path}: {msg}") from None
     X, W = np.asarray(ds.X), np.asarray(ds.W)
     p = np.linalg.norm(X[:, :3], axis=1)
     if np.percentile(p, 90) < 1e-3:
-        raise BadInput(f"--data {path}: ref_cartesians translations are below 1 mm (90th percentile "
+        raise BadInput(f"--dataset {path}: ref_cartesians translations are below 1 mm (90th percentile "
                        f"{np.percentile(p, 90) * 1e3:.3g} mm): they look like metres; the paper's format is millimetres")
     f, t = np.linalg.norm(W[:, :3], axis=1), np.linalg.norm(W[:, 3:], axis=1)
     if np.percentile(f, 90) > 0 and np.percentile(t, 90) < 1e-4 * np.percentile(f, 90):
-        raise BadInput(f"--data {path}: torques are below 0.1 mm × the forces (90th percentiles): they look like N·m; "
+        raise BadInput(f"--dataset {path}: torques are below 0.1 mm × the forces (90th percentiles): they look like N·m; "
                        f"the paper's format is N·mm")
     if len(X) < min_pairs:
-        raise BadInput(f"--data {path}: only {len(X)} pairs, at least {min_pairs} needed")
+        raise BadInput(f"--dataset {path}: only {len(X)} pairs, at least {min_pairs} needed")
     return X, W
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+def _sha256(path: Path) -> str | None:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest() if Path(path).is_file() else None
 
 
 def _predict(params, X, bias=None):
@@ -143,13 +142,13 @@ def do_fit(data: Path, out: Path, seed: int, holdout: float, steps: int, overwri
     law_nobias = cf.evaluate(_predict(P, X[te]), W[te])
     knn = cf.evaluate(cf.knn_forward(X[tr], W[tr], X[te], k=20), W[te])
     report = {
-        "data": str(data), "data_sha256": _sha256(data), "n": len(X), "n_train": len(tr),
+        "dataset": str(data), "data_sha256": _sha256(data), "n": len(X), "n_train": len(tr),
         "n_held_out": len(te), "seed": int(seed), "holdout": float(holdout), "steps": int(steps),
         "final_loss": float(res.loss[-1]), "recording_torque_bias_Nm": [float(x) for x in res.bias[3:]],
         "working_box_lo": [float(x) for x in res.box[0]], "working_box_hi": [float(x) for x in res.box[1]],
         "held_out": {"law_plus_recording_bias": law, "law_alone": law_nobias, "knn_local_linear_k20": knn},
         "law": law_summary(P),
-        "command": f"cupjax plant-cup fit --data {data} --out {out} --seed {seed} --holdout {holdout} --steps {steps}",
+        "command": f"cupjax plant-cup fit --dataset {data} --out {out} --seed {seed} --holdout {holdout} --steps {steps}",
     }
     cf.save(out, P, meta=report, overwrite=overwrite)
     if json:
@@ -180,11 +179,11 @@ def do_eval(data: Path, model: str | None, json: bool) -> int:
         except (ValueError, FileNotFoundError) as e:
             raise BadInput(f"--model {mp}: {' '.join(str(e).split())}") from None
     bias = np.r_[0.0, 0.0, 0.0, meta.get("recording_torque_bias_Nm", [0.0, 0.0, 0.0])]
-    res = {"data": str(data), "model": "analytic" if model == "analytic" else str(mp)}
+    res = {"dataset": str(data), "model": "analytic" if model == "analytic" else str(mp)}
     res.update(cf.evaluate(_predict(P, X, bias), W))
     res["law_alone"] = cf.evaluate(_predict(P, X), W)
     res["recording_torque_bias_Nm"] = [float(x) for x in bias[3:]]
-    if meta.get("data_sha256") == _sha256(data) and meta.get("n") == len(X):
+    if meta.get("data_sha256") is not None and meta.get("data_sha256") == _sha256(data) and meta.get("n") == len(X):
         _, te = cf.holdout_split(len(X), meta["holdout"], meta["seed"])
         res["held_out"] = cf.evaluate(_predict(P, X[te], bias), W[te])
     res["law"] = law_summary(P)
@@ -202,25 +201,22 @@ def do_eval(data: Path, model: str | None, json: bool) -> int:
 
 def main(
     command: Annotated[Literal["fit", "eval"], tyro.conf.Positional, tyro.conf.arg(help="fit: fit the law and save it; eval: evaluate a plant cup on a file")],
-    data: Annotated[Path, tyro.conf.arg(help="calibration file in the paper's JSON format (cup_calibration.json: X in mm and a w-first quaternion, W in N and N·mm)")],
-    out: Annotated[Path | None, tyro.conf.arg(help="fit: checkpoint directory to write (default data/plant_cup); refused if it exists unless --overwrite")] = None,
+    dataset: Annotated[Path, O.arg("dataset", "here: the (X, W) pairs the plant's cup law is fitted to or evaluated on, e.g. the paper's calibration/cup_calibration.json")],
+    out: Annotated[Path | None, tyro.conf.arg(help="fit: the parameter checkpoint directory to write (default data/plant_cup); refused if it exists unless --overwrite")] = None,
     model: Annotated[str | None, tyro.conf.arg(help="eval: a fitted checkpoint directory (default data/plant_cup) or 'analytic' (the cup_truth law)")] = None,
-    seed: Annotated[int, tyro.conf.arg(help="fit: seed of the held-out split and the initialisation (integer)")] = 0,
+    seed: Annotated[int, O.arg("seed", "fit: of the held-out split and the initialisation")] = 0,
     holdout: Annotated[float, tyro.conf.arg(help="fit: fraction of the pairs held out (–)")] = 0.2,
     steps: Annotated[int, tyro.conf.arg(help="fit: optimiser steps (count)")] = 3000,
     overwrite: Annotated[bool, tyro.conf.arg(help="fit: replace an existing --out")] = False,
-    json: Annotated[bool, tyro.conf.arg(help="print JSON instead of a table")] = False,
+    json_out: O.JsonFlag = False,
 ) -> int:
     """Fit or evaluate the plant's cup law on real calibration pairs.  rel_rms per axis is
     RMS(law − real)/std(real) (–), corr the Pearson correlation (–); forces N, torques N·m."""
     from cupjax.sim import cup_fitted as cf
 
-    try:
-        if command == "fit":
-            return do_fit(Path(data), cf.default_path() if out is None else Path(out), seed, holdout, steps, overwrite, json)
-        if out is not None or overwrite:
-            raise BadInput("--out/--overwrite belong to 'fit'")
-        return do_eval(Path(data), model, json)
-    except BadInput as e:
-        print(f"cupjax plant-cup {command}: {e}", file=sys.stderr)
-        return 2
+    if command == "fit":
+        return do_fit(Path(dataset), cf.default_path() if out is None else Path(out), seed, holdout, steps, overwrite,
+                      json_out)
+    if out is not None or overwrite:
+        raise BadInput("--out/--overwrite belong to 'fit'")
+    return do_eval(Path(dataset), model, json_out)
