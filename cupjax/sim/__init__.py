@@ -8,7 +8,10 @@
   (``plant.advance(dt)``); ground truth only via ``plant.truth()``.
 * :func:`mjx_rollout` (``mjx_plant``) — the same plant on MJX: pure, jit/vmap-able,
   differentiable in forward mode.
-* ``cup_truth`` — the ground-truth nonlinear cup energy (never read by the controller).
+* ``cup_truth`` — the analytic ground-truth cup energy; ``cup_fitted`` — the cup energy fitted to
+  the paper's real cup (``data/plant_cup``); ``cup_law`` — either law by name
+  (:func:`plant_cup_params`) and the cup as a reusable element between two frames
+  (:class:`CupElement`).  Never read by the controller.
 * ``collect`` — self-supervised collection of a cup dataset (the shipped one: :func:`cupjax.paths.shipped_dataset`).
 
 Usage (closed loop, from a host loop)::
@@ -40,6 +43,8 @@ Rates (defaults): physics 1 ms, control period 0.1 s, F/T sensor 1 kHz, robot fe
 from __future__ import annotations
 
 from cupjax.sim.collect import CollectConfig, collect_dataset
+from cupjax.sim.cup_fitted import FittedCupParams
+from cupjax.sim.cup_law import CupElement, plant_cup_params
 from cupjax.sim.cup_truth import CupTruthParams
 from cupjax.sim.mjx_plant import (
     Commands,
@@ -58,6 +63,9 @@ __all__ = [
     "build_model",
     "pivot_tilt_commands",
     "CupTruthParams",
+    "FittedCupParams",
+    "CupElement",
+    "plant_cup_params",
     "MujocoPlant",
     "Truth",
     "make_mjx_model",
