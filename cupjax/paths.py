@@ -3,6 +3,7 @@
 * :func:`repo_root` — the repository checkout this package runs from.
 * :func:`shipped_dataset` — the cup dataset shipped in the repository (``data/cup_dataset``).
 * :func:`shipped_seal_dataset` — the shipped collection with its slips (``data/seal_dataset``).
+* :func:`shipped_plant_cup` — the fitted plant cup law shipped in the repository (``data/plant_cup``).
 * :func:`paper_hardware` — the paper's hardware recordings, *beside* the checkout
   (``../shared/data/paper-hardware``): only ever a default of a command-line option that names
   a file, checked for existence by the caller; never read by library code on its own.
@@ -12,7 +13,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["repo_root", "shipped_dataset", "shipped_seal_dataset", "paper_hardware"]
+__all__ = ["repo_root", "shipped_dataset", "shipped_seal_dataset", "shipped_plant_cup", "paper_hardware"]
 
 
 def repo_root() -> Path:
@@ -30,6 +31,12 @@ def shipped_seal_dataset() -> Path:
     """The shipped collection that records its slips, ``<repo>/data/seal_dataset``: where the
     controller identifies its seal while ``data/cup_dataset`` records none (data/README.md)."""
     return repo_root() / "data" / "seal_dataset"
+
+
+def shipped_plant_cup() -> Path:
+    """The plant's cup law fitted to the paper's real cup, shipped with the repository:
+    ``<repo>/data/plant_cup`` (an orbax ``PlantCup`` checkpoint; see ``data/plant_cup/README.md``)."""
+    return repo_root() / "data" / "plant_cup"
 
 
 def paper_hardware(*parts: str) -> Path:

@@ -31,6 +31,7 @@ class ScenarioArgs:
     stiffness_scale: Annotated[float, O.arg("stiffness-scale")] = 1.0
     friction: Annotated[float | None, O.arg("friction", "default: nominal")] = None
     seed: Annotated[int, O.arg("seed", "of the sensor noise")] = 0
+    plant_cup: Annotated[Literal["analytic", "fitted"] | None, O.arg("plant-cup")] = None
     dataset: O.Dataset = None
     k: O.K = 20
     ft_lowpass_hz: O.FtLowpassHz = 10.0
@@ -76,7 +77,8 @@ class ScenarioArgs:
                           dataset=str(self.dataset) if self.dataset else None, k=self.k,
                           ft_lowpass_hz=self.ft_lowpass_hz, seal=self.seal, init_height=self.init_height,
                           seal_data=str(self.seal_data) if self.seal_data else None,
-                          height_prior_mm=tuple(float(x) for x in self.height_prior_mm), **extra)
+                          height_prior_mm=tuple(float(x) for x in self.height_prior_mm), plant_cup=self.plant_cup,
+                          **extra)
 
 
 Scenario = Annotated[ScenarioArgs, tyro.conf.OmitArgPrefixes, tyro.conf.arg(name="")]

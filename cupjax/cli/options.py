@@ -95,6 +95,8 @@ CONCEPTS: dict[str, str] = {
                        "normal (mm/N); fewer values drop the last unknowns (two = δ, ε only)",
     "settle-steps": "control steps of 0.1 s after the plan, holding the goal (count)",
     "noise": "sensor noise on the simulated wrist wrench (--no-noise: exact readings)",
+    "plant-cup": "plant's cup law: analytic = the cup_truth law, fitted = fitted to the paper's real cup "
+                 "(data/plant_cup, docs/plant.md §3b); default: the plant's (cupjax.sim.cup_law.DEFAULT_PLANT_CUP)",
     "seed": "random seed (integer)",
     "out": OUT_HELP,
     "plot": "also write the PNG plot to this file (.png)",

@@ -29,14 +29,16 @@ import numpy as np
 
 from cupjax.core.seal import RingSeal
 from cupjax.core.spatial import matrix_to_quat, quat_to_matrix, so3_exp
+from cupjax.sim.cup_fitted import FittedCupParams
+from cupjax.sim.cup_law import CupParams, plant_cup_params
 from cupjax.sim.cup_truth import CupTruthParams
 
 __all__ = [
-    "Scenario",
+    "R_CONTACT",
     "WOOD_CONTACT_X",
+    "Scenario",
     "build_mjcf",
     "build_model",
-    "R_CONTACT",
     "PAPER_CUP_SEAL",
 ]
 
@@ -76,7 +78,9 @@ class Scenario:
       mass_scale, size_scale (–): true mass / size = nominal × scale;
       friction (–): block–table Coulomb coefficient;
       cup_stiffness_scale (–): multiplies the cup's elastic energy;
-      cup: the true cup law; seal: the true (ring) seal limits;
+      cup: the true cup law: ``CupTruthParams`` (analytic) or ``FittedCupParams`` (fitted to the
+        real cup); default ``cup_law.plant_cup_params()`` (``cup_law.DEFAULT_PLANT_CUP``);
+      seal: the true (ring) seal limits;
       sensor_seed: noise seed of the wrist sensor.
     Sensor: ft_lowpass_hz (Hz): the F/T's on-board first-order low-pass filter (the Net F/T
       firmware offers one); 0 = off (raw samples).
@@ -106,7 +110,7 @@ class Scenario:
     size_scale: float = 1.0
     friction: float = 1.0
     cup_stiffness_scale: float = 1.0
-    cup: CupTruthParams = field(default_factory=CupTruthParams)
+    cup: CupParams = field(default_factory=plant_cup_params)
     seal: RingSeal = field(default_factory=_true_ring_seal)
     sensor_seed: int = 0
     ft_lowpass_hz: float = 0.0
@@ -204,8 +208,8 @@ class Scenario:
                 raise ValueError(f"Scenario.{name}={getattr(self, name)} must be a multiple of physics_dt={self.physics_dt}")
         if float(self.physics_dt) > 0.002:
             raise ValueError(f"Scenario.physics_dt={self.physics_dt} s is too large for the stiff cup (≤ 2 ms)")
-        if not isinstance(self.cup, CupTruthParams):
-            raise ValueError("Scenario.cup must be a CupTruthParams")
+        if not isinstance(self.cup, (CupTruthParams, FittedCupParams)):
+            raise ValueError("Scenario.cup must be a CupTruthParams or a FittedCupParams")
         self.cup.validate()
         if not isinstance(self.seal, RingSeal):
             raise ValueError("Scenario.seal must be a RingSeal (the plant's true seal model)")
@@ -229,12 +233,24 @@ class Scenario:
         """Physics steps per control period."""
         return int(round(self.control_dt / self.physics_dt))
 
-    def true_cup(self) -> CupTruthParams:
+    def true_cup(self) -> CupParams:
         """The cup law the plant applies: the scenario's cup, stiffness scaled, in series with the pad.
 
         The pad is modelled as a linear spring of stiffness ``pad_stiffness`` (N/m) in series
         axially, and ``pad_stiffness·r²/4`` (N·m/rad) in series in bending (r = seal radius).
+        Analytic law: its k_z, k_b (and k_c) are replaced by the series values; fitted law:
+        the exact series combination (an inner minimisation over the pad's deformation,
+        ``cup_fitted.sealed_energy``).
         """
+        if isinstance(self.cup, FittedCupParams):
+            import jax.numpy as jnp
+
+            cup = self.cup.replace(stiffness_scale=jnp.asarray(float(self.cup.stiffness_scale) * float(self.cup_stiffness_scale)))
+            if self.pad_thickness > 0:
+                kp = float(self.pad_stiffness)
+                kpb = kp * float(self.seal.radius) ** 2 / 4.0
+                cup = cup.replace(pad_compliance=jnp.asarray([1.0 / kp, 1.0 / kpb, 1.0 / kpb]), pad_iters=12)
+            return cup
         cup = dataclasses.replace(self.cup, stiffness_scale=float(self.cup.stiffness_scale) * float(self.cup_stiffness_scale))
         if self.pad_thickness > 0:
             kp = float(self.pad_stiffness)
