@@ -41,7 +41,7 @@ from cupjax.core.system import LinearCup
 from cupjax.core.task import Task, box_task, load_task, load_task_file
 from cupjax.experiments.baseline import plan_open_loop
 from cupjax.experiments.calibrate import calibrate_scenario, fit_cup_model
-from cupjax.experiments.config import TiltConfig, load_cup_model
+from cupjax.experiments.config import TiltConfig, load_cup_model, make_controller, make_scenario, make_task
 from cupjax.experiments.live import make_tilt_policy
 from cupjax.experiments.reference import ReferenceController
 from cupjax.experiments.replay import (
@@ -95,7 +95,7 @@ __all__ = [
     # simulated plant
     "Scenario", "MujocoPlant",
     # experiments
-    "TiltConfig", "TiltResult", "run_tilt", "load_cup_model", "plan_open_loop", "ReferenceController",
+    "TiltConfig", "TiltResult", "make_scenario", "make_task", "make_controller", "run_tilt", "load_cup_model", "plan_open_loop", "ReferenceController",
     "HardwareRun", "load_bag_run", "load_log_run", "replay_run",
     "rollout_batch", "make_episode", "episode_scenario", "main_job_scenario", "run_sweep",
     "calibrate_scenario", "fit_cup_model", "make_tilt_policy",

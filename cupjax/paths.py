@@ -1,7 +1,13 @@
 """Where cupjax finds its data: one function per location, all resolved here.
 
-* :func:`repo_root` — the repository checkout this package runs from.
-* :func:`shipped_dataset` — the cup dataset shipped in the repository (``data/cup_dataset``).
+* :func:`data_dir` — the shipped data.  In a checkout (and an editable install) that is the
+  repository's top-level ``data/``; a built wheel carries the same files as package data in
+  ``cupjax/_data/`` (``pyproject.toml`` maps ``data/`` onto the package ``cupjax._data``), and
+  that copy, when present, is the one used.
+* :func:`shipped_dataset` — the shipped cup dataset (``<data>/cup_dataset``); :func:`shipped`
+  — any other shipped entry by name (e.g. ``"plant_cup"``).
+* :func:`repo_root` — the directory holding the ``cupjax`` package (the checkout's root; in an
+  installed wheel, ``site-packages``).
 * :func:`paper_hardware` — the paper's hardware recordings, *beside* the checkout
   (``../shared/data/paper-hardware``): only ever a default of a command-line option that names
   a file, checked for existence by the caller; never read by library code on its own.
@@ -11,21 +17,34 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["repo_root", "shipped_dataset", "paper_hardware"]
+__all__ = ["repo_root", "data_dir", "shipped", "shipped_dataset", "paper_hardware"]
+
+_PACKAGE_DIR = Path(__file__).resolve().parent
 
 
 def repo_root() -> Path:
-    """The repository root (the directory holding ``cupjax/`` and ``data/``)."""
-    return Path(__file__).resolve().parents[1]
+    """The directory holding ``cupjax/`` (the repository root in a checkout)."""
+    return _PACKAGE_DIR.parent
+
+
+def data_dir() -> Path:
+    """The shipped data: ``cupjax/_data`` of an installed wheel if present, else ``<repo>/data``."""
+    installed = _PACKAGE_DIR / "_data"
+    return installed if installed.is_dir() else repo_root() / "data"
+
+
+def shipped(name: str) -> Path:
+    """A shipped data entry by name: ``<data>/<name>`` (may not exist; see ``data/README.md``)."""
+    return data_dir() / name
 
 
 def shipped_dataset() -> Path:
-    """The cup dataset shipped with the repository: ``<repo>/data/cup_dataset`` (an orbax
-    ``CupDataset`` checkpoint collected from the simulated plant; see ``data/README.md``)."""
-    return repo_root() / "data" / "cup_dataset"
+    """The cup dataset shipped with cupjax: ``<data>/cup_dataset`` (an orbax ``CupDataset``
+    checkpoint collected from the simulated plant; see ``data/README.md``)."""
+    return shipped("cup_dataset")
 
 
 def paper_hardware(*parts: str) -> Path:
     """``<repo>/../shared/data/paper-hardware/<parts...>`` (may not exist)."""
-    return repo_root().parent / "shared" / "data" / "paper-hardware" / Path(*parts) if parts else \
-        repo_root().parent / "shared" / "data" / "paper-hardware"
+    base = repo_root().parent / "shared" / "data" / "paper-hardware"
+    return base / Path(*parts) if parts else base

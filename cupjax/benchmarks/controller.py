@@ -25,6 +25,7 @@ import gzip
 import json
 import os
 import platform
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -48,6 +49,7 @@ from cupjax.core.plan import TiltPlan, tilt_goal
 from cupjax.core.task import box_task
 from cupjax.experiments.config import TiltConfig, make_scenario, make_task
 from cupjax.experiments.reference import ReferenceController
+from cupjax.extras import MissingExtra, require
 from cupjax.io.datasets import load_dataset, read_paper_json
 from cupjax.paths import paper_hardware, shipped_dataset
 from cupjax.sim import MujocoPlant
@@ -782,6 +784,12 @@ def main(
 ) -> int:
     """Benchmark the estimation–control step (times in ms, throughput in steps/s, memory in bytes)."""
 
+    if not skip_reference:  # before any timing: the comparison needs the optional CVXOPT
+        try:
+            require("cvxopt", "cupjax bench (the numpy + CVXOPT reference; --skip-reference runs without it)")
+        except MissingExtra as e:
+            print(f"cupjax bench: {e}", file=sys.stderr)
+            return 2
     if pin_core >= 0:
         _pin(pin_core)
     if cold_compile:

@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 from typing import Annotated, Literal
 
 import tyro
 
 from cupjax.cli._scenario import Scenario, ScenarioArgs
-from cupjax.experiments.tilt import plot_tilt, run_tilt
+from cupjax.experiments.tilt import TiltVideo, plot_tilt, run_tilt
+from cupjax.sim.render import VideoUnavailable, check_video_support
 
 SUMMARY = "closed-loop block tilt on the simulated plant (paper §7); prints final angle (deg), errors, forces"
 
@@ -21,13 +23,28 @@ def main(
     finger: Annotated[Literal["cup", "point"], tyro.conf.arg(help="finger model in the control QP")] = "cup",
     cup_coords: Annotated[Literal["physical", "conjugate"], tyro.conf.arg(help="wrench coordinates of the cup model's SPD fit: conjugate (strain-energy Hessian; default, more accurate on simulated data) or physical (the paper's fit on the measured wrench; docs/cup_model.md)")] = "conjugate",
     plot: Annotated[Path | None, tyro.conf.arg(help="write a PNG: tilt true/estimated/planned per step and the cup wrench per axis")] = None,
+    video: Annotated[Path | None, tyro.conf.arg(help="write an MP4 of the plant during the tilt (offscreen MuJoCo rendering, 640 × 480 pixels, one frame per control period: real time) and a poster PNG of its first, middle and last frames beside it (FILE_poster.png); headless machines render with EGL")] = None,
     json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the summary as JSON")] = False,
 ) -> int:
     """Tilt a block about its bottom edge with the suction cup, in closed loop, on the MuJoCo plant."""
 
     cfg = scenario.config(estimator=estimator, backend=backend, finger=finger, cup_coords=cup_coords)
-    res = run_tilt(cfg, progress=not json_out)
+    film = None
+    if video is not None:  # checked before the run: nothing is computed for a video that cannot be written
+        if video.suffix.lower() != ".mp4":
+            print(f"cupjax tilt: --video must name an .mp4 file, got {str(video)!r}", file=sys.stderr)
+            return 2
+        try:
+            check_video_support()
+        except VideoUnavailable as e:
+            print(f"cupjax tilt: --video: {e}", file=sys.stderr)
+            return 2
+        film = TiltVideo(video)
+    res = run_tilt(cfg, progress=not json_out, on_cycle=film)
     s = res.summary()
+    if film is not None:
+        made = film.close()
+        s["video"], s["video_frames"], s["poster"] = str(made["video"]), made["frames"], str(made["poster"])
     if plot is not None:
         s["plot"] = str(plot_tilt(res, plot))
     if json_out:
@@ -49,4 +66,6 @@ def main(
     print(f"  step time median / p99      {s['step_ms_median']:.3f} / {s['step_ms_p99']:.3f} ms   (compile {s['compile_s']:.1f} s)")
     if plot is not None:
         print(f"  plot: {s['plot']}")
+    if film is not None:
+        print(f"  video: {s['video']} ({s['video_frames']} frames), poster {s['poster']}")
     return 0

@@ -38,6 +38,8 @@ from typing import Any
 
 import numpy as np
 
+from cupjax.extras import require
+
 __all__ = ["ReferenceController", "hat", "so3_exp", "so3_log", "quat_to_matrix", "matrix_to_quat",
            "deformation", "deformation_jacobian", "solve_qp_cvxopt", "RUN", "HOLD", "STOP", "BACKOFF"]
 
@@ -331,7 +333,8 @@ def solve_qp_cvxopt(P, q, A, b, C, lo, hi, x_scale, eq_rank=None, tol=1e-9):
     Returns ``(x, ok, iterations)``; ``ok``: CVXOPT reports optimal **and** the point
     satisfies the constraints to 1e-6 (normalised units), as ``cupjax.core.qp.solve`` checks.
     """
-    from cvxopt import matrix, solvers
+    require("cvxopt", "the numpy + CVXOPT reference controller")
+    from cvxopt import matrix, solvers  # optional: the `reference` extra
 
     D = x_scale
     Pt = D[:, None] * P * D[None, :]

@@ -34,8 +34,9 @@ from cupjax.experiments.config import (
 from cupjax.hw.loop import LoopConfig, SimClock, run_loop
 from cupjax.hw.safety import SafetyLimits
 from cupjax.sim import MujocoPlant
+from cupjax.sim.render import PlantRenderer, VideoWriter, write_png
 
-__all__ = ["TiltResult", "run_tilt", "plot_tilt", "plot_tilt_seeds", "plot_wrench_conditions"]
+__all__ = ["TiltResult", "run_tilt", "TiltVideo", "plot_tilt", "plot_tilt_seeds", "plot_wrench_conditions"]
 
 
 @dataclass
@@ -90,8 +91,12 @@ class TiltResult:
         }
 
 
-def run_tilt(cfg: TiltConfig, progress: bool = False, cup=None) -> TiltResult:
-    """Run one closed-loop tilt on the MuJoCo plant through the host loop (simulated clock)."""
+def run_tilt(cfg: TiltConfig, progress: bool = False, cup=None, on_cycle=None) -> TiltResult:
+    """Run one closed-loop tilt on the MuJoCo plant through the host loop (simulated clock).
+
+    ``on_cycle(k, plant)``: called after each loop cycle ``k`` (once the command is sent, before
+    the plant advances) and once more (``k = -1``) after the last command has been executed —
+    for observers of the plant such as :class:`TiltVideo`; it must not change the plant."""
 
     t_wall = time.perf_counter()
     sc = make_scenario(cfg)
@@ -110,12 +115,14 @@ def run_tilt(cfg: TiltConfig, progress: bool = False, cup=None) -> TiltResult:
     )
     trace: dict[str, list] = {k: [] for k in ("tilt", "wrench", "fn", "sealed")}
 
-    def on_cycle(k: int) -> None:
+    def observe(k: int) -> None:
         tr = plant.truth()  # evaluation only: never reaches the policy
         trace["tilt"].append(tr.tilt)
         trace["wrench"].append(tr.cup_wrench)
         trace["fn"].append(tr.table_normal_force)
         trace["sealed"].append(tr.sealed)
+        if on_cycle is not None:
+            on_cycle(k, plant)
 
     bar = None
     if progress:
@@ -124,14 +131,14 @@ def run_tilt(cfg: TiltConfig, progress: bool = False, cup=None) -> TiltResult:
     res = run_loop(
         plant.robot, plant.ft, policy, vacuum=plant.vacuum,
         config=LoopConfig(rate_hz=rate, cycles=n_cycles, limits=limits, warmup_cycles=1),
-        clock=SimClock(), plant=plant, on_cycle=on_cycle,
+        clock=SimClock(), plant=plant, on_cycle=observe,
         progress=(lambda k: bar.update(1)) if bar is not None else None,
     )
     if bar is not None:
         bar.close()
     # one more period so the last command has been executed before the final reading
     plant.advance(sc.control_dt)
-    on_cycle(-1)
+    observe(-1)
     infos = policy.infos
     n = min(len(infos), len(trace["tilt"]) - 1)
     get = lambda key: np.array([infos[i][key] for i in range(n)])  # noqa: E731
@@ -167,6 +174,51 @@ def run_tilt(cfg: TiltConfig, progress: bool = False, cup=None) -> TiltResult:
         warnings=plant.warnings(),
         height=get("height") if n else np.zeros((0, 2)),
     )
+
+
+class TiltVideo:
+    """A :func:`run_tilt` hook that films the plant: ``run_tilt(cfg, on_cycle=TiltVideo("tilt.mp4"))``,
+    then :meth:`close`.
+
+    One frame per control cycle, so at the default ``fps`` (1 / control period: 10 frames/s for
+    the 100 ms period) the video runs in real time; ``width`` × ``height`` pixels (even);
+    frames by :class:`cupjax.sim.render.PlantRenderer` (offscreen MuJoCo, EGL when headless).
+    ``poster``: a PNG of three frames side by side — the start, the middle and the end
+    (default ``<video stem>_poster.png`` beside the video; ``False``: none)."""
+
+    def __init__(self, path: str | Path, width: int = 640, height: int = 480, fps: float | None = None,
+                 poster: str | Path | bool | None = None):
+        self.path = Path(path)
+        self.width, self.height, self.fps = int(width), int(height), fps
+        self.poster = (self.path.with_name(self.path.stem + "_poster.png") if poster in (None, True)
+                       else (Path(poster) if poster else None))
+        self._renderer = self._writer = None
+        self._keep: list = []  # every frame while the run lasts (for the poster's middle frame)
+        self.frames = 0
+
+    def __call__(self, k: int, plant) -> None:
+        if self._renderer is None:
+            self._renderer = PlantRenderer(plant, self.width, self.height)
+            fps = self.fps if self.fps is not None else 1.0 / float(plant.scenario.control_dt)
+            self._writer = VideoWriter(self.path, fps=fps)
+        frame = self._renderer.frame()
+        self._writer.append(frame)
+        if self.poster is not None:
+            self._keep.append(frame)
+        self.frames += 1
+
+    def close(self) -> dict:
+        """Finish the file(s): ``{"video": path, "frames": n, "poster": path or None}``."""
+        if self._writer is not None:
+            self._writer.close()
+            self._renderer.close()
+            self._writer = self._renderer = None
+        poster = None
+        if self.poster is not None and self._keep:
+            n = len(self._keep)
+            poster = write_png(np.concatenate([self._keep[0], self._keep[n // 2], self._keep[-1]], axis=1), self.poster)
+        self._keep = []
+        return {"video": self.path, "frames": self.frames, "poster": poster}
 
 
 def plot_tilt(result: TiltResult, path: str | Path) -> Path:

@@ -1,7 +1,8 @@
 """ABB EGM link: Externally Guided Motion, protobuf messages over UDP (~250 Hz).
 
 Wire format (ABB "Externally Guided Motion" application manual; the messages are
-the ``abb.egm`` protobuf schema compiled in ``abb_robot_client._egm_protobuf.egm_pb2``):
+the ``abb.egm`` protobuf schema, written and read by :mod:`cupjax.hw.egm_wire` without a
+protobuf runtime, byte-identical to ``abb_robot_client``'s compiled schema: tested):
 
 * robot → host, ``EgmRobot`` every EGM cycle (4 ms), sent by the robot controller
   to the UDP port configured in its ``UDPUC`` device (the host listens):
@@ -22,9 +23,9 @@ Only pose references are sent.  mm ↔ m happens here and nowhere else.
 
 Why not ``abb_robot_client.egm.EGM`` itself: it reads one datagram per call (the
 loop wants the newest of all waiting ones), lets a malformed datagram raise out of
-``ParseFromString``, and does not expose sequence accounting; this module keeps its
-protobuf messages and adds that, in a small socket wrapper the loopback fake can
-also use (:func:`encode_feedback`, :func:`decode_reference`).
+``ParseFromString``, and does not expose sequence accounting; this module speaks the same
+messages and adds that, in a small socket wrapper the loopback fake can also use
+(:func:`encode_feedback`, :func:`decode_reference`).
 """
 
 from __future__ import annotations
@@ -35,12 +36,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cupjax.hw import egm_wire as W
 from cupjax.hw._udp import DatagramQueue, SequenceTracker, seq_delta
 from cupjax.types import LinkCounters, RobotState
 
 __all__ = [
     "EGM_DEFAULT_PORT",
-    "egm_pb2",
     "EgmFeedback",
     "EgmReference",
     "encode_feedback",
@@ -52,19 +53,6 @@ __all__ = [
 
 EGM_DEFAULT_PORT = 6510
 _MM = 1000.0
-
-
-def _pb2():
-    try:
-        from abb_robot_client._egm_protobuf import egm_pb2 as pb
-    except ImportError as e:  # pragma: no cover - depends on the install
-        raise ImportError(
-            "cupjax.hw.egm needs the 'abb-robot-client' package (pip install 'cupjax[hw]')"
-        ) from e
-    return pb
-
-
-egm_pb2 = _pb2()
 
 
 @dataclass(frozen=True)
@@ -89,75 +77,41 @@ class EgmReference:
     pose_q: np.ndarray
 
 
-def _set_pose(c, pose_p, pose_q) -> None:
-    """Fill an ``EgmPose``: position m → mm, quaternion w-first (u0 = w)."""
-    c.pos.x, c.pos.y, c.pos.z = (float(v) * _MM for v in pose_p)
-    c.orient.u0, c.orient.u1, c.orient.u2, c.orient.u3 = (float(v) for v in pose_q)
-
-
-def _get_pose(c) -> tuple[np.ndarray, np.ndarray]:
-    """Read an ``EgmPose``: position mm → m, quaternion w-first."""
-    return (np.array([c.pos.x, c.pos.y, c.pos.z]) / _MM,
-            np.array([c.orient.u0, c.orient.u1, c.orient.u2, c.orient.u3]))
-
-
 def encode_feedback(seq: int, tm_ms: int, pose_p, pose_q, *, motors_on: bool = True,
                     rapid_running: bool = True) -> bytes:
     """Serialize an ``EgmRobot`` feedback message (pose in m in, mm on the wire)."""
-    m = egm_pb2.EgmRobot()
-    m.header.seqno = int(seq) & 0xFFFFFFFF
-    m.header.tm = int(tm_ms) & 0xFFFFFFFF
-    m.header.mtype = egm_pb2.EgmHeader.MSGTYPE_DATA
-    _set_pose(m.feedBack.cartesian, pose_p, pose_q)
-    m.motorState.state = egm_pb2.EgmMotorState.MOTORS_ON if motors_on else egm_pb2.EgmMotorState.MOTORS_OFF
-    m.rapidExecState.state = (egm_pb2.EgmRapidCtrlExecState.RAPID_RUNNING if rapid_running
-                              else egm_pb2.EgmRapidCtrlExecState.RAPID_STOPPED)
-    return m.SerializeToString()
+    return W.encode_robot(seq, tm_ms, [float(v) * _MM for v in pose_p], [float(v) for v in pose_q],
+                          motors=W.MOTORS_ON if motors_on else W.MOTORS_OFF,
+                          rapid=W.RAPID_RUNNING if rapid_running else W.RAPID_STOPPED)
 
 
 def decode_feedback(buf: bytes) -> EgmFeedback:
     """Parse an ``EgmRobot`` datagram; ValueError if it is malformed or lacks a cartesian pose."""
-    m = egm_pb2.EgmRobot()
     try:
-        m.ParseFromString(buf)
-    except Exception as e:  # google.protobuf.message.DecodeError and friends
+        seq, tm, pos, quat, motors, rapid = W.decode_robot(buf)
+    except W.WireError as e:
         raise ValueError(f"malformed EgmRobot datagram ({len(buf)} bytes): {e}") from e
-    if not m.HasField("header") or not m.header.HasField("seqno"):
-        raise ValueError("EgmRobot datagram has no header.seqno")
-    if not m.HasField("feedBack") or not m.feedBack.HasField("cartesian"):
-        raise ValueError("EgmRobot datagram has no feedBack.cartesian pose")
-    p, q = _get_pose(m.feedBack.cartesian)
+    p, q = np.asarray(pos, float) / _MM, np.asarray(quat, float)
     if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
         raise ValueError("EgmRobot feedback pose is not finite")
     nq = np.linalg.norm(q)
     if abs(nq - 1.0) > 1e-3:
         raise ValueError(f"EgmRobot feedback quaternion is not unit norm (|q| = {nq:.6g})")
-    motors = m.motorState.state == egm_pb2.EgmMotorState.MOTORS_ON
-    rapid = m.rapidExecState.state == egm_pb2.EgmRapidCtrlExecState.RAPID_RUNNING
-    return EgmFeedback(m.header.seqno, m.header.tm, p, q / nq, bool(motors), bool(rapid))
+    return EgmFeedback(seq, tm, p, q / nq, motors == W.MOTORS_ON, rapid == W.RAPID_RUNNING)
 
 
 def encode_reference(seq: int, tm_ms: int, pose_p, pose_q) -> bytes:
     """Serialize an ``EgmSensor`` pose reference (m in, mm on the wire)."""
-    m = egm_pb2.EgmSensor()
-    m.header.seqno = int(seq) & 0xFFFFFFFF
-    m.header.tm = int(tm_ms) & 0xFFFFFFFF
-    m.header.mtype = egm_pb2.EgmHeader.MSGTYPE_CORRECTION
-    _set_pose(m.planned.cartesian, pose_p, pose_q)
-    return m.SerializeToString()
+    return W.encode_sensor(seq, tm_ms, [float(v) * _MM for v in pose_p], [float(v) for v in pose_q])
 
 
 def decode_reference(buf: bytes) -> EgmReference:
     """Parse an ``EgmSensor`` datagram; ValueError if malformed or without a cartesian reference."""
-    m = egm_pb2.EgmSensor()
     try:
-        m.ParseFromString(buf)
-    except Exception as e:
+        seq, tm, pos, quat = W.decode_sensor(buf)
+    except W.WireError as e:
         raise ValueError(f"malformed EgmSensor datagram ({len(buf)} bytes): {e}") from e
-    if not m.HasField("planned") or not m.planned.HasField("cartesian"):
-        raise ValueError("EgmSensor datagram has no planned.cartesian reference")
-    p, q = _get_pose(m.planned.cartesian)
-    return EgmReference(m.header.seqno, m.header.tm, p, q)
+    return EgmReference(seq, tm, np.asarray(pos, float) / _MM, np.asarray(quat, float))
 
 
 class EGMRobot:
