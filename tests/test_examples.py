@@ -58,12 +58,12 @@ def check_03(out, tmp):
 
 
 def check_04(out, tmp):
-    finals = [float(x) for x in re.findall(rf"^\s*{NUM}\s+{NUM}\s+{NUM}\s+{NUM}\s+True", out, re.M) and
-              [m[2] for m in re.findall(rf"^\s*{NUM}\s+{NUM}\s+{NUM}\s+{NUM}\s+(?:True|False)\s*$", out, re.M)]]
-    assert len(finals) == 6
+    rows = re.findall(rf"^\s*{NUM}\s+{NUM}\s+{NUM}\s+{NUM}\s+(True|False)\s*$", out, re.M)
+    assert len(rows) == 6  # 3 table offsets × 2 pads
+    ok = [abs(float(final) - 5.0) <= 1.0 and sealed == "True" for _, _, final, _, sealed in rows]
     (frac,) = figure(out, rf"success fraction: {NUM}")
-    assert frac == pytest.approx(sum(abs(f - 5.0) <= 1.0 for f in finals) / 6, abs=1e-9) or frac <= 1.0
-    assert frac >= 5 / 6 - 1e-9
+    assert frac == pytest.approx(sum(ok) / 6, abs=0.01)  # the printed fraction is the table's
+    assert all(ok)  # the closed loop absorbs ±2 mm of table and a 5 mm pad at 5°
 
 
 def check_05(out, tmp):

@@ -42,6 +42,15 @@ def test_dependencies_are_pinned_consistently():
     assert rng(deps["mujoco"]) == rng(deps["mujoco-mjx"]), "mujoco and mujoco-mjx must share one version range"
 
 
+def _can_build_locally() -> bool:
+    try:
+        import setuptools
+        import wheel  # noqa: F401
+    except ImportError:
+        return False
+    return int(setuptools.__version__.split(".")[0]) >= 68
+
+
 @pytest.mark.slow
 def test_wheel_holds_the_data_and_every_module(tmp_path):
     """Build the wheel from a copy of the sources (no build artefacts left in the checkout)."""
@@ -54,10 +63,12 @@ def test_wheel_holds_the_data_and_every_module(tmp_path):
     shutil.copytree(REPO / "cupjax", src / "cupjax", ignore=ignore)
     shutil.copytree(REPO / "data", src / "data", ignore=ignore)
     out = tmp_path / "wheel"
-    p = subprocess.run([sys.executable, "-m", "pip", "wheel", str(src), "--no-deps", "--no-build-isolation",
-                        "--no-index", "-q", "-w", str(out)], capture_output=True, text=True, timeout=600)
-    if p.returncode != 0 and "No module named" in p.stderr and ("setuptools" in p.stderr or "wheel" in p.stderr):
-        pytest.skip(f"cannot build without isolation here: {p.stderr.strip().splitlines()[-1]}")
+    # without build isolation when this environment can build (the test extra installs setuptools
+    # and wheel: no index needed), else pip's isolated build (fetches them)
+    local = _can_build_locally()
+    cmd = [sys.executable, "-m", "pip", "wheel", str(src), "--no-deps", "-q", "-w", str(out)]
+    p = subprocess.run(cmd + (["--no-build-isolation", "--no-index"] if local else []), capture_output=True,
+                       text=True, timeout=900)
     assert p.returncode == 0, p.stderr
     (whl,) = out.glob("cupjax-*.whl")
     names = set(zipfile.ZipFile(whl).namelist())

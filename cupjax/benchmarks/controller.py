@@ -786,9 +786,9 @@ def main(
 
     if not skip_reference:  # before any timing: the comparison needs the optional CVXOPT
         try:
-            require("cvxopt", "cupjax bench (the numpy + CVXOPT reference; --skip-reference runs without it)")
+            require("cvxopt", "the numpy + CVXOPT reference")
         except MissingExtra as e:
-            print(f"cupjax bench: {e}", file=sys.stderr)
+            print(f"cupjax bench: {e} (or pass --skip-reference)", file=sys.stderr)
             return 2
     if pin_core >= 0:
         _pin(pin_core)

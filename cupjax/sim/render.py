@@ -17,6 +17,7 @@ renderer's context class to EGL.  Called by :class:`PlantRenderer`, never on imp
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 
 import mujoco
@@ -50,7 +51,7 @@ class PlantRenderer:
     """Offscreen frames of a MuJoCo plant (``plant.model``, ``plant.data``; SI).
 
     width, height: pixels.  distance (m), azimuth, elevation (deg): the free camera about
-    ``lookat`` (m, world; default: between the pivot edge and the cup at the start).
+    ``lookat`` (m, world; default: just below the cup's contact point at the start).
     ``cup_radius``, ``cup_length`` (m): the drawn cup (the seal ring's 12.45 mm radius; 35 mm
     long unloaded, drawn from the gripper to the contact point, so it shortens as it is pressed).
     Width and height must be even (H.264's 4:2:0 chroma).  Sets the model's offscreen buffer size
@@ -76,10 +77,11 @@ class PlantRenderer:
         self.cam.type = mujoco.mjtCamera.mjCAMERA_FREE
         self.cam.distance, self.cam.azimuth, self.cam.elevation = float(distance), float(azimuth), float(elevation)
         self._site = m.site("contact").id
-        if lookat is None:  # the block's start centre, a little up: block, cup and hand in frame
+        if lookat is None:  # just below the cup's contact point at the start: block, cup and hand in frame
             lookat = np.asarray(plant.data.site_xpos[self._site], float) * np.array([1.0, 0.0, 0.9])
         self.cam.lookat[:] = np.asarray(lookat, float)
         self.cup_radius = float(cup_radius)
+        self.sky = np.array([228, 233, 240], np.uint8)
         self._hand = m.body("hand").id
         self._gripper = float(plant.scenario.gripper_length)
         self._gripper_gid = m.geom("gripper").id
@@ -118,7 +120,11 @@ class PlantRenderer:
         """The plant now: (height, width, 3) uint8 RGB."""
         self._r.update_scene(self.plant.data, camera=self.cam)
         self._draw_hand_and_cup()
-        return self._r.render()
+        img = self._r.render()
+        # the scene has no skybox: what no geom covers is cleared to exact black; paint it as sky
+        # (a lit surface is never exactly 0 in all channels with the headlight's ambient term)
+        img[img.max(axis=-1) == 0] = self.sky
+        return img
 
     def close(self) -> None:
         self._r.close()
@@ -135,7 +141,7 @@ def _imageio():
         import imageio.v2 as iio
         import imageio_ffmpeg  # noqa: F401  (the MP4 writer's ffmpeg binary)
     except ImportError as e:
-        raise VideoUnavailable("video needs imageio and imageio-ffmpeg (pip install 'cupjax[video]')") from e
+        raise VideoUnavailable("video needs imageio and imageio-ffmpeg (pip install imageio imageio-ffmpeg; both are cupjax dependencies)") from e
     return iio
 
 
@@ -152,7 +158,9 @@ class VideoWriter:
         self.frames = 0
 
     def append(self, frame: np.ndarray) -> None:
-        self._w.append_data(np.asarray(frame, np.uint8))
+        with warnings.catch_warnings():  # the first frame starts ffmpeg (fork + exec at once: safe)
+            warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
+            self._w.append_data(np.asarray(frame, np.uint8))
         self.frames += 1
 
     def close(self) -> Path:
