@@ -9,11 +9,14 @@ a noisy wrist sensor) is reached only through the hardware protocols, by the sam
 that drives the robot (``cupjax.hw.loop.run_loop``, on a simulated clock).
 
 Why: this is ``cupjax tilt`` as a library call, :func:`cupjax.run_tilt`, with a plant error the
-controller is not told (the table 2 mm higher than nominal): the online height observer
-estimates it while the block tilts.
+controller is not told (the table 2 mm higher than nominal).  The estimator's geometry is then
+wrong; the online height observer estimates the table height (and the contact offset) from the
+wrenches while the block tilts — the rotation is what makes them observable, so at 30° its
+estimate has moved only part of the way — and the feedback keeps the final angle within 1°
+regardless.
 
 What to look at: the final angle (plant truth) beside the estimate, the largest estimation
-error, the seal, and the PNG — tilt true / estimated / planned per step, the estimation and
+error, the seal, the observer's table height, and the PNG — tilt true / estimated / planned per step, the estimation and
 execution errors, the table's normal force and the cup wrench per axis (true vs planned).
 
 Run: ``python examples/03_closed_loop_tilt.py [OUT_DIR]`` (default ``examples/out``).

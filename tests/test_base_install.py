@@ -4,6 +4,7 @@ bench`` names the ``reference`` extra in one line, before any timing, when CVXOP
 
 from __future__ import annotations
 
+import json
 import os
 import struct
 import subprocess
@@ -70,10 +71,20 @@ def test_bytes_match_abb_robot_clients_compiled_schema():
 
 
 def test_default_run_needs_no_hardware_package():
-    p = _without(["abb_robot_client"],
-                 "from cupjax.cli import main\nsys.exit(main(['run', '--cycles', '50', '--json']))")
+    code = ("import json\nfrom cupjax.cli import main\n"
+            "main(['run', '--cycles', '50', '--json'])\n"  # the default: real-time loopback fakes
+            "rc2 = main(['run', '--cycles', '50', '--fake-clock', 'sim', '--json'])\n"  # lock-step: deterministic
+            "sys.exit(rc2)")
+    p = _without(["abb_robot_client"], code)
     assert p.returncode == 0, p.stderr[-2000:]
-    assert '"final_state": "RUNNING"' in p.stdout
+    dec, text, docs = json.JSONDecoder(), p.stdout.strip(), []
+    while text:  # two JSON documents, one per run
+        doc, end = dec.raw_decode(text)
+        docs.append(doc)
+        text = text[end:].strip()
+    first, second = docs
+    assert first["final_state"] in ("RUNNING", "HOLD", "BACKOFF", "STOP")  # it ran (timing depends on the load)
+    assert second["final_state"] == "RUNNING" and second["counters_run"]["robot"]["received"] >= 45
 
 
 def test_bench_names_the_reference_extra_before_timing():
