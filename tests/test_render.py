@@ -40,7 +40,7 @@ def test_video_writer_decodes_with_its_frame_count(tmp_path):
     with render.VideoWriter(path, fps=10) as w:
         for f in frames:
             w.append(f)
-    got = list(imageio.get_reader(str(path)))
+    got = render.read_video(path)
     assert len(got) == 5 and got[0].shape == (48, 64, 3)
     # H.264 is lossy, but flat grey levels come back within a few counts
     assert [int(round(g.mean())) for g in got] == pytest.approx([40 * i for i in range(5)], abs=4)
@@ -53,7 +53,7 @@ def test_tilt_video_has_one_frame_per_control_period(tmp_path):
     cfg = TiltConfig(goal_deg=2.0, settle_steps=1)
     res = run_tilt(cfg, on_cycle=video)
     out = video.close()
-    n = len(list(imageio.get_reader(str(out["video"]))))
+    n = len(render.read_video(out["video"]))
     # one frame per loop cycle (plan steps + settle) and the final state after the last command
     assert n == out["frames"] == len(res.true_tilt) + 1
     poster = imageio.imread(str(out["poster"]))

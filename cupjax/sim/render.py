@@ -23,7 +23,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-__all__ = ["headless_gl", "PlantRenderer", "VideoWriter", "write_png", "VideoUnavailable"]
+__all__ = ["headless_gl", "PlantRenderer", "VideoWriter", "read_video", "write_png", "check_video_support",
+           "VideoUnavailable"]
 
 
 class VideoUnavailable(RuntimeError):
@@ -172,6 +173,16 @@ class VideoWriter:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def read_video(path: str | Path) -> list[np.ndarray]:
+    """Every frame of a video file, decoded by ffmpeg (imageio-ffmpeg): (H, W, 3) uint8 RGB each."""
+    _imageio()
+    import imageio_ffmpeg
+
+    gen = imageio_ffmpeg.read_frames(str(path))
+    w, h = next(gen)["size"]
+    return [np.frombuffer(buf, np.uint8).reshape(h, w, 3).copy() for buf in gen]
 
 
 def write_png(frame: np.ndarray, path: str | Path) -> Path:
