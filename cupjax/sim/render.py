@@ -181,7 +181,9 @@ def read_video(path: str | Path) -> list[np.ndarray]:
     import imageio_ffmpeg
 
     gen = imageio_ffmpeg.read_frames(str(path))
-    w, h = next(gen)["size"]
+    with warnings.catch_warnings():  # starts ffmpeg (fork + exec at once: safe)
+        warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
+        w, h = next(gen)["size"]
     return [np.frombuffer(buf, np.uint8).reshape(h, w, 3).copy() for buf in gen]
 
 
