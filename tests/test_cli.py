@@ -124,6 +124,7 @@ BAD = [  # (argv, text the one line must hold)
     (["tilt", "--backend", "osqp"], "--backend 'osqp'"),
     (["tilt", "--no-such-option"], "--no-such-option"),
     (["tilt", "--out", "results.txt"], "--out 'results.txt'"),
+    (["tilt", "--video", "tilt.avi"], "--video 'tilt.avi'"),
     (["baseline", "--settle-steps", "many"], "--settle-steps"),
     (["fit", "--cup-coords", "body"], "--cup-coords 'body'"),
     (["fit", "--dataset", "no/such/file.json"], "no/such/file.json"),
@@ -177,7 +178,7 @@ class _FakeTilt:
 def test_tilt_exits_1_when_it_misses_the_goal(final, seal_lost, code, monkeypatch, capsys):
     from cupjax.cli import tilt
 
-    monkeypatch.setattr(tilt, "run_tilt", lambda cfg, progress: _FakeTilt(final, seal_lost))
+    monkeypatch.setattr(tilt, "run_tilt", lambda cfg, progress, **hooks: _FakeTilt(final, seal_lost))
     assert cli.main(["tilt"]) == code
     text = capsys.readouterr().out
     assert ("NOT within" in text) == (code == 1)
@@ -192,7 +193,7 @@ def test_out_directory_and_out_json_file(monkeypatch, tmp_path, capsys):
         Path(path).write_bytes(b"\x89PNG")
         return Path(path)
 
-    monkeypatch.setattr(tilt, "run_tilt", lambda cfg, progress: _FakeTilt(59.9))
+    monkeypatch.setattr(tilt, "run_tilt", lambda cfg, progress, **hooks: _FakeTilt(59.9))
     monkeypatch.setattr(tilt, "plot_tilt", fake_plot)
     assert cli.main(["tilt", "--out", str(tmp_path / "res")]) == 0
     s = json.loads((tmp_path / "res" / "tilt.json").read_text())

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -36,13 +35,11 @@ def main(
     film = None
     if video is not None:  # checked before the run: nothing is computed for a video that cannot be written
         if video.suffix.lower() != ".mp4":
-            print(f"cupjax tilt: --video must name an .mp4 file, got {str(video)!r}", file=sys.stderr)
-            return 2
+            raise O.UsageError(f"--video {str(video)!r}: expected an .mp4 file path")
         try:
             check_video_support()
         except VideoUnavailable as e:
-            print(f"cupjax tilt: --video: {e}", file=sys.stderr)
-            return 2
+            raise O.UsageError(f"--video {str(video)!r}: {e}") from None
         film = TiltVideo(video)
     res = run_tilt(cfg, progress=not json_out, on_cycle=film)
     s = res.summary()
