@@ -22,7 +22,6 @@ the persistent compilation cache).
 import numpy as np
 
 import cupjax
-from cupjax.experiments.config import make_task
 from cupjax.experiments.rollout import default_cup_model
 from cupjax.experiments.sweep import grid_table
 
@@ -31,7 +30,7 @@ cupjax.configure()
 GOAL_DEG = 5.0
 base = cupjax.main_job_scenario("wood", physics_dt=0.002, sensor_dt=0.002, robot_dt=0.004)
 plan = cupjax.TiltPlan.make(goal_deg=GOAL_DEG, rate_deg=1.0)
-params = cupjax.ControllerParams.make(make_task(base), default_cup_model(), plan, backend="interior")
+params = cupjax.ControllerParams.make(cupjax.make_task(base), default_cup_model(), plan, backend="interior")
 episode = cupjax.make_episode(base, params=params, settle_steps=2)
 
 # 3 table offsets × 2 pads (SI: m), everything else nominal, one sensor-noise seed

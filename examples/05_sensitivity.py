@@ -22,7 +22,6 @@ import jax.numpy as jnp
 import numpy as np
 
 import cupjax
-from cupjax.experiments.config import make_task
 from cupjax.experiments.rollout import default_cup_model
 from cupjax.experiments.sensitivity import outcomes
 
@@ -30,7 +29,7 @@ cupjax.configure()
 
 base = cupjax.main_job_scenario("wood", physics_dt=0.002, sensor_dt=0.002, robot_dt=0.004)
 plan = cupjax.TiltPlan.make(goal_deg=5.0, rate_deg=1.0)
-params = cupjax.ControllerParams.make(make_task(base), default_cup_model(), plan, backend="interior")
+params = cupjax.ControllerParams.make(cupjax.make_task(base), default_cup_model(), plan, backend="interior")
 episode = cupjax.make_episode(base, params=params, settle_steps=2)
 
 # scenario vector (SI): table offset (m), pad (m), mass scale, stiffness scale, friction
