@@ -8,6 +8,7 @@
   — any other shipped entry by name (e.g. ``"plant_cup"``).
 * :func:`repo_root` — the directory holding the ``cupjax`` package (the checkout's root; in an
   installed wheel, ``site-packages``).
+* :func:`shipped_seal_dataset` — the shipped collection with its slips (``<data>/seal_dataset``).
 * :func:`paper_hardware` — the paper's hardware recordings, *beside* the checkout
   (``../shared/data/paper-hardware``): only ever a default of a command-line option that names
   a file, checked for existence by the caller; never read by library code on its own.
@@ -17,7 +18,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["repo_root", "data_dir", "shipped", "shipped_dataset", "paper_hardware"]
+__all__ = ["repo_root", "data_dir", "shipped", "shipped_dataset", "shipped_seal_dataset", "paper_hardware"]
 
 _PACKAGE_DIR = Path(__file__).resolve().parent
 
@@ -42,6 +43,12 @@ def shipped_dataset() -> Path:
     """The cup dataset shipped with cupjax: ``<data>/cup_dataset`` (an orbax ``CupDataset``
     checkpoint collected from the simulated plant; see ``data/README.md``)."""
     return shipped("cup_dataset")
+
+
+def shipped_seal_dataset() -> Path:
+    """The shipped collection that records its slips, ``<data>/seal_dataset``: where the
+    controller identifies its seal while ``data/cup_dataset`` records none (data/README.md)."""
+    return shipped("seal_dataset")
 
 
 def paper_hardware(*parts: str) -> Path:

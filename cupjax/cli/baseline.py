@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from typing import Annotated
 
 import jax.numpy as jnp
@@ -10,6 +11,7 @@ import tyro
 
 from cupjax.cli import options as O
 from cupjax.cli._scenario import Scenario, ScenarioArgs
+from cupjax.cli._validate import check_int_range, check_range
 from cupjax.experiments.baseline import BaselineWeights, plot_open_loop, run_open_loop
 
 SUMMARY = "open-loop baseline: max-margin wrench plan + cup inversion offline, executed without feedback; angle (deg), forces (N), offline (s)"
@@ -25,12 +27,26 @@ def main(
 ) -> int:
     """Plan the whole tilt offline (max-margin wrenches + cup inversion), then execute it on the
     MuJoCo plant with no feedback (the paper's §7.4 open-loop baseline).  Exit code 0 when the
-    true final angle is within 1° of the goal with the seal held, else 1."""
-
+    true final angle is within 1° of the goal with the seal held, else 1 (also when the run
+    stopped before its first step); 2 for a bad option value."""
+    try:
+        scenario.validate()
+        check_int_range("--settle-steps", settle_steps, 0, 10_000, "(control periods)")
+        check_range("--s-cap", s_cap, 0.0, 100.0, "N", lo_open=True)
+        cfg = scenario.config(settle_steps=settle_steps)
+    except ValueError as e:
+        print(f"cupjax baseline: {e}", file=sys.stderr)
+        return 2
     results = O.Results.of(out, "baseline")
-    cfg = scenario.config(settle_steps=settle_steps)
     res = run_open_loop(cfg, progress=not json_out, weights=BaselineWeights(s_cap=jnp.asarray(float(s_cap))))
     s = res.summary()
+    if s.get("final_angle_deg") is None:  # stopped at cycle 0: no angle to judge
+        s["goal_met"] = False
+        if json_out:
+            print(json.dumps(s, indent=2))
+        else:
+            print(f"{cfg.block} block, goal {cfg.goal_deg:.1f}°: stopped before the first step: {s['stop_reason']}")
+        return O.EXIT_FAILED
     code = O.tilt_exit_code(s, cfg.goal_deg)
     ok = s["goal_met"]
     O.save_results(s, results, plot, lambda png: plot_open_loop(res, png))

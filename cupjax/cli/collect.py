@@ -11,11 +11,13 @@ import numpy as np
 import tyro
 
 from cupjax.cli import options as O
+from cupjax.cli._validate import check_int_range, check_range
+from cupjax.io.checkpoint import checkpoint_kind
 from cupjax.io.datasets import save_dataset
 from cupjax.sim.collect import CollectConfig, collect_parallel
 from cupjax.sim.scene import Scenario
 
-SUMMARY = "self-supervised cup dataset collection on the simulated plant; slips detected and discarded"
+SUMMARY = "self-supervised cup dataset collection on the simulated plant; slips detected and recorded apart"
 
 
 def main(
@@ -44,16 +46,33 @@ def main(
 ) -> int:
     """Stick the cup to a calibrated fixed point, command sampled contact-frame displacements,
     record the sensed wrench, detect slips from the neutral-pose wrench before/after each
-    sample (0.35, 0.35, 1.0 N; 0.035, 0.035, 0.02 N·m), re-engage after a slip, discard
-    slipped samples, and save a CupDataset checkpoint (written only when complete)."""
+    sample (0.35, 0.35, 1.0 N; 0.035, 0.035, 0.02 N·m), re-engage after a slip, keep
+    slipped attempts apart (their last wrench before the vacuum dropped: the seal's far side,
+    docs/seal.md), and save a CupDataset checkpoint (written only when complete)."""
 
     outp = Path(out)
     if outp.exists() and not overwrite:
         print(f"cupjax collect: {outp} exists; pass --overwrite to replace it", file=sys.stderr)
         return 2
+    if outp.exists() and checkpoint_kind(outp) != "CupDataset":
+        print(f"cupjax collect: --out {outp} exists and is not a CupDataset checkpoint: refusing to replace it",
+              file=sys.stderr)
+        return 2
     try:
         if block not in ("wood", "metal"):
             raise ValueError(f"--block must be 'wood' or 'metal', got {block!r}")
+        check_int_range("--samples", samples, 1, 10_000_000, "(samples)")
+        check_int_range("--workers", workers, 1, 256, "(processes)")
+        for name, v in (("--neutral-z-mm", neutral_z_mm), ("--z-min-mm", z_min_mm), ("--z-max-mm", z_max_mm)):
+            check_range(name, v, -33.5, 0.0, "mm (a compression of the 33.5 mm cup)", hi_open=True)
+        for name, v in (("--shear-mm", shear_mm), ("--core-shear-mm", core_shear_mm), ("--outer-shear-mm", outer_shear_mm)):
+            check_range(name, v, 0.0, 20.0, "mm")
+        for name, v in (("--bend-deg", bend_deg), ("--core-bend-deg", core_bend_deg), ("--outer-bend-deg", outer_bend_deg)):
+            check_range(name, v, 0.0, 90.0, "deg", hi_open=True)
+        check_range("--torsion-deg", torsion_deg, 0.0, 30.0, "deg")
+        check_range("--core-fraction", core_fraction, 0.0, 1.0, "(fraction)")
+        check_range("--outer-fraction", outer_fraction, 0.0, 1.0, "(fraction)")
+        check_range("--cup-stiffness-scale", cup_stiffness_scale, 0.0, 10.0, "(dimensionless)", lo_open=True)
         sc = (Scenario.wood if block == "wood" else Scenario.metal)(cup_stiffness_scale=cup_stiffness_scale)
         cfg = CollectConfig(samples=samples, seed=seed, neutral_z=neutral_z_mm / 1e3,
                             z_range=(z_min_mm / 1e3, z_max_mm / 1e3), shear=shear_mm / 1e3,
@@ -81,6 +100,6 @@ def main(
         print(_json.dumps(rep, indent=1))
     else:
         print(f"collected {rep['accepted']} samples in {rep['attempts']} attempts: {rep['slipped']} slipped "
-              f"(discarded), {rep['missed']} undetected seal breaks kept, {rep['false_alarms']} false alarms; "
+              f"(recorded apart), {rep['missed']} undetected seal breaks kept, {rep['false_alarms']} false alarms; "
               f"{rep['sim_time_s']:.0f} s simulated in {rep['wall_s']:.0f} s; saved {outp}")
     return 0

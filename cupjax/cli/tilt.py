@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -28,10 +29,15 @@ def main(
     json_out: O.JsonFlag = False,
 ) -> int:
     """Tilt a block about its bottom edge with the suction cup, in closed loop, on the MuJoCo plant.
-    Exit code 0 when the true final angle is within 1° of the goal with the seal held, else 1."""
-
+    Exit code 0 when the true final angle is within 1° of the goal with the seal held, else 1
+    (also when the run stopped before its first step); 2 for a bad option value."""
+    try:
+        scenario.validate()
+        cfg = scenario.config(estimator=estimator, backend=backend, finger=finger, cup_coords=cup_coords)
+    except ValueError as e:
+        print(f"cupjax tilt: {e}", file=sys.stderr)
+        return 2
     results = O.Results.of(out, "tilt")
-    cfg = scenario.config(estimator=estimator, backend=backend, finger=finger, cup_coords=cup_coords)
     film = None
     if video is not None:  # checked before the run: nothing is computed for a video that cannot be written
         if video.suffix.lower() != ".mp4":
@@ -41,11 +47,23 @@ def main(
         except VideoUnavailable as e:
             raise O.UsageError(f"--video {str(video)!r}: {e}") from None
         film = TiltVideo(video)
-    res = run_tilt(cfg, progress=not json_out, on_cycle=film)
+    try:
+        res = run_tilt(cfg, progress=not json_out, on_cycle=film)
+    except (ValueError, FileNotFoundError) as e:  # a bad option (e.g. --dataset, --seal-data): one line, exit 2
+        print(f"cupjax tilt: {e}", file=sys.stderr)
+        return 2
+    finally:
+        made = film.close() if film is not None else None
     s = res.summary()
-    if film is not None:
-        made = film.close()
+    if made is not None:
         s["video"], s["video_frames"], s["poster"] = str(made["video"]), made["frames"], str(made["poster"])
+    if s.get("final_angle_deg") is None:  # stopped at cycle 0: no angle to judge
+        s["goal_met"] = False
+        if json_out:
+            print(json.dumps(s, indent=2))
+        else:
+            print(f"{cfg.block} block, goal {cfg.goal_deg:.1f}°: stopped before the first step: {s['stop_reason']}")
+        return O.EXIT_FAILED
     code = O.tilt_exit_code(s, cfg.goal_deg)
     ok = s["goal_met"]
     O.save_results(s, results, plot, lambda png: plot_tilt(res, png))
@@ -65,6 +83,8 @@ def main(
         more = (f", across the edge {h[2]:+.2f} mm" if len(h) > 2 else "") + (f", compliance {h[3]:+.3f} mm/N" if len(h) > 3 else "")
         print(f"  height observer             table {h[0]:+.2f} mm, contact offset {h[1]:+.2f} mm{more} (estimated)")
     print(f"  step time median / p99      {s['step_ms_median']:.3f} / {s['step_ms_p99']:.3f} ms   (compile {s['compile_s']:.1f} s)")
+    if s.get("stop_reason"):
+        print(f"  stopped: {s['stop_reason']}")
     O.print_written(s, results)
     if film is not None:
         print(f"  video: {s['video']} ({s['video_frames']} frames), poster {s['poster']}")

@@ -175,8 +175,12 @@ def save_dataset(ds: CupDataset, path: str | Path, *, overwrite: bool = True) ->
 
     meta = dict(ds.meta)
     meta.setdefault("units", {"X": ["m", "m", "m", "rad", "rad", "rad"], "W": ["N", "N", "N", "N·m", "N·m", "N·m"]})
-    return save_arrays(path, {"X": np.asarray(ds.X), "W": np.asarray(ds.W)}, kind="CupDataset",
-                       meta=meta, overwrite=overwrite)
+    arrays = {"X": np.asarray(ds.X), "W": np.asarray(ds.W)}
+    if ds.slips_recorded:  # orbax cannot store a zero-size array: "none slipped" is the header's
+        meta["slips_recorded"] = True
+        if len(ds.slipped_X):
+            arrays.update(slipped_X=np.asarray(ds.slipped_X), slipped_W=np.asarray(ds.slipped_W))
+    return save_arrays(path, arrays, kind="CupDataset", meta=meta, overwrite=overwrite)
 
 def load_dataset(path: str | Path) -> CupDataset:
     """Load a checkpoint written by :func:`save_dataset`; validates like the constructor.
@@ -187,4 +191,5 @@ def load_dataset(path: str | Path) -> CupDataset:
 
     arrays, meta = load_arrays(path, kind="CupDataset", required=("X", "W"))
     X, W = validate_cup_arrays(arrays["X"], arrays["W"], what=f"CupDataset checkpoint {path}")
-    return CupDataset(X, W, meta)
+    none = np.zeros((0, 6)) if meta.get("slips_recorded") else None  # recorded, none slipped / not recorded
+    return CupDataset(X, W, meta, arrays.get("slipped_X", none), arrays.get("slipped_W", none))
