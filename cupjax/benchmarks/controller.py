@@ -25,6 +25,7 @@ import gzip
 import json
 import os
 import platform
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -48,6 +49,7 @@ from cupjax.core.plan import TiltPlan, tilt_goal
 from cupjax.core.task import box_task
 from cupjax.experiments.config import TiltConfig, make_scenario, make_task
 from cupjax.experiments.reference import ReferenceController
+from cupjax.extras import MissingExtra, require
 from cupjax.io.datasets import load_dataset, read_dataset
 from cupjax.io.results import OUT_HELP, Results
 from cupjax.paths import shipped_dataset
@@ -787,6 +789,12 @@ def main(
 
     results = Results.of(out, "bench")
 
+    if not skip_reference:  # before any timing: the comparison needs the optional CVXOPT
+        try:
+            require("cvxopt", "the numpy + CVXOPT reference")
+        except MissingExtra as e:
+            print(f"cupjax bench: {e} (or pass --skip-reference)", file=sys.stderr)
+            return 2
     if pin_core >= 0:
         _pin(pin_core)
     if cold_compile:

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 from typing import Annotated, Literal
 
 import tyro
 
 from cupjax.cli import options as O
 from cupjax.cli._scenario import Scenario, ScenarioArgs
-from cupjax.experiments.tilt import plot_tilt, run_tilt
+from cupjax.experiments.tilt import TiltVideo, plot_tilt, run_tilt
+from cupjax.sim.render import VideoUnavailable, check_video_support
 
 SUMMARY = "closed-loop block tilt on the simulated plant (paper §7); prints final angle (deg), errors, forces"
 
@@ -23,6 +25,7 @@ def main(
     cup_coords: O.CupCoords = "conjugate",
     out: O.Out = None,
     plot: O.Plot = None,
+    video: Annotated[Path | None, tyro.conf.arg(help="write an MP4 of the plant during the tilt (offscreen MuJoCo rendering, 640 × 480 pixels, one frame per control period: real time) and a poster PNG of its first, middle and last frames beside it (FILE_poster.png); headless machines render with EGL")] = None,
     json_out: O.JsonFlag = False,
 ) -> int:
     """Tilt a block about its bottom edge with the suction cup, in closed loop, on the MuJoCo plant.
@@ -35,12 +38,25 @@ def main(
         print(f"cupjax tilt: {e}", file=sys.stderr)
         return 2
     results = O.Results.of(out, "tilt")
+    film = None
+    if video is not None:  # checked before the run: nothing is computed for a video that cannot be written
+        if video.suffix.lower() != ".mp4":
+            raise O.UsageError(f"--video {str(video)!r}: expected an .mp4 file path")
+        try:
+            check_video_support()
+        except VideoUnavailable as e:
+            raise O.UsageError(f"--video {str(video)!r}: {e}") from None
+        film = TiltVideo(video)
     try:
-        res = run_tilt(cfg, progress=not json_out)
+        res = run_tilt(cfg, progress=not json_out, on_cycle=film)
     except (ValueError, FileNotFoundError) as e:  # a bad option (e.g. --dataset, --seal-data): one line, exit 2
         print(f"cupjax tilt: {e}", file=sys.stderr)
         return 2
+    finally:
+        made = film.close() if film is not None else None
     s = res.summary()
+    if made is not None:
+        s["video"], s["video_frames"], s["poster"] = str(made["video"]), made["frames"], str(made["poster"])
     if s.get("final_angle_deg") is None:  # stopped at cycle 0: no angle to judge
         s["goal_met"] = False
         if json_out:
@@ -70,4 +86,6 @@ def main(
     if s.get("stop_reason"):
         print(f"  stopped: {s['stop_reason']}")
     O.print_written(s, results)
+    if film is not None:
+        print(f"  video: {s['video']} ({s['video_frames']} frames), poster {s['poster']}")
     return code
