@@ -28,7 +28,7 @@ import numpy as np
 from cupjax.spatial import deformation_conjugate_map
 
 __all__ = ["CupDataset", "validate_cup_arrays", "LocalLinearCup", "LocalFit", "GlobalLinearCup",
-           "safe_eigh", "spd_geometric_fit", "smallest_k"]
+           "safe_eigh", "spd_geometric_fit", "smallest_k", "conjugate_solve"]
 
 # plausibility limits for SI data (the paper's cup: |p| ≲ 25 mm, |θ| ≲ 40°, |τ| ≲ 0.5 N·m)
 MAX_TRANSLATION_M = 0.2
@@ -524,7 +524,8 @@ def _safe_norm(v: jnp.ndarray) -> jnp.ndarray:
 @partial(
     jax.tree_util.register_dataclass,
     data_fields=["X", "W", "dist_weight", "x_scale", "unexcited_factor", "Wfit"],
-    meta_fields=["k", "unexcited", "fixed_axes", "excite_tol", "eig_floor", "guard", "clip", "knn", "coords"],
+    meta_fields=["k", "unexcited", "fixed_axes", "excite_tol", "eig_floor", "guard", "clip", "knn", "coords",
+                 "conj_steps"],
 )
 @dataclasses.dataclass(frozen=True)
 class LocalLinearCup:
@@ -551,8 +552,9 @@ class LocalLinearCup:
       ``Γ(X) W`` (:func:`cupjax.spatial.deformation_conjugate_map`), whose Jacobian is the
       symmetric Hessian of the cup's strain energy — so the SPD constraint is exact rather
       than a bias (``docs/cup_model.md`` §Known limitation).  The neighbours are still found
-      by the measured W; the query is mapped with Γ at the neighbourhood's mean X, then
-      re-mapped at the predicted X (``_CONJ_ITERS`` fixed-point sweeps).  K is then ``∂²E/∂X²`` (N/m, N, N·m/rad).
+      by the measured W; the prediction solves ``X' = X̄ + K⁻¹(Γ(X')W' − mean ΓW)`` by
+      ``conj_steps`` safeguarded Newton steps (:func:`conjugate_solve`, differentiated
+      implicitly).  K is then ``∂²E/∂X²`` (N/m, N, N·m/rad).
     * ``eig_floor``: relative eigenvalue floor. ``guard``: query-to-neighbourhood distance
       (in neighbour-spread units) above which ``extrapolated`` is raised. ``clip``: the K⁻¹
       correction is limited to ``clip`` × the neighbours' RMS X spread (scaled coordinates).
@@ -573,6 +575,7 @@ class LocalLinearCup:
     clip: float = 3.0
     knn: str = "blocked"
     coords: str = "physical"
+    conj_steps: int = 5
 
     # -- construction (imperative shell: validation happens here, never under jit) --------
     @classmethod
@@ -688,18 +691,16 @@ class LocalLinearCup:
         xspread = jnp.sqrt(jnp.mean(jnp.sum(Xt * Xt, -1)))
         limit = self.clip * xspread
 
-        def predict(Xlin):
-            Wqf = Wq if self.coords == "physical" else deformation_conjugate_map(Xlin) @ Wq
-            dxh = Kinvh @ ((Wqf - Wfbar) * sx)
+        def finish(dxh):  # the extrapolation clip of the scaled correction
             nrm = _safe_norm(dxh)
             clipped = nrm > limit
             scale = jnp.where(clipped, limit / jnp.where(clipped, nrm, 1.0), 1.0)
             return Xbar + dxh * scale * sx, clipped
 
-        Xq, clipped = predict(Xbar)
-        if self.coords == "conjugate":  # fixed point X' = X̄ + K⁻¹(Γ(X')W' − mean ΓW), a few sweeps
-            for _ in range(_CONJ_ITERS):
-                Xq, clipped = predict(Xq)
+        if self.coords == "physical":
+            Xq, clipped = finish(Kinvh @ ((Wq - Wfbar) * sx))
+        else:  # X' = X̄ + K⁻¹(Γ(X')W' − mean ΓW), solved by Newton (conjugate_solve)
+            Xq, clipped = finish(conjugate_solve(Kinvh, Wq, Wfbar, Xbar, sx, self.conj_steps))
         K = Kh / (sx[:, None] * sx[None, :])
         extrap = (dist > self.guard) | clipped
         return LocalFit(K, Xq, Xbar, Wbar, dist, extrap, clipped, n_un, idx)
@@ -726,7 +727,57 @@ class LocalLinearCup:
 
 
 _QUERY_BLOCK = 64
-_CONJ_ITERS = 6
+
+
+def conjugate_solve(Kinvh, Wq, Wfbar, Xbar, sx, steps: int = 5) -> jnp.ndarray:
+    """The scaled correction ``u`` (6,) of the conjugate-coordinate prediction ``X' = X̄ + sx·u``:
+    the root of ``G(u) = u − K̂⁻¹ (Γ(X̄ + sx·u) W' − mean ΓW)·sx`` (scaled coordinates,
+    ``docs/cup_model.md`` §The conjugate solve).
+
+    Starts from the linearisation at X̄ (``u₀ = K̂⁻¹(Γ(X̄)W' − mean ΓW)·sx``) and takes
+    ``steps`` Newton steps ``u ← u − J⁻¹G(u)``, ``J = ∂G/∂u`` by forward-mode AD (6 × 6);
+    a step that does not reduce ``|G|`` is halved (safeguard).  All steps but the last run
+    without gradient; the last one is taken from the stopped iterate with the live
+    ``G``, so its derivative is the implicit one, ``du = −J⁻¹ ∂G/∂θ dθ``, exact at a
+    converged root (forward and reverse mode; a ``while_loop`` would not be
+    reverse-differentiable).  ``Kinvh`` (6, 6) the scaled compliance, ``Wq`` (6,) the
+    query (N, N·m), ``Wfbar`` (6,) the neighbours' mean ΓW, ``Xbar`` (6,) their mean X
+    (m, rad), ``sx`` (6,) the X scales."""
+    sg = jax.lax.stop_gradient
+
+    def make_G(Kinvh, Wq, Wfbar, Xbar, sx):
+        return lambda u: u - Kinvh @ ((deformation_conjugate_map(Xbar + sx * u) @ Wq - Wfbar) * sx)
+
+    G_live = make_G(Kinvh, Wq, Wfbar, Xbar, sx)
+    G = make_G(*(sg(a) for a in (Kinvh, Wq, Wfbar, Xbar, sx)))
+    u = sg(-G(jnp.zeros(6, Xbar.dtype)))  # u₀: G(0) = −K̂⁻¹(Γ(X̄)W' − mean ΓW)·sx
+    r = G(u)
+
+    def newton(u, r):
+        J = jax.jacfwd(G)(u)
+        du = jnp.linalg.solve(J, r)
+        du = jnp.where(jnp.all(jnp.isfinite(du)), du, 0.0)
+        rn = G(u - du)
+        ok = jnp.sum(rn * rn) < jnp.sum(r * r)
+        return J, du, jnp.where(ok, 1.0, 0.5), ok, rn
+
+    if steps < 1:
+        return -G_live(jnp.zeros(6, Xbar.dtype))
+    def body(_, ur):
+        u, r = ur
+        _, du, c, ok, rn = newton(u, r)
+        u = u - c * du
+        return u, jnp.where(ok, rn, G(u))
+
+    if steps - 1 <= 8:  # unrolled (no loop kernels); a long reference solve as a loop (no gradient flows here)
+        for i in range(steps - 1):
+            u, r = body(i, (u, r))
+    else:
+        u, r = jax.lax.fori_loop(0, steps - 1, body, (u, r))
+    J, du, c, _, _ = newton(u, r)
+    # the last step with the live G: value u − c J⁻¹G(u), derivative −c J⁻¹ ∂G/∂θ (J, c stopped)
+    step = jnp.linalg.solve(J, G_live(u))
+    return u - c * jnp.where(jnp.all(jnp.isfinite(step)), step, 0.0)
 
 
 @jax.jit
