@@ -18,8 +18,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cupjax.cup import CupDataset, LocalLinearCup
-from cupjax.sim import default_dataset_path
+from cupjax.core.cup import LocalLinearCup
+from cupjax.io.datasets import read_dataset
+from cupjax.paths import shipped_dataset
 
 
 def main() -> None:
@@ -28,7 +29,7 @@ def main() -> None:
     ap.add_argument("--reference-steps", type=int, default=100)
     ap.add_argument("--perturb", type=float, default=0.05)
     a = ap.parse_args()
-    ds = CupDataset.load(default_dataset_path())
+    ds = read_dataset(shipped_dataset())
     model = LocalLinearCup.fit(ds, k=20, coords="conjugate")
     W = np.asarray(ds.W)
     Wp = W * (1.0 + a.perturb * np.random.default_rng(0).standard_normal(W.shape))

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cupjax.core.linalg import inv3
 from cupjax.core.spatial import deformation_conjugate_map
 
 __all__ = ["CupDataset", "validate_cup_arrays", "LocalLinearCup", "LocalFit", "GlobalLinearCup",
@@ -576,9 +577,9 @@ def conjugate_solve(Kinvh, Wq, Wfbar, Xbar, sx, steps: int = 5) -> jnp.ndarray:
     ``docs/cup_model.md`` §The conjugate solve).
 
     Starts from the linearisation at X̄ (``u₀ = K̂⁻¹(Γ(X̄)W' − mean ΓW)·sx``) and takes
-    ``steps`` Newton steps ``u ← u − J⁻¹G(u)``, ``J = ∂G/∂u`` by forward-mode AD (6 × 6);
+    ``steps`` Newton steps ``u ← u − J⁻¹G(u)`` (``J = ∂G/∂u``: forward-mode AD and a 3 × 3 Woodbury solve);
     a step that does not reduce ``|G|`` is halved (safeguard).  All steps but the last run
-    without gradient; the last one is taken from the stopped iterate with the live
+    without gradient; the last one is a full step taken from the stopped iterate with the live
     ``G``, so its derivative is the implicit one, ``du = −J⁻¹ ∂G/∂θ dθ``, exact at a
     converged root (forward and reverse mode; a ``while_loop`` would not be
     reverse-differentiable).  ``Kinvh`` (6, 6) the scaled compliance, ``Wq`` (6,) the
@@ -594,16 +595,28 @@ def conjugate_solve(Kinvh, Wq, Wfbar, Xbar, sx, steps: int = 5) -> jnp.ndarray:
     u = sg(-G(jnp.zeros(6, Xbar.dtype)))  # u₀: G(0) = −K̂⁻¹(Γ(X̄)W' − mean ΓW)·sx
     r = G(u)
 
+    # J = ∂G/∂u = I − C D: Γ(X)W's force rows do not depend on X, so only its moment rows
+    # D (3, 6) = sx₃ ∂(J_lᵀ(τ − p×f))/∂X sx (forward-mode AD) enter, through C = K̂⁻¹[:, 3:] (6, 3);
+    # J⁻¹ r = r + C (I₃ − D C)⁻¹ D r (Woodbury: a 3 × 3 inverse by its adjugate, no LU)
+    Kc = sg(Kinvh)[:, 3:]
+    sxs, Xbs, Wqs = sg(sx), sg(Xbar), sg(Wq)
+
+    def jac_solve(u):
+        D = jax.jacfwd(lambda v: (deformation_conjugate_map(Xbs + sxs * v) @ Wqs)[3:] * sxs[3:])(u)
+        Minv = inv3(jnp.eye(3, dtype=u.dtype) - D @ Kc)
+        return lambda r: r + Kc @ (Minv @ (D @ r))
+
     def newton(u, r):
-        J = jax.jacfwd(G)(u)
-        du = jnp.linalg.solve(J, r)
+        solve = jac_solve(u)
+        du = solve(r)
         du = jnp.where(jnp.all(jnp.isfinite(du)), du, 0.0)
         rn = G(u - du)
         ok = jnp.sum(rn * rn) < jnp.sum(r * r)
-        return J, du, jnp.where(ok, 1.0, 0.5), ok, rn
+        return solve, du, jnp.where(ok, 1.0, 0.5), ok, rn
 
     if steps < 1:
         return -G_live(jnp.zeros(6, Xbar.dtype))
+
     def body(_, ur):
         u, r = ur
         _, du, c, ok, rn = newton(u, r)
@@ -615,10 +628,10 @@ def conjugate_solve(Kinvh, Wq, Wfbar, Xbar, sx, steps: int = 5) -> jnp.ndarray:
             u, r = body(i, (u, r))
     else:
         u, r = jax.lax.fori_loop(0, steps - 1, body, (u, r))
-    J, du, c, _, _ = newton(u, r)
-    # the last step with the live G: value u − c J⁻¹G(u), derivative −c J⁻¹ ∂G/∂θ (J, c stopped)
-    step = jnp.linalg.solve(J, G_live(u))
-    return u - c * jnp.where(jnp.all(jnp.isfinite(step)), step, 0.0)
+    # the last step, a full one from the stopped iterate with the live G: value u − J⁻¹G(u),
+    # derivative −J⁻¹ ∂G/∂θ (J stopped); no safeguard (at a root it would halve the derivative)
+    step = jac_solve(u)(G_live(u))
+    return u - jnp.where(jnp.all(jnp.isfinite(step)), step, 0.0)
 
 
 @jax.jit

@@ -15,7 +15,22 @@ import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 
-__all__ = ["row_normalise", "lower_solve", "cholesky_solve_factor", "inv_lower", "pivoted_basis", "UNROLL_MAX"]
+__all__ = ["row_normalise", "lower_solve", "cholesky_solve_factor", "inv_lower", "inv3", "pivoted_basis", "UNROLL_MAX"]
+
+
+def inv3(M: ArrayLike) -> jnp.ndarray:
+    """Inverse of a 3×3 matrix (…, 3, 3) by its adjugate: the columns of ``M⁻¹`` are the cross
+    products of ``M``'s rows, ``(r₁×r₂, r₂×r₀, r₀×r₁) / det M`` (elementwise: one fused kernel)."""
+    M = jnp.asarray(M)
+    r = [M[..., i, :] for i in range(3)]
+
+    def cross(a, b):
+        return jnp.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                          a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], -1)
+
+    C = jnp.stack([cross(r[1], r[2]), cross(r[2], r[0]), cross(r[0], r[1])], -1)
+    det = r[0][..., 0] * C[..., 0, 0] + r[0][..., 1] * C[..., 1, 0] + r[0][..., 2] * C[..., 2, 0]
+    return C / det[..., None, None]
 
 
 def row_normalise(A: ArrayLike, *rhs) -> tuple[jnp.ndarray, ...]:

@@ -19,6 +19,7 @@ from jax.typing import ArrayLike
 from cupjax.core import estimate as _estimate
 from cupjax.core import spatial as sp
 from cupjax.core import system as S
+from cupjax.core.linalg import inv3 as _inv3
 from cupjax.core.spatial import Pose
 from cupjax.core.task import Task
 
@@ -140,15 +141,6 @@ def _spd_solve(M, Y):
     L = jax.lax.linalg.cholesky(M, symmetrize_input=False)
     Z = jax.lax.linalg.triangular_solve(L, Y, left_side=True, lower=True)
     return jax.lax.linalg.triangular_solve(L, Z, left_side=True, lower=True, transpose_a=True)
-
-
-def _inv3(M):
-    """Inverse of a 3×3 matrix by its adjugate: the columns of ``M⁻¹`` are the cross
-    products of ``M``'s rows, ``(r₁×r₂, r₂×r₀, r₀×r₁) / det M`` (elementwise: one fused kernel)."""
-    r0, r1, r2 = M[..., 0, :], M[..., 1, :], M[..., 2, :]
-    C = jnp.stack([sp.cross(r1, r2), sp.cross(r2, r0), sp.cross(r0, r1)], -1)
-    det = r0[..., 0] * C[..., 0, 0] + r0[..., 1] * C[..., 1, 0] + r0[..., 2] * C[..., 2, 0]
-    return C / det[..., None, None]
 
 
 def _axial_force(W) -> jnp.ndarray:
