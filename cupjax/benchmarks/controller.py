@@ -46,7 +46,7 @@ from cupjax.core.controller import ControllerParams
 from cupjax.core.cup import CupDataset, LocalLinearCup, smallest_k
 from cupjax.core.plan import TiltPlan, tilt_goal
 from cupjax.core.task import box_task
-from cupjax.experiments.config import TiltConfig, make_scenario, make_task
+from cupjax.experiments.config import TiltConfig, controller_seal, height_prior_si, make_scenario, make_task
 from cupjax.experiments.reference import ReferenceController
 from cupjax.io.datasets import load_dataset, read_paper_json
 from cupjax.paths import paper_hardware, shipped_dataset
@@ -112,39 +112,64 @@ def _task_from(d: dict):
                     gripper_length=float(d["task_gripper_length"]), table_z=0.0, mu=float(d["task_mu"]))
 
 
-def make_params(inputs: dict, backend: Any = "boxosqp"):
-    """ControllerParams from an inputs dict (task numbers, plan, dataset, k) and a backend.
+MAIN = TiltConfig()  # the main job's configuration (`cupjax tilt` with its defaults): the bench's default
 
-    The controller's height correction is ``inputs["init_height"]`` (default ``"observe"``, the
-    controller's default: the height observer only updates the *next* state, and the numpy +
+
+def split_spec(name: str) -> tuple[str, str]:
+    """``"BACKEND[@COORDS]"`` → (backend spec, cup coordinates); COORDS defaults to the main job's
+    (``TiltConfig().cup_coords``).  ValueError naming the option otherwise."""
+    b, _, c = str(name).partition("@")
+    c = c or MAIN.cup_coords
+    if c not in ("physical", "conjugate"):
+        raise ValueError(f"--backend {name!r}: cup coordinates after '@' must be 'physical' or 'conjugate', got {c!r}")
+    return b, c
+
+
+def default_backends() -> tuple[str, ...]:
+    """The main job's controller first (its QP backend and cup coordinates), then the other
+    QP backend, then the interior point in the other cup coordinates."""
+    other_b = "interior" if MAIN.backend == "boxosqp" else "boxosqp"
+    other_c = "physical" if MAIN.cup_coords == "conjugate" else "conjugate"
+    return (MAIN.backend, other_b, f"interior@{other_c}")
+
+
+def make_params(inputs: dict, backend: Any = MAIN.backend, coords: str | None = None):
+    """ControllerParams of the main job's configuration (``TiltConfig()``: estimator, cup
+    coordinates, height observer and its prior) from an inputs dict (task numbers, plan,
+    dataset, k), with QP ``backend`` and cup ``coords`` (default: ``inputs["cup_coords"]``, else
+    the main job's).
+
+    The controller's height correction is ``inputs["init_height"]`` (default the main job's,
+    ``"observe"``: the height observer only updates the *next* state, and the numpy +
     CVXOPT reference reads the table height and C' it has set from the replayed state, so the
     commands compare like with like in every mode)."""
-
-    cup = LocalLinearCup.fit(CupDataset(inputs["ds_X"], inputs["ds_W"]), k=int(inputs["k"]))
+    coords = str(inputs.get("cup_coords", MAIN.cup_coords)) if coords is None else coords
+    cup = LocalLinearCup.fit(CupDataset(inputs["ds_X"], inputs["ds_W"]), k=int(inputs["k"]), coords=coords)
     plan = TiltPlan.make(goal_deg=float(inputs["goal_deg"]), rate_deg=float(inputs["rate_deg"]))
-    kw = {}
+    kw = {"height_prior": height_prior_si(MAIN.height_prior_mm)}
     names = np.asarray(inputs.get("state_names", [])).tolist()
     if ".height" in names:  # a recording made with the two-unknown height observer replays with it
         nb = int(np.shape(inputs[f"state_{names.index('.height')}"])[-1])
-        if nb == 2:
-            kw["height_prior"] = (2e-3, 4e-3)
-    return ControllerParams.make(_task_from(inputs), cup, plan, backend=backend,
-                                 init_height=str(inputs.get("init_height", "observe")), **kw)
+        kw["height_prior"] = kw["height_prior"][:nb]
+    return ControllerParams.make(_task_from(inputs), cup, plan, backend=backend, estimator=MAIN.estimator,
+                                 init_height=str(inputs.get("init_height", MAIN.init_height)), **kw)
 
 
 def record_inputs(n_steps: int, n_samples: int, k: int, jitter: float = 0.02, progress: bool = True) -> dict:
-    """Drive the MuJoCo plant in closed loop with the jitted step (BoxOSQP) for ``n_steps``
-    cycles; record every (state, observation) pair the step saw.  Needs MuJoCo."""
+    """Drive the main job's plant (``TiltConfig()``: the wooden cube) in closed loop with the main
+    job's jitted step (its backend, cup coordinates and height observer) for ``n_steps`` cycles;
+    record every (state, observation) pair the step saw.  Deterministic (the plant's sensor
+    noise is seeded).  Needs MuJoCo."""
 
 
     X, W, meta = choose_dataset(n_samples, jitter)
-    sc = make_scenario(TiltConfig(block="wood"))
-    task = make_task(sc)
+    sc = make_scenario(MAIN)
+    task = make_task(sc, controller_seal(MAIN))
     inputs = {
         "task_mass": float(task.mass), "task_half_sizes": np.asarray(task.half_sizes),
         "task_cup_position": np.asarray(task.oc_p), "task_gripper_length": float(task.gripper_length),
-        "task_mu": float(task.mu), "goal_deg": 60.0, "rate_deg": 1.0, "k": int(k), "ds_X": X, "ds_W": W,
-        "dataset_meta": json.dumps(meta),
+        "task_mu": float(task.mu), "goal_deg": float(MAIN.goal_deg), "rate_deg": float(MAIN.rate_deg), "k": int(k),
+        "ds_X": X, "ds_W": W, "dataset_meta": json.dumps(meta), "cup_coords": MAIN.cup_coords,
     }
     params = make_params(inputs)
     plant = MujocoPlant(sc)
@@ -380,7 +405,7 @@ def machine_info() -> dict:
             "async_dispatch": bool(jax.config.read("jax_cpu_enable_async_dispatch"))}
 
 
-def _pin(core: int) -> None:
+def pin_process(core: int) -> None:
     """Pin the process (every existing thread; later threads inherit) to one CPU core."""
     for tid in os.listdir("/proc/self/task"):
         try:
@@ -567,13 +592,15 @@ def _cost(compiled) -> dict:
     return res
 
 
-def run_bench(inputs: dict, *, n_steps: int = 1000, backends=("interior", "boxosqp"), levers=(),
+def run_bench(inputs: dict, *, n_steps: int = 1000, backends=None, levers=(),
               batches=(1, 64, 1024), skip_reference: bool = False, components: bool = True,
-              progress: bool = True, ref_steps: int | None = None, cmd_tol: float = 1e-4,
+              progress: bool = True, ref_steps: int | None = None, cmd_tol: float = 1e-6,
               batch_backends=None, kernels: bool = True, components_batch: tuple[int, ...] = ()) -> dict:
     """All measurements on one set of inputs; returns the JSON-able result dict.
 
+    backends: ``"BACKEND[@COORDS]"`` specs (default :func:`default_backends`: the main job's first).
     kernels: also count the XLA CPU kernels per step (:func:`count_kernels`)."""
+    backends = default_backends() if backends is None else tuple(backends)
 
 
     res: dict[str, Any] = {"machine": machine_info(), "loadavg_start": list(os.getloadavg())}
@@ -585,7 +612,8 @@ def run_bench(inputs: dict, *, n_steps: int = 1000, backends=("interior", "boxos
     base = None
     params_by: dict[str, Any] = {}
     for name in list(backends) + list(levers):
-        params = make_params(inputs, backend=Q.parse_backend(name))
+        bname, coords = split_spec(name)
+        params = make_params(inputs, backend=Q.parse_backend(bname), coords=coords)
         params_by[name] = params
         states, obss = unpack(inputs, params)
         base = base or (params, states, obss)
@@ -637,14 +665,19 @@ def run_bench(inputs: dict, *, n_steps: int = 1000, backends=("interior", "boxos
     # ---- the numpy + CVXOPT reference -----------------------------------------------
     if not skip_reference:
 
-        ref = ReferenceController(params)
+        ref = ReferenceController(params)  # the headline's configuration (the main job's by default)
         T = len(states)
         sn = [jax.device_get(s) for s in states]
         on = [jax.device_get(o) for o in obss]
-        ref_cmd = []
-        for s, o in zip(sn, on):
-            c, _ = ref.step(s, o)
-            ref_cmd.append(np.concatenate([c["p"], c["q"]]))
+
+        def ref_commands(r):
+            return [np.concatenate([c["p"], c["q"]]) for c, _ in (r.step(s, o) for s, o in zip(sn, on))]
+
+        ref_cmd = {split_spec(first)[1]: ref_commands(ref)}
+        for name in per_backend:  # a reference of the same cup coordinates for every row
+            c_ = split_spec(name)[1]
+            if c_ not in ref_cmd:
+                ref_cmd[c_] = ref_commands(ReferenceController(params_by[name]))
         n_ref = int(ref_steps or n_steps)
         timings: dict = {}
         ms = np.empty(n_ref)
@@ -665,7 +698,7 @@ def run_bench(inputs: dict, *, n_steps: int = 1000, backends=("interior", "boxos
         res["speedup"] = rst["median_ms"] / res["step_ms_median"]
         res["specialized_speedup"] = rst["median_ms"] / res["specialized_ms_median"]
         for name in per_backend:
-            d = np.max([np.max(np.abs(a - b)) for a, b in zip(commands[name], ref_cmd)])
+            d = np.max([np.max(np.abs(a - b)) for a, b in zip(commands[name], ref_cmd[split_spec(name)[1]])])
             per_backend[name]["max_command_diff_vs_reference"] = float(d)
             per_backend[name]["speedup_vs_reference"] = rst["median_ms"] / per_backend[name]["median_ms"]
         res["max_command_diff"] = per_backend[first]["max_command_diff_vs_reference"]
@@ -683,7 +716,8 @@ def run_bench(inputs: dict, *, n_steps: int = 1000, backends=("interior", "boxos
     batched: dict[str, dict] = {}
     vstep = jax.jit(jax.vmap(C.step, in_axes=(None, 0, 0)))
     for name in (batch_backends if batch_backends is not None else backends):
-        pb = params_by.get(name) or make_params(inputs, backend=Q.parse_backend(name))
+        pb = params_by.get(name) or make_params(inputs, backend=Q.parse_backend(split_spec(name)[0]),
+                                                coords=split_spec(name)[1])
         batched[name] = {}
         for B in batches:
             st, ob = stack_batch(states, obss, int(B))
@@ -763,7 +797,7 @@ def main(
     n_samples: Annotated[int, tyro.conf.arg(help="cup dataset size (samples)")] = 10_000,
     k: Annotated[int, tyro.conf.arg(help="neighbours of the local cup model")] = 20,
     jitter: Annotated[float, tyro.conf.arg(help="synthetic dataset: Gaussian jitter (fraction of each column's std)")] = 0.02,
-    backend: Annotated[tuple[str, ...], tyro.conf.arg(help="QP backends timed for the full step (first = headline): interior (early exit), interior:ITERS (early exit, at most ITERS), interior-scan:ITERS (fixed count), boxosqp, boxosqp:TOL")] = ("interior", "boxosqp"),
+    backend: Annotated[tuple[str, ...] | None, tyro.conf.arg(help="controllers timed for the full step, BACKEND[@COORDS] (first = headline; default: the main job's, i.e. `cupjax tilt`'s TiltConfig() backend and cup coordinates, then the other backend, then the interior point in the other coordinates): BACKEND interior (early exit), interior:ITERS, interior-scan:ITERS, boxosqp, boxosqp:TOL; COORDS physical | conjugate")] = None,
     lever: Annotated[tuple[str, ...], tyro.conf.arg(help="extra backend variants to time (same syntax), e.g. interior:12")] = (),
     batch: Annotated[tuple[int, ...], tyro.conf.arg(help="vmap batch sizes (independent steps per call); on a GPU add 16384")] = (1, 64, 1024),
     batch_backend: Annotated[tuple[str, ...] | None, tyro.conf.arg(help="QP backends for the vmap runs (default: --backend)")] = None,
@@ -774,7 +808,7 @@ def main(
     save_inputs_to: Annotated[Path | None, tyro.conf.arg(name="save-inputs", help="write the recorded inputs (npz) here")] = None,
     pin_core: Annotated[int, tyro.conf.arg(help="pin the process (every thread) to this CPU core (default 0: the targets are for one core, and on these VMs cross-core wake-ups cost more than the second core gives; −1: no pinning)")] = 0,
     cold_compile: Annotated[bool, tyro.conf.arg(help="disable the persistent compilation cache so compile times are cold")] = True,
-    init_height: Annotated[str, tyro.conf.arg(help="the controller's height correction: observe (default, as the controller) | off | table | pad; the numpy+CVXOPT reference reads the table height (m) and contact point (m) from the replayed state, so the 1e-4 command check holds in every mode")] = "observe",
+    init_height: Annotated[str, tyro.conf.arg(help="the controller's height correction: observe (default, the main job's) | off | table | pad; the numpy+CVXOPT reference reads the table height (m) and contact point (m) from the replayed state, so the 1e-6 command check holds in every mode")] = MAIN.init_height,
     count_kernels_: Annotated[bool, tyro.conf.arg(name="count-kernels", help="count the XLA CPU kernels (thunks) per step from a profiler trace of 20 steps, and the step's argument / result buffers (counts, not times)")] = True,
     components_batch: Annotated[tuple[int, ...], tyro.conf.arg(help="also time each component as jit(vmap(component)) at these batch sizes (independent steps per call; ms per call): where a GPU spends its time")] = (),
     out: Annotated[Path | None, tyro.conf.arg(help="also write the JSON result to this file")] = None,
@@ -783,7 +817,7 @@ def main(
     """Benchmark the estimation–control step (times in ms, throughput in steps/s, memory in bytes)."""
 
     if pin_core >= 0:
-        _pin(pin_core)
+        pin_process(pin_core)
     if cold_compile:
         jax.config.update("jax_enable_compilation_cache", False)
     if inputs is not None:

@@ -8,6 +8,7 @@ from typing import Annotated, Literal
 
 import tyro
 
+from cupjax.benchmarks.controller import pin_process
 from cupjax.cli._scenario import Scenario, ScenarioArgs
 from cupjax.experiments.tilt import plot_tilt, run_tilt
 
@@ -22,9 +23,12 @@ def main(
     cup_coords: Annotated[Literal["physical", "conjugate"], tyro.conf.arg(help="wrench coordinates of the cup model's SPD fit: conjugate (strain-energy Hessian; default, more accurate on simulated data) or physical (the paper's fit on the measured wrench; docs/cup_model.md)")] = "conjugate",
     plot: Annotated[Path | None, tyro.conf.arg(help="write a PNG: tilt true/estimated/planned per step and the cup wrench per axis")] = None,
     json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the summary as JSON")] = False,
+    pin_core: Annotated[int, tyro.conf.arg(help="pin the process (every thread) to this CPU core, as `cupjax bench` does, so step_ms_median is the bench's measure (default 0; -1: no pinning)")] = 0,
 ) -> int:
     """Tilt a block about its bottom edge with the suction cup, in closed loop, on the MuJoCo plant."""
 
+    if pin_core >= 0:
+        pin_process(pin_core)
     cfg = scenario.config(estimator=estimator, backend=backend, finger=finger, cup_coords=cup_coords)
     res = run_tilt(cfg, progress=not json_out)
     s = res.summary()
@@ -47,6 +51,7 @@ def main(
         more = (f", across the edge {h[2]:+.2f} mm" if len(h) > 2 else "") + (f", compliance {h[3]:+.3f} mm/N" if len(h) > 3 else "")
         print(f"  height observer             table {h[0]:+.2f} mm, contact offset {h[1]:+.2f} mm{more} (estimated)")
     print(f"  step time median / p99      {s['step_ms_median']:.3f} / {s['step_ms_p99']:.3f} ms   (compile {s['compile_s']:.1f} s)")
+    print(f"  host loop overhead          policy {s['host_ms_median']:.3f} ms, cycle compute {s['loop_ms_median']:.3f} ms (medians)")
     if plot is not None:
         print(f"  plot: {s['plot']}")
     return 0

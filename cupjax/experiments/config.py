@@ -217,7 +217,8 @@ class ControllerPolicy:
         self.compile_s = time.perf_counter() - t0
         self._last_wrench = wrench0
         self.infos: list[dict] = []
-        self.step_ms: list[float] = []
+        self.step_ms: list[float] = []  # the jitted step per cycle (ms)
+        self.host_ms: list[float] = []  # the rest of each policy call: observation and host copies (ms)
 
     def _obs(self, robot, wrench, vacuum):
         w = np.zeros(6) if wrench is None else np.asarray(wrench.wrench, float)
@@ -230,20 +231,25 @@ class ControllerPolicy:
                                    np.asarray(bool(valid)), np.asarray(bool(sealed)))
 
     def __call__(self, robot, wrench, vacuum, now):
+        t_call = time.perf_counter()
         if wrench is None:  # no new sample this cycle: the step treats it as invalid
             wrench_use = self._last_wrench
             obs = self._obs(robot, wrench_use, vacuum)._replace(wrench_valid=np.asarray(False))
         else:
             self._last_wrench = wrench
             obs = self._obs(robot, wrench, vacuum)
+        # the step alone, blocked until ready: the measure of `cupjax bench` (step_ms); the rest of
+        # this call (observation, host copies of the command and info) is host_ms
         t0 = time.perf_counter()
-        state, cmd, info = self._step(self.params, self.state, obs)
+        state, cmd, info = jax.block_until_ready(self._step(self.params, self.state, obs))
+        t1 = time.perf_counter()
+        self.step_ms.append((t1 - t0) * 1e3)
         cmd = [np.asarray(x) for x in cmd]
-        self.step_ms.append((time.perf_counter() - t0) * 1e3)
         self.state = state
         rec = {k: np.asarray(v) for k, v in info._asdict().items()}
         rec["mode"] = int(cmd[3])
         rec["cmd_p"], rec["cmd_q"] = cmd[0], cmd[1]
         self.infos.append(rec)
         mode = self._C.MODE_NAMES.get(int(cmd[3]), str(int(cmd[3])))
+        self.host_ms.append((time.perf_counter() - t1 + t0 - t_call) * 1e3)
         return PolicyOutput(pose_p=cmd[0], pose_q=cmd[1], ok=bool(cmd[2]) and mode != "STOP", mode=mode)

@@ -371,6 +371,33 @@ def solve_qp_cvxopt(P, q, A, b, C, lo, hi, x_scale, eq_rank=None, tol=1e-9):
 # the cup model (kNN + Chen–McInroy), numpy port of LocalLinearCup
 
 
+def _conjugate_solve(Kinvh, W, Wfbar, Xbar, sx, tol=1e-13, max_steps=50):
+    """The scaled correction u of the conjugate-coordinate prediction X' = X̄ + sx u: the root of
+    ``G(u) = u − K̂⁻¹(Γ(X̄ + sx u)W − mean ΓW)·sx`` by Newton from the linearisation at X̄, the
+    Jacobian by central differences, a step halved while it does not reduce |G|, iterated until
+    |G| < ``tol`` (scaled units) — independent of ``cupjax.core.cup.conjugate_solve``'s
+    fixed step count and forward-mode Jacobian."""
+    def G(u):
+        return u - Kinvh @ ((_conjugate_force_map(Xbar + sx * u) @ W - Wfbar) * sx)
+
+    u = -G(np.zeros(6))
+    r = G(u)
+    for _ in range(max_steps):
+        if np.max(np.abs(r)) < tol:
+            break
+        h = 1e-6
+        J = np.stack([(G(u + h * e) - G(u - h * e)) / (2 * h) for e in np.eye(6)], 1)
+        du = np.linalg.solve(J, r)
+        for _ in range(30):
+            un = u - du
+            rn = G(un)
+            if rn @ rn < r @ r:
+                break
+            du = 0.5 * du
+        u, r = un, rn
+    return u
+
+
 class _Cup:
     def __init__(self, cup):
         if type(cup).__name__ != "LocalLinearCup":
@@ -386,6 +413,10 @@ class _Cup:
         self.mask[list(cup.fixed_axes)] = 0.0
         self.excite_tol, self.eig_floor = float(cup.excite_tol), float(cup.eig_floor)
         self.guard, self.clip = float(cup.guard), float(cup.clip)
+        self.conjugate = str(cup.coords) == "conjugate"
+        # coords="conjugate": the fit's wrenches are each sample's conjugate force Γ(X)W (recomputed here)
+        self.Wfit = (np.einsum("nij,nj->ni", np.stack([_conjugate_force_map(x) for x in self.X]), self.W)
+                     if self.conjugate else self.W)
 
     def knn(self, W):
         d = self.Wd - W * self.dw
@@ -393,7 +424,7 @@ class _Cup:
         return np.argpartition(d2, self.k - 1)[: self.k]
 
     def fit(self, W, idx):
-        Xk, Wk = self.X[idx], self.W[idx]
+        Xk, Wk = self.X[idx], self.Wfit[idx]
         Xbar, Wbar = Xk.mean(0), Wk.mean(0)
         sx = self.sx
         Xt = (Xk - Xbar) / sx * self.mask
@@ -418,7 +449,10 @@ class _Cup:
         Kh = UP @ ((A * sQ[None, :]) @ A.T) @ UP.T
         Kinvh = UP @ ((B / sQ[None, :]) @ B.T) @ UP.T
         Kh, Kinvh = 0.5 * (Kh + Kh.T), 0.5 * (Kinvh + Kinvh.T)
-        dxh = Kinvh @ ((W - Wbar) * sx)
+        if self.conjugate:
+            dxh = _conjugate_solve(Kinvh, W, Wbar, Xbar, sx)
+        else:
+            dxh = Kinvh @ ((W - Wbar) * sx)
         limit = self.clip * math.sqrt(float(np.mean(np.sum(Xt * Xt, 1))))
         nrm = float(np.linalg.norm(dxh))
         scale = limit / nrm if nrm > limit else 1.0

@@ -55,12 +55,13 @@ class TiltResult:
     cmd_q: np.ndarray  # (T, 4) commanded flange orientations (w-first)
     est_status: np.ndarray
     ctl_status: np.ndarray
-    step_ms: np.ndarray
+    step_ms: np.ndarray  # (T,) the jitted step alone, blocked until ready (ms): `cupjax bench`'s measure
     compile_s: float
     loop: dict
     wall_s: float
     warnings: dict = field(default_factory=dict)
     height: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (T, nβ) observer's (δ, ε[, ξ[, κ]]) (m, m/N)
+    host_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (T,) the policy call minus the step (ms)
 
     def summary(self) -> dict:
         deg = np.degrees
@@ -76,6 +77,10 @@ class TiltResult:
             "steps": int(len(self.true_tilt)),
             "step_ms_median": float(np.median(self.step_ms)),
             "step_ms_p99": float(np.percentile(self.step_ms, 99)),
+            # the host loop's own overhead, apart from the step: the policy's observation and host
+            # copies (host_ms), and the whole cycle's compute (loop_ms: sensors, policy, safety, log)
+            "host_ms_median": float(np.median(self.host_ms)) if len(self.host_ms) else None,
+            "loop_ms_median": (self.loop.get("timing", {}).get("compute", {}) or {}).get("p50_ms"),
             "compile_s": float(self.compile_s),
             "peak_env_normal_force_N": float(np.max(self.env_normal)),
             "peak_cup_force_N": float(np.max(f_cup)),
@@ -161,6 +166,7 @@ def run_tilt(cfg: TiltConfig, progress: bool = False, cup=None) -> TiltResult:
         est_status=get("est_status") if n else np.array([]),
         ctl_status=get("ctl_status") if n else np.array([]),
         step_ms=np.asarray(policy.step_ms),
+        host_ms=np.asarray(policy.host_ms),
         compile_s=policy.compile_s,
         loop=res.summary(),
         wall_s=time.perf_counter() - t_wall,
