@@ -579,8 +579,8 @@ def conjugate_solve(Kinvh, Wq, Wfbar, Xbar, sx, steps: int = 5) -> jnp.ndarray:
     Starts from the linearisation at X̄ (``u₀ = K̂⁻¹(Γ(X̄)W' − mean ΓW)·sx``) and takes
     ``steps`` Newton steps ``u ← u − J⁻¹G(u)`` (``J = ∂G/∂u``: forward-mode AD and a 3 × 3 Woodbury solve);
     a step that does not reduce ``|G|`` is halved (safeguard).  All steps but the last run
-    without gradient; the last one is a full step taken from the stopped iterate with the live
-    ``G``, so its derivative is the implicit one, ``du = −J⁻¹ ∂G/∂θ dθ``, exact at a
+    without gradient; the last one is taken from the stopped iterate with the live
+    ``G``, with the derivative of a full step, so its derivative is the implicit one, ``du = −J⁻¹ ∂G/∂θ dθ``, exact at a
     converged root (forward and reverse mode; a ``while_loop`` would not be
     reverse-differentiable).  ``Kinvh`` (6, 6) the scaled compliance, ``Wq`` (6,) the
     query (N, N·m), ``Wfbar`` (6,) the neighbours' mean ΓW, ``Xbar`` (6,) their mean X
@@ -628,10 +628,12 @@ def conjugate_solve(Kinvh, Wq, Wfbar, Xbar, sx, steps: int = 5) -> jnp.ndarray:
             u, r = body(i, (u, r))
     else:
         u, r = jax.lax.fori_loop(0, steps - 1, body, (u, r))
-    # the last step, a full one from the stopped iterate with the live G: value u − J⁻¹G(u),
-    # derivative −J⁻¹ ∂G/∂θ (J stopped); no safeguard (at a root it would halve the derivative)
+    # the last step from the stopped iterate with the live G: value u − c J⁻¹G(u) (c the safeguard's
+    # 1 or ½), derivative that of the full step, −J⁻¹ ∂G/∂θ (the implicit one; J stopped)
+    _, _, c, _, _ = newton(u, r)
     step = jac_solve(u)(G_live(u))
-    return u - jnp.where(jnp.all(jnp.isfinite(step)), step, 0.0)
+    step = jnp.where(jnp.all(jnp.isfinite(step)), step, 0.0)
+    return u - c * sg(step) - (step - sg(step))
 
 
 @jax.jit
