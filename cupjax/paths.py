@@ -2,6 +2,7 @@
 
 * :func:`repo_root` — the repository checkout this package runs from.
 * :func:`shipped_dataset` — the cup dataset shipped in the repository (``data/cup_dataset``).
+* :func:`shipped_seal_dataset` — the shipped collection with its slips (``data/seal_dataset``).
 * :func:`paper_hardware` — the paper's hardware recordings, *beside* the checkout
   (``../shared/data/paper-hardware``): only ever a default of a command-line option that names
   a file, checked for existence by the caller; never read by library code on its own.
@@ -11,7 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["repo_root", "shipped_dataset", "paper_hardware"]
+__all__ = ["repo_root", "shipped_dataset", "shipped_seal_dataset", "paper_hardware"]
 
 
 def repo_root() -> Path:
@@ -23,6 +24,12 @@ def shipped_dataset() -> Path:
     """The cup dataset shipped with the repository: ``<repo>/data/cup_dataset`` (an orbax
     ``CupDataset`` checkpoint collected from the simulated plant; see ``data/README.md``)."""
     return repo_root() / "data" / "cup_dataset"
+
+
+def shipped_seal_dataset() -> Path:
+    """The shipped collection that records its slips, ``<repo>/data/seal_dataset``: where the
+    controller identifies its seal while ``data/cup_dataset`` records none (data/README.md)."""
+    return repo_root() / "data" / "seal_dataset"
 
 
 def paper_hardware(*parts: str) -> Path:

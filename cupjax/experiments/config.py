@@ -29,17 +29,20 @@ import jax
 import numpy as np
 
 from cupjax.core import controller as C
+from cupjax.core import seal_id
 from cupjax.core.controller import ControllerParams
 from cupjax.core.cup import LocalLinearCup
 from cupjax.core.plan import TiltPlan
+from cupjax.core.seal import PAPER_BOX, BoxSeal, RingSeal
 from cupjax.core.task import box_task
-from cupjax.io.datasets import read_dataset
-from cupjax.paths import shipped_dataset
+from cupjax.io.datasets import load_dataset, read_dataset
+from cupjax.io.seals import identified
+from cupjax.paths import shipped_dataset, shipped_seal_dataset
 from cupjax.sim.scene import Scenario
 from cupjax.types import PolicyOutput
 
 __all__ = ["TiltConfig", "ControllerPolicy", "make_scenario", "make_task", "make_controller", "height_prior_si",
-           "controller_seal", "load_cup_model", "CUP_COORDS_SIMULATED", "CUP_COORDS_HARDWARE"]
+           "controller_seal", "identified_seal", "load_cup_model", "CUP_COORDS_SIMULATED", "CUP_COORDS_HARDWARE"]
 
 CUP_COORDS_SIMULATED = "conjugate"
 CUP_COORDS_HARDWARE = "physical"
@@ -64,10 +67,15 @@ class TiltConfig:
         2–3× more accurate held out, and it is what tilts the metal block within 1°,
         docs/results.md) or "physical" (the paper's fit on the measured W; better on the
         paper's hardware calibration data, docs/cup_model.md).
-    seal: the controller's seal constraints: "box" (the paper's published bounds), "ring"
-        (Dex-Net ring model with the plant cup's identified parameters) or "auto" (box for the
-        wooden cube; ring for the metal block, which only the ring's push-for-shear allowance
-        can tilt: see docs/results.md §Metal block).
+    seal: the controller's seal constraints: "box" (per-axis bounds) or "ring" (Dex-Net ring
+        model), each **identified** from the kept and slipped samples of the seal dataset
+        (``cupjax.core.seal_id``, docs/seal.md; never the plant's seal); "paper" (the paper's
+        published box, ``cupjax.core.seal.PAPER_BOX``); or "auto" (box for the wooden cube; ring
+        for the metal block, which only the ring's push-for-shear allowance can tilt: see
+        docs/results.md, experiment 2).
+    seal_data: the collection (CupDataset checkpoint with a slip record) the seal is identified
+        from; default: the cup dataset if it records its slips, else the shipped
+        ``data/seal_dataset`` (a collection of the same plant with its slips).
     init_height: what the controller does with height errors: "observe" (default: the
         online height observer, ``controller.height_update``: table height, contact offset and
         compliance along the face normal, block offset across the pivot edge), "off" (the paper's method),
@@ -100,6 +108,7 @@ class TiltConfig:
     cup_coords: str = CUP_COORDS_SIMULATED
     plant_contact: str = "sticky"
     seal: str = "auto"
+    seal_data: str | None = None
     init_height: str = "observe"
     height_prior_mm: tuple = (2.0, 4.0, 0.5, 0.5)
 
@@ -129,15 +138,22 @@ def make_scenario(cfg: TiltConfig):
     raise ValueError(f"block must be 'wood' or 'metal', got {cfg.block!r}")
 
 
-def make_task(scenario, seal: str = "box"):
-    """The controller's task: the scenario's *nominal* values only (no errors).
+def make_task(scenario, seal="paper", seal_data: str | Path | None = None, dataset: str | Path | None = None):
+    """The controller's task: the scenario's *nominal* values only (no errors, no plant seal).
 
-    seal: "box" (the paper's bounds, :data:`cupjax.core.seal.PAPER_BOX`) or "ring" (the ring model
-    with the scenario cup's seal parameters, i.e. a seal identified on this cup)."""
-    if seal not in ("box", "ring"):
-        raise ValueError(f"seal must be 'box' or 'ring', got {seal!r}")
+    seal: "paper" (the paper's published bounds, :data:`cupjax.core.seal.PAPER_BOX`), "box" or
+    "ring" (identified from a collection's kept and slipped samples, :func:`identified_seal`
+    with ``seal_data`` / ``dataset``), or a ``BoxSeal`` / ``RingSeal`` to use as given."""
+    if isinstance(seal, (BoxSeal, RingSeal)):
+        model = seal
+    elif seal == "paper":
+        model = PAPER_BOX
+    elif seal in ("box", "ring"):
+        model = identified_seal(seal, seal_data=seal_data, dataset=dataset).seal
+    else:
+        raise ValueError(f"seal must be 'paper', 'box', 'ring' or a BoxSeal/RingSeal, got {seal!r}")
     return box_task(
-        seal=scenario.seal if seal == "ring" else None,
+        seal=model,
         mass=float(scenario.mass),
         half_sizes=tuple(float(x) for x in scenario.half_size),
         cup_position=tuple(float(x) for x in scenario.contact_position),
@@ -163,9 +179,36 @@ def controller_seal(cfg: TiltConfig) -> str:
     """The seal model the controller uses for ``cfg`` ("auto" resolved)."""
     if cfg.seal == "auto":
         return "ring" if cfg.block == "metal" else "box"
-    if cfg.seal not in ("box", "ring"):
-        raise ValueError(f"seal must be 'auto', 'box' or 'ring', got {cfg.seal!r}")
+    if cfg.seal not in ("box", "ring", "paper"):
+        raise ValueError(f"seal must be 'auto', 'box', 'ring' or 'paper', got {cfg.seal!r}")
     return cfg.seal
+
+
+_SEAL_CACHE: dict = {}
+
+
+def identified_seal(model: str, seal_data: str | Path | None = None,
+                    dataset: str | Path | None = None) -> seal_id.IdentifiedSeal:
+    """The controller's seal of family ``model`` ("box" / "ring") identified by
+    :func:`cupjax.core.seal_id.identify` from a collection's kept and slipped samples:
+    ``seal_data`` if given, else the cup ``dataset`` (default: the shipped one) if it records its
+    slips, else the shipped ``data/seal_dataset`` (:func:`cupjax.paths.shipped_seal_dataset`).
+    Read from the collection's stored identifications (:mod:`cupjax.io.seals`, keyed by its
+    arrays and the procedure's settings) when present, and cached per (checkpoint, model) in
+    this process.  FileNotFoundError naming a missing path."""
+    if seal_data is not None:
+        path = Path(seal_data)
+    else:
+        path = Path(dataset) if dataset else shipped_dataset()
+        if not (path.exists() and load_dataset(path).slips_recorded):
+            path = shipped_seal_dataset()
+    if not path.exists():
+        raise FileNotFoundError(f"seal dataset {path} not found; collect one with `cupjax collect --out {path}` "
+                                f"or pass --seal-data")
+    key = (str(path.resolve()), path.stat().st_mtime, model)
+    if key not in _SEAL_CACHE:
+        _SEAL_CACHE[key] = identified(path, load_dataset(path), model)
+    return _SEAL_CACHE[key]
 
 
 def height_prior_si(prior_mm) -> tuple[float, ...]:
@@ -181,7 +224,7 @@ def height_prior_si(prior_mm) -> tuple[float, ...]:
 
 def make_controller(cfg: TiltConfig, scenario, cup=None):
     """ControllerParams for the scenario's nominal task and the configured plan."""
-    task = make_task(scenario, controller_seal(cfg))
+    task = make_task(scenario, controller_seal(cfg), seal_data=cfg.seal_data, dataset=cfg.dataset)
     cup = load_cup_model(cfg.dataset, cfg.k, coords=cfg.cup_coords) if cup is None else cup
     plan = TiltPlan.make(goal_deg=float(cfg.goal_deg), rate_deg=float(cfg.rate_deg))
     return ControllerParams.make(task, cup, plan, estimator=cfg.estimator, finger=cfg.finger, backend=cfg.backend,
@@ -216,6 +259,7 @@ class ControllerPolicy:
         jax.block_until_ready(out)
         self.compile_s = time.perf_counter() - t0
         self._last_wrench = wrench0
+        self._last_vacuum = vacuum0  # a vacuum sensor that stops answering is never "sealed"
         self.infos: list[dict] = []
         self.step_ms: list[float] = []  # the jitted step per cycle (ms)
         self.host_ms: list[float] = []  # the rest of each policy call: observation and host copies (ms)
@@ -223,6 +267,8 @@ class ControllerPolicy:
     def _obs(self, robot, wrench, vacuum):
         w = np.zeros(6) if wrench is None else np.asarray(wrench.wrench, float)
         valid = wrench is not None and not wrench.saturated and wrench.status == 0
+        # without any vacuum sensor the seal is watched by the loop (wrench-only detector,
+        # cupjax.hw.seal_watch); with one, the last sample it gave
         sealed = True if vacuum is None else bool(vacuum.sealed)
         # host numpy with the dtypes of Observation.make (float64 / bool): the jitted step takes
         # them as they are, without the five eager device transfers of jnp.asarray (≈ 1 ms/cycle)
@@ -232,6 +278,9 @@ class ControllerPolicy:
 
     def __call__(self, robot, wrench, vacuum, now):
         t_call = time.perf_counter()
+        if vacuum is None:  # no new vacuum sample: the last one (the loop faults a dead sensor)
+            vacuum = self._last_vacuum
+        self._last_vacuum = vacuum
         if wrench is None:  # no new sample this cycle: the step treats it as invalid
             wrench_use = self._last_wrench
             obs = self._obs(robot, wrench_use, vacuum)._replace(wrench_valid=np.asarray(False))

@@ -68,21 +68,23 @@ class TiltResult:
         err = deg(np.abs(self.est_tilt - self.true_tilt)) if len(self.true_tilt) else np.array([np.nan])
         fails = int(np.sum((self.est_status != 1) | (self.ctl_status != 1)))
         f_cup = np.linalg.norm(self.cup_wrench[:, :3], axis=1) if len(self.cup_wrench) else np.array([np.nan])
+        last = lambda a: float(deg(a[-1])) if len(a) else None  # noqa: E731 - a STOP at cycle 0 leaves none
+        step_ms = self.step_ms if len(self.step_ms) else np.array([np.nan])
         return {
-            "final_angle_deg": float(deg(self.true_tilt[-1])),
-            "estimated_final_angle_deg": float(deg(self.est_tilt[-1])),
+            "final_angle_deg": last(self.true_tilt),
+            "estimated_final_angle_deg": last(self.est_tilt),
             "goal_deg": float(self.config.goal_deg),
             "max_abs_estimation_error_deg": float(np.max(err)),
             "seal_lost": bool(not np.all(self.sealed)),
             "steps": int(len(self.true_tilt)),
-            "step_ms_median": float(np.median(self.step_ms)),
-            "step_ms_p99": float(np.percentile(self.step_ms, 99)),
+            "step_ms_median": float(np.median(step_ms)),
+            "step_ms_p99": float(np.percentile(step_ms, 99)),
             # the host loop's own overhead, apart from the step: the policy's observation and host
             # copies (host_ms), and the whole cycle's compute (loop_ms: sensors, policy, safety, log)
             "host_ms_median": float(np.median(self.host_ms)) if len(self.host_ms) else None,
             "loop_ms_median": (self.loop.get("timing", {}).get("compute", {}) or {}).get("p50_ms"),
             "compile_s": float(self.compile_s),
-            "peak_env_normal_force_N": float(np.max(self.env_normal)),
+            "peak_env_normal_force_N": float(np.max(self.env_normal)) if len(self.env_normal) else None,
             "peak_cup_force_N": float(np.max(f_cup)),
             "qp_failures": fails,
             "final_mode": str(self.loop.get("final_state")),
