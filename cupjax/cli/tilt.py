@@ -9,6 +9,7 @@ from typing import Annotated, Literal
 
 import tyro
 
+from cupjax.benchmarks.controller import pin_process
 from cupjax.cli import options as O
 from cupjax.cli._scenario import Scenario, ScenarioArgs
 from cupjax.experiments.tilt import TiltVideo, plot_tilt, run_tilt
@@ -27,10 +28,13 @@ def main(
     plot: O.Plot = None,
     video: Annotated[Path | None, tyro.conf.arg(help="write an MP4 of the plant during the tilt (offscreen MuJoCo rendering, 640 × 480 pixels, one frame per control period: real time) and a poster PNG of its first, middle and last frames beside it (FILE_poster.png); headless machines render with EGL")] = None,
     json_out: O.JsonFlag = False,
+    pin_core: Annotated[int, tyro.conf.arg(help="pin the process (every thread) to this CPU core, as `cupjax bench` does, so step_ms_median is the bench's measure (default 0; -1: no pinning)")] = 0,
 ) -> int:
     """Tilt a block about its bottom edge with the suction cup, in closed loop, on the MuJoCo plant.
     Exit code 0 when the true final angle is within 1° of the goal with the seal held, else 1
     (also when the run stopped before its first step); 2 for a bad option value."""
+    if pin_core >= 0:
+        pin_process(pin_core)
     try:
         scenario.validate()
         cfg = scenario.config(estimator=estimator, backend=backend, finger=finger, cup_coords=cup_coords)
@@ -83,6 +87,7 @@ def main(
         more = (f", across the edge {h[2]:+.2f} mm" if len(h) > 2 else "") + (f", compliance {h[3]:+.3f} mm/N" if len(h) > 3 else "")
         print(f"  height observer             table {h[0]:+.2f} mm, contact offset {h[1]:+.2f} mm{more} (estimated)")
     print(f"  step time median / p99      {s['step_ms_median']:.3f} / {s['step_ms_p99']:.3f} ms   (compile {s['compile_s']:.1f} s)")
+    print(f"  host loop overhead          policy {s['host_ms_median']:.3f} ms, cycle compute {s['loop_ms_median']:.3f} ms (medians)")
     if s.get("stop_reason"):
         print(f"  stopped: {s['stop_reason']}")
     O.print_written(s, results)
