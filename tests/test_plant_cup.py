@@ -159,11 +159,11 @@ def test_law_switch_and_analytic_dispatch():
 def test_fit_meets_the_knn_reference_on_held_out_real_pairs(fitted, hardware_dir):
     """The shipped law on its held-out real pairs against a kNN local-linear forward
     regression X → W trained on the same training pairs (computed here)."""
-    from cupjax.core.cup import CupDataset
+    from cupjax.io.datasets import read_paper_json
 
     P, meta = fitted
     path = hardware_dir / "calibration" / "cup_calibration.json"
-    ds = CupDataset.from_paper_json(path)
+    ds = read_paper_json(path)
     X, W = np.asarray(ds.X), np.asarray(ds.W)
     tr, te = cf.holdout_split(len(X), meta["holdout"], meta["seed"])
     bias = np.r_[0.0, 0.0, 0.0, meta["recording_torque_bias_Nm"]]
@@ -183,10 +183,10 @@ def test_fit_is_far_better_than_the_analytic_law_on_held_out_real_pairs(fitted, 
     """What the fit does reach: on the held-out real pairs, every axis's error is below the
     analytic law's (which was not fitted) and below a global affine regression X → W
     fitted on the same training pairs."""
-    from cupjax.core.cup import CupDataset
+    from cupjax.io.datasets import read_paper_json
 
     P, meta = fitted
-    ds = CupDataset.from_paper_json(hardware_dir / "calibration" / "cup_calibration.json")
+    ds = read_paper_json(hardware_dir / "calibration" / "cup_calibration.json")
     X, W = np.asarray(ds.X), np.asarray(ds.W)
     tr, te = cf.holdout_split(len(X), meta["holdout"], meta["seed"])
     bias = np.r_[0.0, 0.0, 0.0, meta["recording_torque_bias_Nm"]]

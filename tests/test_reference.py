@@ -114,10 +114,11 @@ def test_run_bench_tiny(inputs):
     json.dumps(res)  # JSON-able
 
 
-def test_cli_inputs_file_without_mujoco_or_cvxopt(inputs, tmp_path):
+def test_cli_inputs_file_without_the_reference_extra(inputs, tmp_path):
+    """`cupjax bench --inputs FILE --skip-reference` runs without cvxopt (the `reference` extra)."""
     path = B.save_inputs(inputs, tmp_path / "inputs.npz")
     out = tmp_path / "res.json"
-    code = ("import sys; sys.modules['mujoco'] = None; sys.modules['cvxopt'] = None\n"
+    code = ("import sys; sys.modules['cvxopt'] = None\n"
             "from cupjax.cli import main\n"
             f"raise SystemExit(main(['bench', '--inputs', {str(path)!r}, '--skip-reference', '--skip-components',"
             f" '--steps', '3', '--backend', 'boxosqp', '--batch', '1', '--no-cold-compile', '--json',"

@@ -2,7 +2,7 @@
 
 ``fit`` fits :mod:`cupjax.sim.cup_fitted` to the (X, W) pairs of a calibration file in the
 paper's JSON format (``cup_calibration.json``: mm, N·mm; read with
-``CupDataset.from_paper_json``, the project's convention), holding a seeded fraction
+``cupjax.io.datasets.read_paper_json``, the project's convention), holding a seeded fraction
 out, and saves the parameters as an orbax checkpoint.  ``eval`` evaluates a plant cup
 (a fitted checkpoint, or ``analytic``) on such a file: per axis fx fy fz tx ty tz the
 relative RMS ``RMS(law − real)/std(real)`` and the Pearson correlation, beside a kNN
