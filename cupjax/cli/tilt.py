@@ -87,7 +87,8 @@ def main(
         more = (f", across the edge {h[2]:+.2f} mm" if len(h) > 2 else "") + (f", compliance {h[3]:+.3f} mm/N" if len(h) > 3 else "")
         print(f"  height observer             table {h[0]:+.2f} mm, contact offset {h[1]:+.2f} mm{more} (estimated)")
     print(f"  step time median / p99      {s['step_ms_median']:.3f} / {s['step_ms_p99']:.3f} ms   (compile {s['compile_s']:.1f} s)")
-    print(f"  host loop overhead          policy {s['host_ms_median']:.3f} ms, cycle compute {s['loop_ms_median']:.3f} ms (medians)")
+    if "host_ms_median" in s and "loop_ms_median" in s:
+        print(f"  host loop overhead          policy {s['host_ms_median']:.3f} ms, cycle compute {s['loop_ms_median']:.3f} ms (medians)")
     if s.get("stop_reason"):
         print(f"  stopped: {s['stop_reason']}")
     O.print_written(s, results)
