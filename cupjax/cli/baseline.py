@@ -40,12 +40,7 @@ def main(
     results = O.Results.of(out, "baseline")
     res = run_open_loop(cfg, progress=not json_out, weights=BaselineWeights(s_cap=jnp.asarray(float(s_cap))))
     s = res.summary()
-    if s.get("final_angle_deg") is None:  # stopped at cycle 0: no angle to judge
-        s["goal_met"] = False
-        if json_out:
-            print(json.dumps(s, indent=2))
-        else:
-            print(f"{cfg.block} block, goal {cfg.goal_deg:.1f}°: stopped before the first step: {s['stop_reason']}")
+    if O.stopped_before_first_step(s, cfg, json_out):
         return O.EXIT_FAILED
     code = O.tilt_exit_code(s, cfg.goal_deg)
     ok = s["goal_met"]

@@ -18,6 +18,7 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -138,6 +139,19 @@ class UsageError(ValueError):
 def within_goal(final_deg: float, goal_deg: float, seal_lost: bool) -> bool:
     """The tilt's goal: true final angle within :data:`GOAL_TOLERANCE_DEG` of the goal, seal held."""
     return bool(abs(float(final_deg) - float(goal_deg)) <= GOAL_TOLERANCE_DEG and not seal_lost)
+
+
+def stopped_before_first_step(summary: dict, cfg, json_out: bool) -> bool:
+    """A tilt-like run that stopped at cycle 0 has no angle to judge: mark its goal unmet and
+    print its summary (JSON) or its stop reason; True when that is the case (exit 1)."""
+    if summary.get("final_angle_deg") is not None:
+        return False
+    summary["goal_met"] = False
+    if json_out:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(f"{cfg.block} block, goal {cfg.goal_deg:.1f}°: stopped before the first step: {summary['stop_reason']}")
+    return True
 
 
 def tilt_exit_code(summary: dict, goal_deg: float) -> int:

@@ -61,12 +61,7 @@ def main(
     s = res.summary()
     if made is not None:
         s["video"], s["video_frames"], s["poster"] = str(made["video"]), made["frames"], str(made["poster"])
-    if s.get("final_angle_deg") is None:  # stopped at cycle 0: no angle to judge
-        s["goal_met"] = False
-        if json_out:
-            print(json.dumps(s, indent=2))
-        else:
-            print(f"{cfg.block} block, goal {cfg.goal_deg:.1f}°: stopped before the first step: {s['stop_reason']}")
+    if O.stopped_before_first_step(s, cfg, json_out):
         return O.EXIT_FAILED
     code = O.tilt_exit_code(s, cfg.goal_deg)
     ok = s["goal_met"]
