@@ -5,6 +5,15 @@
 * :class:`InteriorPointBackend` — a dense Mehrotra primal–dual interior point that stops at
   convergence (or runs a fixed count), implicit or unrolled derivatives.
 
+Scaling.  ADMM's convergence depends on the problem's scaling, an interior point's hardly.
+:class:`BoxOSQPBackend` therefore solves the reduced problem equilibrated: variables
+``z = d ⊙ z'`` with ``d = diag(H)^(-1/2)`` (Jacobi) and every row of ``G diag(d)`` (with its
+bounds) divided by its norm — rows that were normalised in the full space can be short after
+the projection onto the equality null space (norms down to 0.08 on the metal block's control
+QP, where unscaled ADMM stalls at a dual residual of 1e-2 after 4000 iterations and the scaled
+one converges in about 100).  The scale factors carry no derivative: the solution mapped back
+does not depend on them.
+
 Backends are hashable and static under jit; their solver objects are built once, outside jit.
 :func:`parse_backend` is the one place a backend *name* becomes a backend.
 """
@@ -104,20 +113,36 @@ class BoxOSQPBackend:
 
     def run(self, red: Reduced, init: WarmStart | None):
         solver = self.solver()
-        params_obj = (red.H, red.g)
-        params_ineq = (red.lr, red.ur)
+        # ADMM is not invariant to scaling: equilibrate the reduced problem (module doc,
+        # "Scaling"): z = d ⊙ z', rows of G d divided by their norms s
+        d, s = _admm_scaling(red.H, red.G)
+        Gs = red.G * d[None, :] / s[:, None]
+        params_obj = (d[:, None] * red.H * d[None, :], d * red.g)
+        params_ineq = (red.lr / s, red.ur / s)
         if init is None:
-            sol = solver.run(None, params_obj=params_obj, params_eq=red.G, params_ineq=params_ineq)
+            sol = solver.run(None, params_obj=params_obj, params_eq=Gs, params_ineq=params_ineq)
         else:
-            z0 = _project_init(red, init.x)
-            y0 = _scale_duals_in(red, init.y)
-            Gz = red.G @ z0
-            init_params = KKTSolution((z0, jnp.clip(Gz, red.lr, red.ur)), y0,
+            z0 = _project_init(red, init.x) / d
+            y0 = _scale_duals_in(red, init.y) * s
+            Gz = Gs @ z0
+            init_params = KKTSolution((z0, jnp.clip(Gz, *params_ineq)), y0,
                                       (jnp.minimum(y0, 0.0), jnp.maximum(y0, 0.0)))
-            sol = solver.run(init_params, params_obj=params_obj, params_eq=red.G, params_ineq=params_ineq)
-        z = sol.params.primal[0]
-        y = sol.params.dual_eq  # multipliers of l ≤ Gz ≤ u (OSQP sign)
+            sol = solver.run(init_params, params_obj=params_obj, params_eq=Gs, params_ineq=params_ineq)
+        z = d * sol.params.primal[0]
+        y = sol.params.dual_eq / s  # multipliers of l ≤ Gz ≤ u (OSQP sign)
         return z, y, sol.state.status, sol.state.iter_num
+
+
+def _admm_scaling(H, G):
+    """``(d, s)``: the Jacobi variable scaling ``d = diag(H)^(-1/2)`` and the norms ``s`` of
+    the rows of ``G diag(d)``, both without derivative (the solution, mapped back, does not
+    depend on them).  A zero diagonal entry or row keeps scale 1."""
+    h = jax.lax.stop_gradient(jnp.diag(H))
+    d = jnp.where(h > 1e-12 * jnp.max(h), jax.lax.rsqrt(jnp.maximum(h, 1e-300)), 1.0)
+    Gd = jax.lax.stop_gradient(G) * d[None, :]
+    n2 = jnp.sum(Gd * Gd, axis=1)
+    s = jnp.where(n2 > 1e-24, jnp.sqrt(jnp.maximum(n2, 1e-300)), 1.0)
+    return d, s
 
 
 
