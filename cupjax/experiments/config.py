@@ -231,13 +231,14 @@ def height_prior_si(prior_mm) -> tuple[float, ...]:
     return tuple(x * 1e-3 for x in hp)
 
 
-def make_controller(cfg: TiltConfig, scenario, cup=None):
-    """ControllerParams for the scenario's nominal task and the configured plan."""
+def make_controller(cfg: TiltConfig, scenario, cup=None, ctl_weights=None):
+    """ControllerParams for the scenario's nominal task and the configured plan
+    (``ctl_weights``: the control QP's :class:`~cupjax.core.control.ControlWeights`; None: the defaults)."""
     task = make_task(scenario, controller_seal(cfg), seal_data=cfg.seal_data, dataset=cfg.dataset)
     cup = load_cup_model(cfg.dataset, cfg.k, coords=cfg.cup_coords) if cup is None else cup
     plan = TiltPlan.make(goal_deg=float(cfg.goal_deg), rate_deg=float(cfg.rate_deg))
     return ControllerParams.make(task, cup, plan, estimator=cfg.estimator, finger=cfg.finger, backend=cfg.backend,
-                                 init_height=cfg.init_height,
+                                 init_height=cfg.init_height, ctl_weights=ctl_weights,
                                  height_prior=height_prior_si(cfg.height_prior_mm))
 
 

@@ -98,8 +98,11 @@ class TiltResult:
         }
 
 
-def run_tilt(cfg: TiltConfig, progress: bool = False, cup=None, on_cycle=None) -> TiltResult:
+def run_tilt(cfg: TiltConfig, progress: bool = False, cup=None, on_cycle=None, ctl_weights=None) -> TiltResult:
     """Run one closed-loop tilt on the MuJoCo plant through the host loop (simulated clock).
+
+    ``cup``: the controller's cup model (None: loaded from ``cfg.dataset``); ``ctl_weights``: the
+    control QP's :class:`~cupjax.core.control.ControlWeights` (None: the defaults).
 
     ``on_cycle(k, plant)``: called after each loop cycle ``k`` (once the command is sent, before
     the plant advances) and once more (``k = -1``) after the last command has been executed —
@@ -107,7 +110,7 @@ def run_tilt(cfg: TiltConfig, progress: bool = False, cup=None, on_cycle=None) -
 
     t_wall = time.perf_counter()
     sc = make_scenario(cfg)
-    params = make_controller(cfg, sc, cup=cup)
+    params = make_controller(cfg, sc, cup=cup, ctl_weights=ctl_weights)
     plant = MujocoPlant(sc)
     robot0, w0, v0 = plant.robot.read(), plant.ft.read(), plant.vacuum.read()
     policy = ControllerPolicy(params, robot0, w0, v0)
