@@ -67,6 +67,14 @@ class ControlWeights:
     Q_w: (3,) hand-rotation penalty (J/rad²); rot_gain: fraction of the way back to
     the initial hand orientation asked for per step.
     Q_dl_env: environment force change (J/N²); Q_dl_cup: (6,) cup wrench change (J/N², J/(N·m)²).
+    The paper's C_ct "for more stable behavior" (eq. 16); its force weight (1e-2 J/N²) keeps the
+    plan from trading a large cup-force change for the elastic energy its local-linear model
+    predicts: on a cup whose force curve has a knee (the real cup's: ≈ 0.2 N/mm on the plateau
+    beyond 11 mm of compression, ≈ 2–4 N/mm below it, docs/plant.md §3b), a model fitted on
+    the plateau under-predicts the release of one 3 mm step by a factor of ten and the cup pulls
+    where the plan pushes.  The value is the middle (geometric) of the range that tilts every
+    scenario of ``scripts/control_weight_sweep.py`` (docs/estimation_control.md, "The wrench-change
+    weight"); the torque weights are unchanged (1e-4 J per LC_SCALE unit², as the forces were).
     Q_vc: (12,) velocity regularisation (J/m², J/rad²).
     Q_l_env, Q_l_cup: force regularisation (J/N²; (6,) for the cup).
     v_bound: (6,) |v_h| bound per step (m, rad).  f_min: minimum normal force (N).
@@ -79,7 +87,7 @@ class ControlWeights:
     Q_w: jnp.ndarray = field(default_factory=lambda: jnp.full(3, 1e-3))
     rot_gain: jnp.ndarray = field(default_factory=lambda: jnp.asarray(0.2))
     Q_dl_env: jnp.ndarray = field(default_factory=lambda: jnp.asarray(1e-4))
-    Q_dl_cup: jnp.ndarray = field(default_factory=lambda: jnp.array([1e-4, 1e-4, 1e-4, 0.25, 0.25, 0.25]))
+    Q_dl_cup: jnp.ndarray = field(default_factory=lambda: jnp.array([1e-2, 1e-2, 1e-2, 0.25, 0.25, 0.25]))
     Q_vc: jnp.ndarray = field(default_factory=lambda: jnp.array([10.0] * 3 + [1e-3] * 3 + [10.0] * 3 + [1e-3] * 3))
     Q_l_env: jnp.ndarray = field(default_factory=lambda: jnp.asarray(1e-5))
     Q_l_cup: jnp.ndarray = field(default_factory=lambda: jnp.array([1e-5, 1e-5, 1e-5, 0.025, 0.025, 0.025]))
