@@ -1,6 +1,7 @@
 """cupjax.core.qp against CVXOPT; infeasibility; independent validation; jit/vmap/grad."""
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -272,3 +273,22 @@ def test_parse_backend_names():
     for bad in ("osqp", "interior:x", "boxosqp:", "interior-fast:3", ""):
         with pytest.raises(ValueError, match="unknown QP backend"):
             Q.parse_backend(bad)
+
+
+def test_boxosqp_solves_the_metal_blocks_control_qp_with_short_reduced_rows():
+    """The metal block's control QP at its first plan step (saved from a tilt with the cup-force
+    change weight at 1e-2 J/N², tests/data/metal_control_qp.npz): after the projection onto the
+    equality null space one inequality row is short (norm 0.08 against a median of 0.52), and ADMM on the
+    unscaled reduced problem stalled at a dual residual of 1e-2.  The equilibrated BoxOSQP must
+    solve it, agreeing with CVXOPT and with the interior point."""
+    d = np.load(Path(__file__).parent / "data" / "metal_control_qp.npz")
+    data = tuple(d[k] for k in ("P", "q", "A_eq", "b_eq", "C", "l", "u"))
+    qp = Q.QP.make(*data, x_scale=d["x_scale"], eq_rank=int(d["eq_rank"]), sides=str(d["sides"]))
+    red = Q.reduce_qp(qp)
+    rows = np.linalg.norm(np.asarray(red.G), axis=1)
+    assert rows.min() < 0.2 * np.median(rows)  # the case the scaling is for: one row 6× shorter than the median
+    x_ref = cvx_solve(*data)
+    for backend in BACKENDS:
+        sol = Q.solve(qp, backend)
+        assert int(sol.status) == Q.SOLVED, (backend, sol.status, sol.iterations)
+        np.testing.assert_allclose(np.asarray(sol.x) / d["x_scale"], x_ref / d["x_scale"], atol=1e-4)
