@@ -169,9 +169,11 @@ def test_sensor_to_flange_transform_matches_hand_computation(pair):
 
 def test_tare_removes_the_bias_and_refuses_in_contact(pair):
     fake, drv = pair()
+    # the offset is set before the stream starts: a datagram of the default zero wrench still in
+    # flight would otherwise enter the tare's average (the sensor's free-space reading is constant)
+    fake.wrench = np.array([0.8, -0.3, 1.2, 0.01, 0.02, -0.03])  # free-space offset
     fake.start_thread()
     try:
-        fake.wrench = np.array([0.8, -0.3, 1.2, 0.01, 0.02, -0.03])  # free-space offset
         drv.tare(samples=5, timeout=2.0)
         fake.wrench = fake.wrench + np.array([0, 0, 2.0, 0, 0, 0])
         import time
