@@ -71,10 +71,11 @@ class ControlWeights:
     plan from trading a large cup-force change for the elastic energy its local-linear model
     predicts: on a cup whose force curve has a knee (the real cup's: ≈ 0.2 N/mm on the plateau
     beyond 11 mm of compression, ≈ 2–4 N/mm below it, docs/plant.md §3b), a model fitted on
-    the plateau under-predicts the release of one 3 mm step by a factor of ten and the cup pulls
-    where the plan pushes.  The value is the middle (geometric) of the range that tilts every
-    scenario of ``scripts/control_weight_sweep.py`` (docs/estimation_control.md, "The wrench-change
-    weight"); the torque weights are unchanged (1e-4 J per LC_SCALE unit², as the forces were).
+    the plateau under-predicts the release of one 3 mm step more than tenfold and the cup pulls
+    where the plan pushes.  The value is the geometric middle of the range in which the analytic
+    plant's wooden cube and metal block both tilt (``scripts/control_weight_sweep.py``;
+    docs/estimation_control.md, "The wrench-change weight"); the torque weights are 1e-4 J per
+    LC_SCALE unit².
     Q_vc: (12,) velocity regularisation (J/m², J/rad²).
     Q_l_env, Q_l_cup: force regularisation (J/N²; (6,) for the cup).
     v_bound: (6,) |v_h| bound per step (m, rad).  f_min: minimum normal force (N).

@@ -145,8 +145,6 @@ def _admm_scaling(H, G):
     return d, s
 
 
-
-
 @functools.cache
 def _boxosqp_class():
     """BoxOSQP with OSQP's guard on its infeasibility certificates.
