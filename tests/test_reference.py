@@ -107,7 +107,10 @@ def test_run_bench_tiny(inputs):
     assert res["max_command_diff"] <= 1e-4 and res["commands_match"]
     assert not res["recompiled"]
     spec = res["backends"]["boxosqp"]["specialized"]  # controller.specialize: parameters baked in
-    assert spec["max_command_diff_vs_step"] <= 1e-10 and not spec["recompiled"]
+    # BoxOSQP stops on its residuals (tol 1e-8 in normalised units), so the same QP computed in
+    # another order (constants folded) stops at another iterate: 2.3e-10 m apart measured
+    # (the interior point agrees to about 1e-15; tests/test_controller.py checks it to 1e-10)
+    assert spec["max_command_diff_vs_step"] <= 1e-9 and not spec["recompiled"]
     assert res["specialized_ms_median"] > 0 and res["specialized_speedup"] > 0
     assert res["batched"] == {"boxosqp": {}}
     assert res["machine"]["x64"] is True
