@@ -136,12 +136,11 @@ class BoxOSQPBackend:
 def _admm_scaling(H, G):
     """``(d, s)``: the Jacobi variable scaling ``d = diag(H)^(-1/2)`` and the norms ``s`` of
     the rows of ``G diag(d)``, both without derivative (the solution, mapped back, does not
-    depend on them).  A zero diagonal entry or row keeps scale 1."""
+    depend on them).  A zero diagonal entry or row keeps scale 1 (rows: ``linalg.row_normalise``,
+    the same normalisation the full problem gets)."""
     h = jax.lax.stop_gradient(jnp.diag(H))
     d = jnp.where(h > 1e-12 * jnp.max(h), jax.lax.rsqrt(jnp.maximum(h, 1e-300)), 1.0)
-    Gd = jax.lax.stop_gradient(G) * d[None, :]
-    n2 = jnp.sum(Gd * Gd, axis=1)
-    s = jnp.where(n2 > 1e-24, jnp.sqrt(jnp.maximum(n2, 1e-300)), 1.0)
+    s = linalg.row_normalise(jax.lax.stop_gradient(G) * d[None, :])[-1]
     return d, s
 
 
