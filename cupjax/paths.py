@@ -47,6 +47,13 @@ def shipped_dataset() -> Path:
     return shipped("cup_dataset")
 
 
+def shipped_fitted_dataset() -> Path:
+    """The shipped collection from the plant whose cup is fitted to the paper's real cup,
+    ``<data>/fitted_cup_dataset`` (it records its slips; data/README.md): the controller's
+    default cup model and seal data when the plant cup is the fitted one."""
+    return shipped("fitted_cup_dataset")
+
+
 def shipped_seal_dataset() -> Path:
     """The shipped collection that records its slips, ``<data>/seal_dataset``: where the
     controller identifies its seal while ``data/cup_dataset`` records none (data/README.md)."""

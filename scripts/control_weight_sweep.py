@@ -9,7 +9,7 @@ cup (docs/estimation_control.md, "The wrench-change weight").
 with its slip record): the controller's cup model *and* its identified seal on the fitted plant,
 as on hardware.  Without it only the analytic-plant rows run.  Every other setting is
 ``cupjax tilt``'s default, except ``--seal-margin`` (``ControlWeights.seal_margin``, N in the
-seal's scaled space) and ``--init-height`` (``TiltConfig.init_height``) when given.  Prints one markdown table (final angle, estimate, worst estimation
+seal's scaled space; default ``experiments.config.controller_weights``: σ̂ of the identified seal) and ``--init-height`` (``TiltConfig.init_height``) when given.  Prints one markdown table (final angle, estimate, worst estimation
 error, QP failures, how it ended) and writes the rows as JSON with ``--out``.
 """
 
@@ -53,7 +53,8 @@ def main(argv=None) -> int:
     ap.add_argument("--weights", type=_weights, default=DEFAULT_WEIGHTS,
                     help="cup-force change weights to sweep (J/N², comma-separated)")
     ap.add_argument("--seal-margin", type=float, default=None,
-                    help="the control QP's seal margin (N in the seal's scaled space; default ControlWeights')")
+                    help="the control QP's seal margin (N in the seal's scaled space; default: "
+                         "experiments.config.controller_weights, σ̂ of the identified seal)")
     ap.add_argument("--init-height", choices=("observe", "off", "table", "pad"), default=None,
                     help="the controller's height handling (default: cupjax tilt's)")
     ap.add_argument("--only-fitted", action="store_true", help="run the fitted-plant rows only")
@@ -72,29 +73,29 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     from tqdm import tqdm
 
-    from cupjax.core.control import ControlWeights
-    from cupjax.experiments.config import TiltConfig
+    from cupjax.experiments.config import TiltConfig, controller_weights
     from cupjax.experiments.tilt import run_tilt
 
-    base = ControlWeights()
-    if a.seal_margin is not None:
-        base = dataclasses.replace(base, seal_margin=jnp.asarray(a.seal_margin))
     extra = {} if a.init_height is None else dict(init_height=a.init_height)
     jobs = [(name, dict(kw, **extra), q) for name, kw in scenarios(a.fitted_dataset, a.only_fitted) for q in a.weights]
     rows = []
     for name, kw, q in tqdm(jobs, desc="tilts", unit="tilt"):
+        cfg = TiltConfig(**kw)
+        base = controller_weights(cfg)  # the defaults: the seal margin follows the identified seal's σ̂
+        if a.seal_margin is not None:
+            base = dataclasses.replace(base, seal_margin=jnp.asarray(a.seal_margin))
         w = dataclasses.replace(base, Q_dl_cup=base.Q_dl_cup.at[:3].set(jnp.asarray(q)))
-        s = run_tilt(TiltConfig(**kw), ctl_weights=w).summary()
-        rows.append(dict(scenario=name, weight=q, **{k: s[k] for k in (
+        s = run_tilt(cfg, ctl_weights=w).summary()
+        rows.append(dict(scenario=name, weight=q, seal_margin=float(base.seal_margin), **{k: s[k] for k in (
             "final_angle_deg", "estimated_final_angle_deg", "max_abs_estimation_error_deg", "qp_failures",
             "seal_lost", "stop_reason", "steps")}))
-    print(f"seal margin {float(base.seal_margin):g} N; init height {a.init_height or 'default'}")
-    print("| plant, block | Q_dl force (J/N²) | final (°) | estimate (°) | max est. error (°) | QP failures | end |")
-    print("|---|---|---|---|---|---|---|")
+    print(f"init height {a.init_height or 'default'}")
+    print("| plant, block | seal margin (N) | Q_dl force (J/N²) | final (°) | estimate (°) | max est. error (°) | QP failures | end |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         end = ("seal lost" if r["seal_lost"] else f"STOP {r['stop_reason']} at step {r['steps']}"
                if r["stop_reason"] else f"{r['steps']} steps")
-        print(f"| {r['scenario']} | {r['weight']:g} | {r['final_angle_deg']:.2f} | {r['estimated_final_angle_deg']:.2f} "
+        print(f"| {r['scenario']} | {r['seal_margin']:.3g} | {r['weight']:g} | {r['final_angle_deg']:.2f} | {r['estimated_final_angle_deg']:.2f} "
               f"| {r['max_abs_estimation_error_deg']:.2f} | {r['qp_failures']} | {end} |")
     if a.out:
         a.out.write_text(json.dumps(rows, indent=1))

@@ -115,3 +115,41 @@ def test_height_prior_mm_is_checked_in_mm():
         with pytest.raises(ValueError, match="height_prior_mm"):
             make_controller(cfg, make_scenario(cfg), cup=object())
     assert TiltConfig().height_prior_mm == (2.0, 4.0, 0.5, 0.5)
+
+
+def test_the_seal_margin_follows_the_identified_seals_spread():
+    """The control QP's seal margin is SEAL_MARGIN_SIGMAS × σ̂ of the seal the controller
+    identified (the boundary spread the collection's kept and slipped records show), N; the
+    paper's published box has no measured spread and keeps ControlWeights' 1 N."""
+    from cupjax.core.control import ControlWeights
+    from cupjax.experiments.config import SEAL_MARGIN_SIGMAS, controller_weights, identified_seal
+
+    for block, model in (("wood", "box"), ("metal", "ring")):
+        sigma = identified_seal(model).sigma
+        assert 0.1 <= sigma < 5.0  # N: at least the σ floor
+        m = float(controller_weights(TiltConfig(block=block)).seal_margin)
+        assert m == pytest.approx(SEAL_MARGIN_SIGMAS * sigma, rel=1e-12)
+    assert float(controller_weights(TiltConfig(seal="paper")).seal_margin) == float(ControlWeights().seal_margin)
+    assert float(controller_weights(TiltConfig(finger="point")).seal_margin) == float(ControlWeights().seal_margin)
+
+
+def test_the_controllers_collection_follows_the_plant_cup():
+    """Without --dataset the controller learns from the collection of the plant's own cup law."""
+    from cupjax.experiments.config import controller_dataset
+    from cupjax.paths import shipped_fitted_dataset
+
+    assert controller_dataset(TiltConfig(plant_cup="fitted")) == shipped_fitted_dataset()
+    assert (shipped_fitted_dataset() / "cupjax.json").is_file()
+    assert controller_dataset(TiltConfig(plant_cup="analytic")) is None  # the shipped data/cup_dataset
+    assert str(controller_dataset(TiltConfig(plant_cup="fitted", dataset="x/y"))) == "x/y"
+
+
+@pytest.mark.slow
+def test_fitted_plant_tilt_with_its_own_collection_and_identified_seal():
+    """The plant fitted to the paper's real cup, the controller knowing only its own collection
+    from it (cup model and identified seal, margin σ̂), the height observer off (docs/plant.md
+    §3c: on this plant it takes the cup model's error for geometry): 60° within 1°, the
+    estimate within 1° of the truth at every step, the seal held."""
+    s = run_tilt(TiltConfig(plant_cup="fitted", init_height="off")).summary()
+    assert abs(s["final_angle_deg"] - 60.0) <= 1.0, s
+    assert s["max_abs_estimation_error_deg"] <= 1.0 and not s["seal_lost"], s

@@ -31,7 +31,7 @@ class ScenarioArgs:
     friction: Annotated[float | None, O.arg("friction", "default: nominal")] = None
     seed: Annotated[int, O.arg("seed", "of the sensor noise")] = 0
     plant_cup: O.PlantCup = None
-    dataset: O.Dataset = None
+    dataset: O.PlantDataset = None
     k: O.K = 20
     ft_lowpass_hz: O.FtLowpassHz = 10.0
     init_height: O.InitHeight = "observe"

@@ -36,7 +36,7 @@ from cupjax.io.results import OUT_HELP, Results
 __all__ = ["CONCEPTS", "EXIT_OK", "EXIT_FAILED", "EXIT_USAGE", "EXIT_INTERRUPTED", "EXIT_CODES", "UsageError",
            "OptionError", "RANGES", "check", "check_range", "check_int_range", "check_count", "check_fraction",
            "check_height_prior", "check_pin_core", "check_path", "check_parent", "Results", "arg", "within_goal", "tilt_exit_code", "save_results", "print_written",
-           "Block", "Task", "Contact", "GoalDeg", "RateDeg", "Estimator", "Backend", "CupCoords", "Dataset", "K",
+           "Block", "Task", "Contact", "GoalDeg", "RateDeg", "Estimator", "Backend", "CupCoords", "Dataset", "PlantDataset", "K",
            "FtLowpassHz", "PlantContact", "InitHeight", "PlantCup", "HeightPriorMm", "SettleSteps", "Noise", "Out", "Plot",
            "JsonFlag", "BLOCKS", "ESTIMATORS", "BACKENDS", "CUP_COORDS", "PLANT_CONTACTS", "PLANT_CUPS", "INIT_HEIGHTS",
            "GOAL_TOLERANCE_DEG"]
@@ -130,6 +130,9 @@ Estimator = Annotated[Literal["energy", "paper", "fit"], arg("estimator")]
 Backend = Annotated[Literal["boxosqp", "interior", "interior-scan"], arg("backend")]
 CupCoords = Annotated[Literal["conjugate", "physical"], arg("cup-coords")]
 Dataset = Annotated[Path | None, arg("dataset", "default: the shipped data/cup_dataset")]
+#: a simulated experiment's --dataset: its default follows the plant's cup law
+PlantDataset = Annotated[Path | None, arg("dataset", "default: the shipped collection of the plant's cup law, "
+                                                     "data/cup_dataset (analytic) or data/fitted_cup_dataset (fitted)")]
 K = Annotated[int, arg("k")]
 FtLowpassHz = Annotated[float, arg("ft-lowpass-hz")]
 PlantContact = Annotated[Literal["sticky", "soft"], arg("plant-contact")]

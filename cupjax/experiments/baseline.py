@@ -57,6 +57,7 @@ from cupjax.core.plan import TiltPlan
 from cupjax.core.spatial import Pose
 from cupjax.core.task import SLIDING, Task
 from cupjax.experiments.config import (
+    controller_dataset,
     controller_seal,
     load_cup_model,
     make_scenario,
@@ -343,8 +344,9 @@ def run_open_loop(cfg, progress: bool = False, cup=None, weights: BaselineWeight
     t_wall = time.perf_counter()
     weights = BaselineWeights() if weights is None else weights
     sc = make_scenario(cfg)
-    task = make_task(sc, controller_seal(cfg), seal_data=cfg.seal_data, dataset=cfg.dataset)
-    cup = load_cup_model(cfg.dataset, cfg.k, coords=cfg.cup_coords) if cup is None else cup
+    dataset = controller_dataset(cfg)
+    task = make_task(sc, controller_seal(cfg), seal_data=cfg.seal_data, dataset=dataset)
+    cup = load_cup_model(dataset, cfg.k, coords=cfg.cup_coords) if cup is None else cup
     plan = TiltPlan.make(goal_deg=float(cfg.goal_deg), rate_deg=float(cfg.rate_deg))
     fn, compile_s = _compiled_planner(task, cup, plan, weights)
     t0 = time.perf_counter()

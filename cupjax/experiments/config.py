@@ -20,16 +20,19 @@ its wrench coordinates per use:
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from cupjax.core import controller as C
 from cupjax.core import seal_id
+from cupjax.core.control import ControlWeights
 from cupjax.core.controller import ControllerParams
 from cupjax.core.cup import LocalLinearCup
 from cupjax.core.plan import TiltPlan
@@ -38,11 +41,12 @@ from cupjax.core.task import box_task
 from cupjax.io.checkpoint import is_checkpoint
 from cupjax.io.datasets import load_dataset, read_dataset
 from cupjax.io.seals import identified
-from cupjax.paths import shipped_dataset, shipped_seal_dataset
+from cupjax.paths import shipped_dataset, shipped_fitted_dataset, shipped_seal_dataset
 from cupjax.sim.scene import Scenario
 from cupjax.types import PolicyOutput
 
-__all__ = ["TiltConfig", "ControllerPolicy", "make_scenario", "make_task", "make_controller", "height_prior_si",
+__all__ = ["TiltConfig", "ControllerPolicy", "make_scenario", "make_task", "make_controller", "controller_weights", "controller_dataset",
+           "SEAL_MARGIN_SIGMAS", "height_prior_si",
            "controller_seal", "identified_seal", "load_cup_model", "CUP_COORDS_SIMULATED", "CUP_COORDS_HARDWARE"]
 
 CUP_COORDS_SIMULATED = "conjugate"
@@ -59,7 +63,8 @@ class TiltConfig:
     table_offset_mm, pad_mm, mass_scale, stiffness_scale, friction: plant errors the
         controller is not told (mm, mm, –, –, –; friction None = nominal 1.0).
     seed: sensor-noise seed. estimator: "energy" | "paper" | "fit". backend: QP backend.
-    finger: "cup" or "point". dataset: cup dataset checkpoint (default: the shipped one).
+    finger: "cup" or "point". dataset: cup dataset checkpoint (default: the shipped collection
+        of the plant's cup law, :func:`controller_dataset`).
     k: neighbours of the local cup model. settle_steps: extra control steps after the plan.
     ft_lowpass_hz: the wrist sensor's on-board low-pass filter (Hz; 0 = raw samples).
     cup_coords: wrench coordinates of the cup model's SPD fit: "conjugate" (default: each
@@ -231,11 +236,46 @@ def height_prior_si(prior_mm) -> tuple[float, ...]:
     return tuple(x * 1e-3 for x in hp)
 
 
+#: the control QP's seal margin for an identified seal, in units of the identification's fitted
+#: boundary spread σ̂ (–): the planned cup wrench keeps SEAL_MARGIN_SIGMAS·σ̂ from the (already
+#: shrunk) faces.  The middle of the measured working range 0.5–2 (docs/seal.md, "The control
+#: margin"); a seal with no measured spread (the paper's box) keeps ControlWeights' 1 N.
+SEAL_MARGIN_SIGMAS = 1.0
+
+
+def controller_dataset(cfg: TiltConfig) -> Path | None:
+    """The collection the controller learns its cup model (and, unless ``seal_data``, its seal)
+    from: ``cfg.dataset`` when given; else the one collected from the plant's cup law — the
+    shipped ``data/fitted_cup_dataset`` for the fitted plant cup
+    (:func:`cupjax.paths.shipped_fitted_dataset`), None (the shipped ``data/cup_dataset``) for
+    the analytic one."""
+    if cfg.dataset:
+        return Path(cfg.dataset)
+    from cupjax.sim.cup_law import DEFAULT_PLANT_CUP
+
+    return shipped_fitted_dataset() if (cfg.plant_cup or DEFAULT_PLANT_CUP) == "fitted" else None
+
+
+def controller_weights(cfg: TiltConfig) -> ControlWeights:
+    """The control QP's weights for ``cfg``: :class:`~cupjax.core.control.ControlWeights`' defaults,
+    with the seal margin ``SEAL_MARGIN_SIGMAS``·σ̂ (N) when the controller's seal is identified
+    from a collection (:func:`identified_seal`; σ̂ its fitted boundary spread)."""
+    w = ControlWeights()
+    model = controller_seal(cfg)
+    if cfg.finger == "cup" and model in ("box", "ring"):
+        sigma = identified_seal(model, seal_data=cfg.seal_data, dataset=controller_dataset(cfg)).sigma
+        w = dataclasses.replace(w, seal_margin=jnp.asarray(SEAL_MARGIN_SIGMAS * float(sigma)))
+    return w
+
+
 def make_controller(cfg: TiltConfig, scenario, cup=None, ctl_weights=None):
     """ControllerParams for the scenario's nominal task and the configured plan
-    (``ctl_weights``: the control QP's :class:`~cupjax.core.control.ControlWeights`; None: the defaults)."""
-    task = make_task(scenario, controller_seal(cfg), seal_data=cfg.seal_data, dataset=cfg.dataset)
-    cup = load_cup_model(cfg.dataset, cfg.k, coords=cfg.cup_coords) if cup is None else cup
+    (``ctl_weights``: the control QP's :class:`~cupjax.core.control.ControlWeights`; None:
+    :func:`controller_weights`)."""
+    ctl_weights = controller_weights(cfg) if ctl_weights is None else ctl_weights
+    dataset = controller_dataset(cfg)
+    task = make_task(scenario, controller_seal(cfg), seal_data=cfg.seal_data, dataset=dataset)
+    cup = load_cup_model(dataset, cfg.k, coords=cfg.cup_coords) if cup is None else cup
     plan = TiltPlan.make(goal_deg=float(cfg.goal_deg), rate_deg=float(cfg.rate_deg))
     return ControllerParams.make(task, cup, plan, estimator=cfg.estimator, finger=cfg.finger, backend=cfg.backend,
                                  init_height=cfg.init_height, ctl_weights=ctl_weights,
