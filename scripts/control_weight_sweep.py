@@ -2,7 +2,7 @@
 the simulated tilts: the wooden cube and the metal block, on the analytic and the fitted plant
 cup (docs/estimation_control.md, "The wrench-change weight").
 
-    python scripts/control_weight_sweep.py --fitted-dataset DIR [--weights 1e-4,1e-2] [--seal-margin N]
+    python scripts/control_weight_sweep.py --fitted-dataset DIR [--weights 1e-4,1e-2] [--seal-margin N | --seal-margin-sigmas C]
         [--init-height observe|off] [--only-fitted] [--out FILE.json]
 
 ``--fitted-dataset``: a collection from the fitted plant (``cupjax collect --plant-cup fitted``,
@@ -55,6 +55,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seal-margin", type=float, default=None,
                     help="the control QP's seal margin (N in the seal's scaled space; default: "
                          "experiments.config.controller_weights, σ̂ of the identified seal)")
+    ap.add_argument("--seal-margin-sigmas", type=float, default=None,
+                    help="the seal margin as a multiple of each scenario's identified-seal σ̂ (–; instead of "
+                         "--seal-margin; default: experiments.config.SEAL_MARGIN_SIGMAS)")
     ap.add_argument("--init-height", choices=("observe", "off", "table", "pad"), default=None,
                     help="the controller's height handling (default: cupjax tilt's)")
     ap.add_argument("--only-fitted", action="store_true", help="run the fitted-plant rows only")
@@ -62,6 +65,10 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.seal_margin is not None and not 0 <= a.seal_margin <= 10:
         print(f"--seal-margin must lie in [0, 10] N (seal's scaled space), got {a.seal_margin}", file=sys.stderr)
+        return 2
+    if a.seal_margin_sigmas is not None and (a.seal_margin is not None or not 0 < a.seal_margin_sigmas <= 10):
+        print(f"--seal-margin-sigmas must lie in (0, 10] and excludes --seal-margin, got {a.seal_margin_sigmas}",
+              file=sys.stderr)
         return 2
     if a.only_fitted and not a.fitted_dataset:
         print("--only-fitted needs --fitted-dataset DIR", file=sys.stderr)
@@ -73,7 +80,7 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     from tqdm import tqdm
 
-    from cupjax.experiments.config import TiltConfig, controller_weights
+    from cupjax.experiments.config import SEAL_MARGIN_SIGMAS, TiltConfig, controller_weights
     from cupjax.experiments.tilt import run_tilt
 
     extra = {} if a.init_height is None else dict(init_height=a.init_height)
@@ -84,6 +91,8 @@ def main(argv=None) -> int:
         base = controller_weights(cfg)  # the defaults: the seal margin follows the identified seal's σ̂
         if a.seal_margin is not None:
             base = dataclasses.replace(base, seal_margin=jnp.asarray(a.seal_margin))
+        elif a.seal_margin_sigmas is not None:  # the default margin is SEAL_MARGIN_SIGMAS·σ̂: rescale it
+            base = dataclasses.replace(base, seal_margin=base.seal_margin * (a.seal_margin_sigmas / SEAL_MARGIN_SIGMAS))
         w = dataclasses.replace(base, Q_dl_cup=base.Q_dl_cup.at[:3].set(jnp.asarray(q)))
         s = run_tilt(cfg, ctl_weights=w).summary()
         rows.append(dict(scenario=name, weight=q, seal_margin=float(base.seal_margin), **{k: s[k] for k in (

@@ -74,6 +74,7 @@ from cupjax.core.observer import (
     height_update,
     initial_height,
     measured_contact_point,
+    measurement_information,
     observer_init,
 )
 from cupjax.core.plan import tilt_goal
@@ -97,7 +98,8 @@ MAX_HAND_JUMP_M = 0.02
 __all__ = ["ControllerParams", "State", "Observation", "Command", "Info", "init", "step", "specialize",
            "MAX_HAND_JUMP_M",
            "Mode", "MODE_NAMES", "RUN", "HOLD", "STOP", "BACKOFF", "ModeState", "PreloadState", "HeightState",
-           "height_update", "height_rows", "initial_height", "measured_contact_point", "preload_target",
+           "height_update", "height_rows", "measurement_information", "initial_height", "measured_contact_point",
+           "preload_target",
            "preload_equilibrium", "INIT_HEIGHT_MODES", "MAX_INIT_HEIGHT"]
 
 
@@ -231,8 +233,8 @@ def init(params: ControllerParams, obs0: Observation, g_o0: Pose | None = None) 
     beta, h_info, h_eta = h.beta, h.info, h.eta
     anchors = S.env_points_world(task, g_o)
     if params.init_height == "observe" and g_o0 is None:
-        X_knn = params.cup.local_fit(W)[1]
-        b1, i1, e1 = height_update(params, task, g_o, g_h, X_knn, anchors, beta, h_info, h_eta, W)
+        K0, X_knn = params.cup.local_fit(W)
+        b1, i1, e1 = height_update(params, task, g_o, g_h, X_knn, anchors, beta, h_info, h_eta, W, K0)
         beta, h_info, h_eta = _sel(w_ok, (b1, i1, e1), (beta, h_info, h_eta))
         tz, oc_p, g_o, anchors = apply_height(params, jnp.zeros(nb, f), beta, g_o, anchors, W)
         dz = tz - task.table_z
@@ -327,7 +329,7 @@ def step(params: ControllerParams, state: State, obs: Observation) -> tuple[Stat
     if params.init_height == "observe" and params.finger == "cup":
         # the observer learns only from good, sealed steps (its update is skipped otherwise)
         learn = good & obs.sealed & ~latched
-        b1, i1, e1 = height_update(params, task, g_o, g_h, X_knn, state.anchors, beta, h_info, h_eta, W)
+        b1, i1, e1 = height_update(params, task, g_o, g_h, X_knn, state.anchors, beta, h_info, h_eta, W, K)
         tz1, oc1, go1, an1 = apply_height(params, beta, b1, g_o, state.anchors, W)
         (beta, h_info, h_eta, table_z, oc_p, g_o_next, anchors) = _sel(
             learn, (b1, i1, e1, tz1, oc1, go1, an1), (beta, h_info, h_eta, table_z, oc_p, g_o_next, anchors))

@@ -13,6 +13,7 @@ from jax.typing import ArrayLike
 from cupjax.core import control as _control
 from cupjax.core import estimate as _estimate
 from cupjax.core import qp as _qp
+from cupjax.core.cup_accuracy import force_error_prior
 from cupjax.core.observer import INIT_HEIGHT_MODES
 from cupjax.core.plan import TiltPlan
 from cupjax.core.preload import preload_target
@@ -37,7 +38,12 @@ class ControllerParams:
     ``height_noise`` 0.5 mm), "off" (nothing: the paper's method), or a one-off correction
     from the first wrench's height error Δz (:func:`initial_height`): "table" (the table is
     Δz higher: raise the object's resting pose and the table) or "pad" (the cup sits Δz
-    above the nominal top face, e.g. on a foam pad: raise C' on the object).  preload_lambda: (3 nc + 6,) the static
+    above the nominal top face, e.g. on a foam pad: raise C' on the object).  cup_force_error:
+    (6,) σ_w, the cup model's force error (N, N·m, C axes) that sets the observer's per-step
+    noise at each step's stiffness (:func:`~cupjax.core.observer.measurement_information`), or
+    (0,) for ``height_noise`` alone; ``make``'s default "measured" takes the held-out value of a
+    :class:`~cupjax.core.cup.LocalLinearCup` on its own data
+    (:func:`~cupjax.core.cup_accuracy.model_errors`) when observing.  preload_lambda: (3 nc + 6,) the static
     pivot equilibrium the preload servoes to (N, N·m; env forces in contact frames, λ_c at
     C').  preload_X: (6,) the cup model's deformation at that wrench (m, rad).
     preload_gain: fraction of the deformation error corrected per step (–).  max_preload:
@@ -60,6 +66,7 @@ class ControllerParams:
     max_preload: jnp.ndarray
     height_prior: jnp.ndarray
     height_noise: jnp.ndarray
+    cup_force_error: jnp.ndarray = field(default_factory=lambda: jnp.zeros(0))
     estimator: str = field(default="energy", metadata=dict(static=True))
     finger: str = field(default="cup", metadata=dict(static=True))
     est_backend: Any = field(default=None, metadata=dict(static=True))
@@ -75,7 +82,8 @@ class ControllerParams:
              ctl_weights: _control.ControlWeights | None = None, max_hold: int = 5, backoff: float = 0.02,
              wrench_limit: ArrayLike=(40.0, 40.0, 120.0, 2.0, 2.0, 2.0), preload_gain: float = 0.5,
              max_preload: int = 60, preload_margin: float = 0.8,
-             init_height: str = "observe", height_prior: ArrayLike=(2e-3, 4e-3, 5e-4, 5e-4), height_noise: float = 5e-4) -> ControllerParams:
+             init_height: str = "observe", height_prior: ArrayLike=(2e-3, 4e-3, 5e-4, 5e-4), height_noise: float = 5e-4,
+             cup_force_error: ArrayLike | str | None = "measured") -> ControllerParams:
         """Build params (outside jit).  ``backend``: "boxosqp" (default, jaxopt BoxOSQP),
         "interior" (dense interior point, stops at convergence, implicit derivatives in both
         modes; "interior-fast" is the same), "interior-scan" (fixed 25 iterations, derivatives
@@ -94,6 +102,7 @@ class ControllerParams:
         if hp.shape not in ((2,), (3,), (4,)) or not bool(jnp.all(hp > 0)) or not float(height_noise) > 0:
             raise ValueError(f"height_prior must be two to four positive std devs (δ m, ε m[, ξ m[, κ m/N]]) "
                              f"and height_noise > 0 (m); got {height_prior}, {height_noise}")
+        cfe = force_error_prior(cup, cup_force_error, observing=init_height == "observe" and finger == "cup")
         if int(max_hold) < 0:
             raise ValueError(f"max_hold must be ≥ 0, got {max_hold}")
         if not (0.0 < float(preload_gain) <= 1.0) or int(max_preload) < 0 or not (0 < preload_margin <= 1):
@@ -117,7 +126,7 @@ class ControllerParams:
             wrench_limit=jnp.asarray(wrench_limit, float),
             preload_lambda=lam_pre, preload_X=jnp.asarray(X_pre, float), preload_gain=jnp.asarray(float(preload_gain)),
             max_preload=jnp.asarray(int(max_preload) if finger == "cup" else 0),
-            height_prior=hp, height_noise=jnp.asarray(float(height_noise)),
+            height_prior=hp, height_noise=jnp.asarray(float(height_noise)), cup_force_error=cfe,
             estimator=estimator, finger=finger,
             est_backend=_qp.parse_backend(est_backend if est_backend is not None else backend),
             ctl_backend=_qp.parse_backend(ctl_backend if ctl_backend is not None else backend),
@@ -129,6 +138,6 @@ class ControllerParams:
 jax.tree_util.register_dataclass(
     ControllerParams,
     data_fields=["task", "cup", "plan", "est_weights", "ctl_weights", "max_hold", "backoff", "wrench_limit",
-                 "preload_lambda", "preload_X", "preload_gain", "max_preload", "height_prior", "height_noise"],
+                 "preload_lambda", "preload_X", "preload_gain", "max_preload", "height_prior", "height_noise", "cup_force_error"],
     meta_fields=["estimator", "finger", "est_backend", "ctl_backend", "est_rank", "ctl_rank", "init_height"],
 )

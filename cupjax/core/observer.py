@@ -26,7 +26,8 @@ from cupjax.core.task import Task
 if TYPE_CHECKING:  # annotations only (the parameters module imports this one)
     from cupjax.core.controller_params import ControllerParams
 
-__all__ = ["HeightState", "observer_init", "observer_update", "height_update", "height_rows", "apply_height",
+__all__ = ["HeightState", "observer_init", "observer_update", "height_update", "height_rows", "measurement_information",
+           "apply_height",
            "initial_height", "measured_contact_point", "INIT_HEIGHT_MODES", "MAX_INIT_HEIGHT"]
 
 
@@ -46,9 +47,9 @@ def observer_init(n: int, dtype: Any) -> HeightState:
 
 
 def observer_update(params: ControllerParams, task: Task, h: HeightState, g_o: Pose, g_h: Pose, X_knn: ArrayLike, anchors: ArrayLike,
-                    W: ArrayLike=None) -> HeightState:
+                    W: ArrayLike=None, K: ArrayLike=None) -> HeightState:
     """:func:`height_update` on a :class:`HeightState`."""
-    return HeightState(*height_update(params, task, g_o, g_h, X_knn, anchors, h.beta, h.info, h.eta, W))
+    return HeightState(*height_update(params, task, g_o, g_h, X_knn, anchors, h.beta, h.info, h.eta, W, K))
 
 
 INIT_HEIGHT_MODES = ("off", "table", "pad", "observe")
@@ -86,7 +87,14 @@ def _across_edge(task: Task, g_o: Pose) -> jnp.ndarray:
 
 
 def height_rows(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_knn: ArrayLike, anchors: ArrayLike=None, W: ArrayLike=None) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """One measurement of the height observer (``init_height="observe"``): ``(A (3, nβ), r (3,))``.
+    """One measurement of the height observer (``init_height="observe"``): ``(A (3, nβ), r (3,))``
+    (:func:`_projected_rows`, which also returns the projector)."""
+    A, r, _ = _projected_rows(params, task, g_o, g_h, X_knn, anchors, W)
+    return A, r
+
+
+def _projected_rows(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_knn: ArrayLike, anchors: ArrayLike=None, W: ArrayLike=None) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """``(A (3, nβ), r (3,), P (3, 3))``: the rows, the residual and the projector P⊥ below.
 
     r = p(C' measured) − p(C' estimated) (m, world): the contact point the hand pose and the
     cup model's deformation at the measured wrench place, ``C · X_knn(W)``, minus the one of
@@ -127,7 +135,7 @@ def height_rows(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_kn
         P = e2 * _inv3(BBt + e2 * jnp.eye(3))  # ≈ I − projector onto B's columns
     else:
         P = jnp.eye(3)
-    return sp.mm(P, cols), sp.mv(P, r)
+    return sp.mm(P, cols), sp.mv(P, r), P
 
 
 def _trace(M):
@@ -151,14 +159,38 @@ def _axial_force(W) -> jnp.ndarray:
     return W[2]
 
 
-def height_update(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_knn: ArrayLike, anchors: ArrayLike, beta: ArrayLike, info: ArrayLike, eta: ArrayLike, W: ArrayLike=None) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+def measurement_information(params: ControllerParams, g_h: Pose, P: ArrayLike, K: ArrayLike=None) -> jnp.ndarray:
+    """(3, 3) the information (1/m²) of one projected measurement ``P r``: the inverse of its
+    covariance on the range of P.  The covariance is ``height_noise² I`` plus, with
+    ``params.cup_force_error`` σ_w (6,) and the step's stiffness ``K`` (6, 6), the cup model's
+    own uncertainty of the contact point at this operating point, ``R_C [K⁻¹ diag(σ_w²) K⁻ᵀ]_pp R_Cᵀ``
+    (m², world; R_C the cup frame at the hand): where the cup is soft its deformation, and so
+    the contact point it places, is that much less certain (docs/estimation_control.md §7)."""
+    P = jnp.asarray(P)
+    S_ = params.height_noise**2 * jnp.eye(3)
+    if params.cup_force_error.shape[0] and K is not None:
+        C = jnp.linalg.solve(jnp.asarray(K), jnp.diag(params.cup_force_error))[:3]  # K⁻¹ diag(σ_w), position rows
+        R_c = S.cup_frame(params.task, g_h).R
+        RC = sp.mm(R_c, C)
+        S_ = S_ + sp.mm(RC, RC.T)
+    # P S Pᵀ is singular off the range of P; c (I − P) fills it (c = the mean variance, so M stays
+    # well conditioned), and the inverse acts as the pseudo-inverse on the projected rows (which
+    # lie in P's range)
+    c = _trace(S_) / 3.0
+    M = sp.mm(sp.mm(P, S_), P.T) + c * (jnp.eye(3) - P)
+    return _inv3(0.5 * (M + M.T))
+
+
+def height_update(params: ControllerParams, task: Task, g_o: Pose, g_h: Pose, X_knn: ArrayLike, anchors: ArrayLike, beta: ArrayLike, info: ArrayLike, eta: ArrayLike, W: ArrayLike=None, K: ArrayLike=None) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """Recursive least squares of β = (δ, ε[, ξ[, κ]]) (m, m/N) over the steps so far (prior N(0,
-    diag(height_prior²)), per-step noise ``height_noise`` per axis): returns
-    ``(β̂, info, eta)``, β̂ clipped to ±``MAX_INIT_HEIGHT``."""
-    A, r = height_rows(params, task, g_o, g_h, X_knn, anchors, W)
-    w = 1.0 / params.height_noise**2
-    info = info + w * sp.mm(A.T, A)
-    eta = eta + w * sp.mv(A.T, r + sp.mv(A, beta))
+    diag(height_prior²)), per-step information :func:`measurement_information` — ``height_noise``
+    per axis, plus the cup model's uncertainty at the step's stiffness ``K`` when
+    ``params.cup_force_error`` is set): returns ``(β̂, info, eta)``, β̂ clipped to ±``MAX_INIT_HEIGHT``."""
+    A, r, P = _projected_rows(params, task, g_o, g_h, X_knn, anchors, W)
+    Wm = measurement_information(params, g_h, P, K)
+    WA = sp.mm(Wm, A)
+    info = info + sp.mm(A.T, WA)
+    eta = eta + sp.mv(WA.T, r + sp.mv(A, beta))
     M = jnp.diag(1.0 / params.height_prior**2) + info
     if beta.shape[0] == 2:  # the 2×2 solve by Cramer's rule (elementwise, no LU kernels)
         det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]

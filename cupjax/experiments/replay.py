@@ -37,6 +37,7 @@ from cupjax.core import qp as _qp
 from cupjax.core import spatial as sp
 from cupjax.core import system as S
 from cupjax.core.controller_params import ControllerParams
+from cupjax.core.cup_accuracy import force_error_prior
 from cupjax.core.spatial import Pose
 from cupjax.core.task import Task, TaskFile
 from cupjax.hw.log import load_log
@@ -286,11 +287,12 @@ HEIGHT_NOISE = 5e-4
 
 
 def observer_params(task: Task, cup: Any, *, estimator: str = "energy", weights: _E.EstimatorWeights | None = None,
-                    height_prior=HEIGHT_PRIOR, height_noise: float = HEIGHT_NOISE):
+                    height_prior=HEIGHT_PRIOR, height_noise: float = HEIGHT_NOISE, cup_force_error: Any = "measured"):
     """The parts of :class:`cupjax.core.controller_params.ControllerParams` that the controller's online
     estimator uses (estimation QP + height observer: task, cup, estimator weights and mode,
-    contact rank, observer prior and noise); the control-only fields are placeholders,
-    since a replay never runs the control QP."""
+    contact rank, observer prior and noise, the cup model's force error ``cup_force_error`` as in
+    ``ControllerParams.make``); the control-only fields are placeholders, since a replay never
+    runs the control QP."""
     z = jnp.zeros(6)
     hp = jnp.asarray(height_prior, float)
     if hp.shape not in ((2,), (3,), (4,)) or not bool(jnp.all(hp > 0)) or not float(height_noise) > 0:
@@ -300,7 +302,8 @@ def observer_params(task: Task, cup: Any, *, estimator: str = "energy", weights:
         task=task, cup=cup, plan=None, est_weights=_E.EstimatorWeights() if weights is None else weights,
         ctl_weights=None, max_hold=jnp.asarray(0), backoff=jnp.asarray(0.0), wrench_limit=jnp.full(6, jnp.inf),
         preload_lambda=z, preload_X=z, preload_gain=jnp.asarray(1.0), max_preload=jnp.asarray(0),
-        height_prior=hp, height_noise=jnp.asarray(float(height_noise)), estimator=estimator,
+        height_prior=hp, height_noise=jnp.asarray(float(height_noise)),
+        cup_force_error=force_error_prior(cup, cup_force_error), estimator=estimator,
         est_rank=_E.env_velocity_rank(task), init_height="observe")
 
 
@@ -334,7 +337,7 @@ def replay_scan(task: Task, cup: Any, weights: _E.EstimatorWeights, hand_p, hand
     beta, info, eta = jnp.zeros(nb, f), jnp.zeros((nb, nb), f), jnp.zeros(nb, f)
     tz, ocp, g_start = jnp.asarray(task.table_z, f), jnp.asarray(task.oc_p, f), g_o0
     if observer is not None:  # controller.init with init_height="observe"
-        beta, info, eta = _obs.height_update(observer, task, g_o0, g_h0, Xk0, anchors, beta, info, eta, W[0])
+        beta, info, eta = _obs.height_update(observer, task, g_o0, g_h0, Xk0, anchors, beta, info, eta, W[0], K0)
         tz, ocp, g_start, anchors = _obs.apply_height(observer, jnp.zeros(nb, f), beta, g_o0, anchors, W[0])
 
     def body(carry, x):
@@ -347,7 +350,7 @@ def replay_scan(task: Task, cup: Any, weights: _E.EstimatorWeights, hand_p, hand
         sel = lambda a, b: jax.tree.map(lambda u, v: jnp.where(ok, u, v), a, b)  # noqa: E731
         g_new = sel(est.g_o, g_o)
         if observer is not None:  # controller.step: the observer learns from good steps only
-            b1, i1, e1 = _obs.height_update(observer, tk, g_new, gh, Xk, anchors, beta, info, eta, w)
+            b1, i1, e1 = _obs.height_update(observer, tk, g_new, gh, Xk, anchors, beta, info, eta, w, K)
             tz1, oc1, go1, an1 = _obs.apply_height(observer, beta, b1, g_new, anchors, w)
             beta, info, eta, tz, ocp, g_new, anchors = sel((b1, i1, e1, tz1, oc1, go1, an1),
                                                            (beta, info, eta, tz, ocp, g_new, anchors))
