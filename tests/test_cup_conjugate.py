@@ -38,7 +38,7 @@ def test_prediction_solves_the_fixed_point(model):
     Wq = _queries(model)
     info = model.local_fit_info(Wq)
     for i in range(len(Wq)):
-        if bool(info.clipped[i]):
+        if bool(info.clipped[i]) or bool(info.unsolved[i]):
             continue
         idx = np.asarray(info.index[i])
         Wfbar = np.asarray(model.Wfit)[idx].mean(0)

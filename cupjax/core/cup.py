@@ -24,11 +24,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cupjax.core.linalg import inv3
-from cupjax.core.spatial import deformation_conjugate_map
+from cupjax.core.spatial import cross, deformation_conjugate_map, hat, mm, mv
 
 __all__ = ["CupDataset", "validate_cup_arrays", "LocalLinearCup", "LocalFit", "GlobalLinearCup",
-           "safe_eigh", "spd_geometric_fit", "smallest_k", "conjugate_solve"]
+           "safe_eigh", "spd_geometric_fit", "smallest_k", "conjugate_solve",
+           "ConjugateSolve"]
 
 # plausibility limits for SI data (the paper's cup: |p| ≲ 25 mm, |θ| ≲ 40°, |τ| ≲ 0.5 N·m)
 MAX_TRANSLATION_M = 0.2
@@ -318,7 +318,9 @@ class LocalFit(NamedTuple):
     neighbourhood); ``extrapolated`` (…,) bool, ``distance > guard`` or the correction was
     clipped; ``clipped`` (…,) bool, the K⁻¹ correction was shortened to ``clip`` × the
     neighbourhood's X spread; ``n_unexcited`` (…,) how many directions got the
-    unexcited-direction stiffness; ``index`` (…, k) neighbour indices into the dataset.
+    unexcited-direction stiffness; ``index`` (…, k) neighbour indices into the dataset;
+    ``unsolved`` (…,) bool, ``coords="conjugate"`` only: the conjugate solve found no root or
+    exit point on its path (:func:`conjugate_solve`; also sets ``extrapolated``).
     """
 
     K: jnp.ndarray
@@ -330,6 +332,7 @@ class LocalFit(NamedTuple):
     clipped: jnp.ndarray
     n_unexcited: jnp.ndarray
     index: jnp.ndarray
+    unsolved: jnp.ndarray
 
 
 def spd_geometric_fit(
@@ -442,7 +445,7 @@ class LocalLinearCup:
     clip: float = 3.0
     knn: str = "blocked"
     coords: str = "physical"
-    conj_steps: int = 5
+    conj_steps: int = 7
 
     # -- construction (imperative shell: validation happens here, never under jit) --------
     @classmethod
@@ -566,11 +569,13 @@ class LocalLinearCup:
 
         if self.coords == "physical":
             Xq, clipped = finish(Kinvh @ ((Wq - Wfbar) * sx))
-        else:  # X' = X̄ + K⁻¹(Γ(X')W' − mean ΓW), solved by Newton (conjugate_solve)
-            Xq, clipped = finish(conjugate_solve(Kinvh, Wq, Wfbar, Xbar, sx, self.conj_steps))
+            unsolved = jnp.zeros((), bool)
+        else:  # X' = X̄ + K⁻¹(Γ(X')W' − mean ΓW) on the homotopy path from X̄, inside the clip ball
+            sol = conjugate_solve(Kinvh, Wq, Wfbar, Xbar, sx, limit, self.conj_steps)
+            Xq, clipped, unsolved = Xbar + sol.u * sx, sol.clipped, sol.unsolved
         K = Kh / (sx[:, None] * sx[None, :])
-        extrap = (dist > self.guard) | clipped
-        return LocalFit(K, Xq, Xbar, Wbar, dist, extrap, clipped, n_un, idx)
+        extrap = (dist > self.guard) | clipped | unsolved
+        return LocalFit(K, Xq, Xbar, Wbar, dist, extrap, clipped, n_un, idx, unsolved)
 
     def local_fit_info(self, W: jnp.ndarray) -> LocalFit:
         """Local fit at wrench queries ``W`` (…, 6) (N, N·m; C axes about C's origin).
@@ -596,69 +601,136 @@ class LocalLinearCup:
 _QUERY_BLOCK = 64
 
 
-def conjugate_solve(Kinvh, Wq, Wfbar, Xbar, sx, steps: int = 5) -> jnp.ndarray:
-    """The scaled correction ``u`` (6,) of the conjugate-coordinate prediction ``X' = X̄ + sx·u``:
-    the root of ``G(u) = u − K̂⁻¹ (Γ(X̄ + sx·u) W' − mean ΓW)·sx`` (scaled coordinates,
-    ``docs/cup_model.md`` §The conjugate solve).
+class ConjugateSolve(NamedTuple):
+    """Result of :func:`conjugate_solve` (scaled coordinates, ``X' = X̄ + sx·u``)."""
 
-    Starts from the linearisation at X̄ (``u₀ = K̂⁻¹(Γ(X̄)W' − mean ΓW)·sx``) and takes
-    ``steps`` Newton steps ``u ← u − J⁻¹G(u)`` (``J = ∂G/∂u``: forward-mode AD and a 3 × 3 Woodbury solve);
-    a step that does not reduce ``|G|`` is halved (safeguard).  All steps but the last run
-    without gradient; the last one is taken from the stopped iterate with the live
-    ``G``, with the derivative of a full step, so its derivative is the implicit one, ``du = −J⁻¹ ∂G/∂θ dθ``, exact at a
-    converged root (forward and reverse mode; a ``while_loop`` would not be
-    reverse-differentiable).  ``Kinvh`` (6, 6) the scaled compliance, ``Wq`` (6,) the
-    query (N, N·m), ``Wfbar`` (6,) the neighbours' mean ΓW, ``Xbar`` (6,) their mean X
-    (m, rad), ``sx`` (6,) the X scales."""
+    u: jnp.ndarray  # (6,) the scaled correction, |u| ≤ limit
+    clipped: jnp.ndarray  # bool: the path leaves the ball |u| ≤ limit; u is its exit point
+    unsolved: jnp.ndarray  # bool: no converged root/exit point on the path (folded or not settled)
+
+
+def _jl_coeffs(t2: jnp.ndarray) -> jnp.ndarray:
+    """``(a, b, a′/φ, b′/φ)`` of φ² = ``t2`` (…,) stacked last, for ``J_l(θ)ᵀ = I − a[θ]× + b[θ]×²``:
+    ``a = (1 − cos φ)/φ²``, ``b = (φ − sin φ)/φ³`` (their Taylor series below φ = 0.1)."""
+    small = t2 < 1e-2
+    t2s = jnp.where(small, 1.0, t2)
+    t = jnp.sqrt(t2s)
+    s_, c_ = jnp.sin(t), jnp.cos(t)
+    big = jnp.stack([(1.0 - c_) / t2s, (t - s_) / (t2s * t), (t * s_ - 2.0 * (1.0 - c_)) / (t2s * t2s),
+                     ((1.0 - c_) * t - 3.0 * (t - s_)) / (t2s * t2s * t)], -1)
+    x = t2[..., None]
+    ser = jnp.stack([0.5 - t2 / 24.0 + t2 * t2 / 720.0 - t2 ** 3 / 40320.0,
+                     1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0 - t2 ** 3 / 362880.0,
+                     -1.0 / 12.0 + t2 / 180.0 - t2 * t2 / 6720.0 + t2 ** 3 / 453600.0,
+                     -1.0 / 60.0 + t2 / 1260.0 - t2 * t2 / 60480.0 + t2 ** 3 / 4989600.0], -1)
+    return jnp.where(small[..., None] + 0.0 * x > 0, ser, big) / (1.0 + 0.0 * x)
+
+
+def _dot(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
+    # Σ a_i b_i over the last axis as a sum of products (no reduce kernel)
+    out = a[..., 0] * b[..., 0]
+    for i in range(1, a.shape[-1]):
+        out = out + a[..., i] * b[..., i]
+    return out
+
+
+def _moment_rows(X: jnp.ndarray, Wq: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """The rows of ``Γ(X)W′`` that depend on X (:func:`cupjax.core.spatial.deformation_conjugate_map`),
+    ``m = J_l(θ)ᵀ(τ − p × f)`` (3,), and their Jacobian ``∂m/∂X`` (3, 6), in closed form:
+    ``∂m/∂p = J_lᵀ[f]×``; with ``v = τ + f × p``, ``w = θ × v``,
+    ``∂m/∂θ = a[v]× − b([w]× + [θ]×[v]×) + (b′/φ · θ×w − a′/φ · w) θᵀ``."""
+    p, th, f = X[:3], X[3:], Wq[:3]
+    v = Wq[3:] + cross(f, p)
+    a, b, ap, bp = (c for c in jnp.moveaxis(_jl_coeffs(_dot(th, th)), -1, 0))
+    w = cross(th, v)
+    tw = cross(th, w)
+    m = v - a * w + b * tw
+    T, F, V = hat(th), hat(f), hat(v)
+    TF = mm(T, F)
+    dp = F - a * TF + b * mm(T, TF)
+    dth = a * V - b * (hat(w) + mm(T, V)) + (bp * tw - ap * w)[:, None] * th[None, :]
+    return m, jnp.concatenate([dp, dth], -1)
+
+
+def conjugate_solve(Kinvh, Wq, Wfbar, Xbar, sx, limit, steps: int = 7) -> ConjugateSolve:
+    """The scaled correction ``u`` (6,) of the conjugate-coordinate prediction ``X' = X̄ + sx·u``
+    (``docs/cup_model.md`` §The conjugate solve): the end of the Newton-homotopy path from X̄.
+
+    ``G(u) = u − K̂⁻¹ (Γ(X̄ + sx·u) W′ − mean ΓW)·sx``; the path is ``G(u) = λ G(0)``, λ from 1
+    (``u = 0``) to 0 (a root), inside the trust ball ``|u| ≤ limit``.  ``u`` is the path's
+    root, or (``clipped``) the point where it leaves the ball (for an affine G the path is the
+    segment from 0 to the root, so this is the radial clip of the root).  Where the path
+    folds (``det ∂G/∂u`` at the end has another sign than at X̄) or the steps have not
+    settled, ``unsolved`` is set and ``u`` is the last iterate, clipped to the ball.
+
+    ``steps`` Newton steps from ``u = 0``, the first aimed at λ = ½, the others at λ = 0; a
+    step that would leave the ball is replaced by the projection onto the sphere (first) or a
+    bordered Newton step on ``G(u) − λG(0) = 0``, ``|u|² = limit²`` (λ free).  The Jacobian
+    ``J = I − C D`` (only the moment rows of ``Γ(X)W′`` depend on X: ``C = K̂⁻¹[:, 3:]``, D
+    their 3 × 6 scaled Jacobian, :func:`_moment_rows`) is solved by Woodbury,
+    ``J⁻¹r = r + C(I₃ − DC)⁻¹Dr`` (the 3 × 3 inverse by its adjugate).  All steps but the last
+    run without gradient; the last one, from the stopped iterate with the live G, carries the
+    implicit derivative (of the root, or of the exit point: the bordered system), forward and
+    reverse.  ``Kinvh`` (6, 6) the scaled compliance, ``Wq`` (6,) the query (N, N·m),
+    ``Wfbar`` (6,) the neighbours' mean ΓW, ``Xbar`` (6,) their mean X (m, rad), ``sx`` (6,)
+    the X scales, ``limit`` the ball's radius (scaled units)."""
     sg = jax.lax.stop_gradient
+    dt = Xbar.dtype
 
-    def make_G(Kinvh, Wq, Wfbar, Xbar, sx):
-        return lambda u: u - Kinvh @ ((deformation_conjugate_map(Xbar + sx * u) @ Wq - Wfbar) * sx)
+    def make(Kinvh, Wq, Wfbar, Xbar, sx, limit):
+        # G(u) = u − c0 − C ((m(X̄ + sx u) − M̄) sx₃), and the moment rows' scaled Jacobian D
+        C = Kinvh[:, 3:]
+        c0 = mv(Kinvh[:, :3], (Wq[:3] - Wfbar[:3]) * sx[:3])
 
-    G_live = make_G(Kinvh, Wq, Wfbar, Xbar, sx)
-    G = make_G(*(sg(a) for a in (Kinvh, Wq, Wfbar, Xbar, sx)))
-    u = sg(-G(jnp.zeros(6, Xbar.dtype)))  # u₀: G(0) = −K̂⁻¹(Γ(X̄)W' − mean ΓW)·sx
-    r = G(u)
+        def lin(u):  # G(u) and D at u
+            m, dm = _moment_rows(Xbar + sx * u, Wq)
+            return u - c0 - mv(C, (m - Wfbar[3:]) * sx[3:]), sx[3:, None] * dm * sx[None, :]
 
-    # J = ∂G/∂u = I − C D: Γ(X)W's force rows do not depend on X, so only its moment rows
-    # D (3, 6) = sx₃ ∂(J_lᵀ(τ − p×f))/∂X sx (forward-mode AD) enter, through C = K̂⁻¹[:, 3:] (6, 3);
-    # J⁻¹ r = r + C (I₃ − D C)⁻¹ D r (Woodbury: a 3 × 3 inverse by its adjugate, no LU)
-    Kc = sg(Kinvh)[:, 3:]
-    sxs, Xbs, Wqs = sg(sx), sg(Xbar), sg(Wq)
+        return C, lin, limit
 
-    def jac_solve(u):
-        D = jax.jacfwd(lambda v: (deformation_conjugate_map(Xbs + sxs * v) @ Wqs)[3:] * sxs[3:])(u)
-        Minv = inv3(jnp.eye(3, dtype=u.dtype) - D @ Kc)
-        return lambda r: r + Kc @ (Minv @ (D @ r))
+    C, lin, L = make(*(sg(a) for a in (Kinvh, Wq, Wfbar, Xbar, sx, limit)))
+    _, lin_live, L_live = make(Kinvh, Wq, Wfbar, Xbar, sx, limit)
 
-    def newton(u, r):
-        solve = jac_solve(u)
-        du = solve(r)
-        du = jnp.where(jnp.all(jnp.isfinite(du)), du, 0.0)
-        rn = G(u - du)
-        ok = jnp.sum(rn * rn) < jnp.sum(r * r)
-        return solve, du, jnp.where(ok, 1.0, 0.5), ok, rn
+    def step(u, g0, lam, Gu, D, L):
+        # one step aimed at G = lam·g0: the new u, whether it left the ball, det J = det(I₃ − DC)
+        M = jnp.eye(3, dtype=dt) - mm(D, C)
+        r0, r1, r2 = M[0], M[1], M[2]
+        a0, a1_, a2 = cross(r1, r2), cross(r2, r0), cross(r0, r1)  # adj(M)'s columns
+        det = _dot(r0, a0)
+        rdet = 1.0 / det
 
-    if steps < 1:
-        return -G_live(jnp.zeros(6, Xbar.dtype))
+        def solve(r):  # J⁻¹ r
+            z = mv(D, r)
+            return r + mv(C, (a0 * z[0] + a1_ * z[1] + a2 * z[2]) * rdet)
 
-    def body(_, ur):
-        u, r = ur
-        _, du, c, ok, rn = newton(u, r)
-        u = u - c * du
-        return u, jnp.where(ok, rn, G(u))
+        a1, b1 = solve(Gu), solve(g0)
+        base = u - a1  # every candidate is u − J⁻¹(G(u) − μ g0): ui with μ = lam, the bordered step with
+        ui = base + lam * b1  # μ from |u|² + 2uᵀ(μ b1 − a1) = L² (the linearised sphere; λ drops out)
+        nu2, ni2, ub1 = _dot(u, u), _dot(ui, ui), _dot(u, b1)
+        mu = (L * L - nu2 + 2.0 * _dot(u, a1)) / jnp.where(ub1 != 0, 2.0 * ub1, 1.0)
+        on_sphere = nu2 > (L * (1 - 1e-3)) ** 2
+        ubd = jnp.where(on_sphere, base + mu * b1, ui * (L / jnp.sqrt(jnp.where(ni2 > 0, ni2, 1.0))))
+        out = ni2 > L * L
+        return jnp.where(out, ubd, ui), out, det
 
-    if steps - 1 <= 8:  # unrolled (no loop kernels); a long reference solve as a loop (no gradient flows here)
-        for i in range(steps - 1):
-            u, r = body(i, (u, r))
-    else:
-        u, r = jax.lax.fori_loop(0, steps - 1, body, (u, r))
-    # the last step from the stopped iterate with the live G: value u − c J⁻¹G(u) (c the safeguard's
-    # 1 or ½), derivative that of the full step, −J⁻¹ ∂G/∂θ (the implicit one; J stopped)
-    _, _, c, _, _ = newton(u, r)
-    step = jac_solve(u)(G_live(u))
-    step = jnp.where(jnp.all(jnp.isfinite(step)), step, 0.0)
-    return u - c * sg(step) - (step - sg(step))
+    z = jnp.zeros(6, dt)
+    g0, D = lin(z)
+    lams = [0.5] + [0.0] * (steps - 1) if steps > 1 else [0.0]
+    u, Gu, d0 = z, g0, None
+    for lam in lams[:-1]:
+        u, _, det = step(u, g0, lam, Gu, D, L)
+        d0 = det if d0 is None else d0
+        Gu, D = lin(u)
+    # the last step from the stopped iterate with the live G (its derivative is the implicit one)
+    un, out, det = step(u, lin_live(z)[0], lams[-1], lin_live(u)[0], D, L_live)
+    d0 = det if d0 is None else d0
+    d = sg(un) - u
+    tol = jnp.maximum(1e-7, 50 * jnp.finfo(dt).eps) * (1.0 + L)
+    ok = jnp.all(jnp.isfinite(d)) & (jnp.sign(det) == jnp.sign(d0)) & (jnp.max(jnp.abs(d)) <= tol)
+    n2 = _dot(sg(un), sg(un))
+    shrink = jnp.where(n2 > L * L, L / jnp.sqrt(jnp.where(n2 > 0, n2, 1.0)), 1.0)
+    un = jnp.where(ok, un, jnp.where(jnp.all(jnp.isfinite(un)), sg(un) * shrink, z))
+    return ConjugateSolve(un, out, ~ok)
 
 
 @jax.jit
