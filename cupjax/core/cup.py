@@ -422,9 +422,11 @@ class LocalLinearCup:
       ``Γ(X) W`` (:func:`cupjax.core.spatial.deformation_conjugate_map`), whose Jacobian is the
       symmetric Hessian of the cup's strain energy — so the SPD constraint is exact rather
       than a bias (``docs/cup_model.md`` §Known limitation).  The neighbours are still found
-      by the measured W; the prediction solves ``X' = X̄ + K⁻¹(Γ(X')W' − mean ΓW)`` by
-      ``conj_steps`` safeguarded Newton steps (:func:`conjugate_solve`, differentiated
-      implicitly).  K is then ``∂²E/∂X²`` (N/m, N, N·m/rad).
+      by the measured W; the prediction solves ``X' = X̄ + K⁻¹(Γ(X')W' − mean ΓW)``: the
+      root on the Newton-homotopy path from X̄, or where that path leaves the clip ball
+      (``clipped``), by ``conj_steps`` Newton steps (:func:`conjugate_solve`, differentiated
+      implicitly); where the path folds or the steps do not settle, ``unsolved`` (and
+      ``extrapolated``) is set.  K is then ``∂²E/∂X²`` (N/m, N, N·m/rad).
     * ``eig_floor``: relative eigenvalue floor. ``guard``: query-to-neighbourhood distance
       (in neighbour-spread units) above which ``extrapolated`` is raised. ``clip``: the K⁻¹
       correction is limited to ``clip`` × the neighbours' RMS X spread (scaled coordinates).
