@@ -101,7 +101,7 @@ def main() -> None:
     print(f"queries: {len(Q)} ({len(W)} dataset wrenches + the same perturbed by {a.perturb:.0%}); reference "
           f"({a.stages} λ-stages): root or exit point for {int(solved.sum())} (exit point {int((solved & out_ref).sum())}), "
           f"path folds for {int(no_root.sum())}")
-    print("| Newton steps | worst |ΔX|, both solved (m / rad) | further than 1e-6, both solved | "
+    print("| Newton steps | worst \\|ΔX\\|, both solved (m / rad) | further than 1e-6, both solved | "
           "unsolved, reference solved | solved, reference folds | clipped / unsolved |")
     print("|---|---|---|---|---|---|")
     for n in a.steps:
