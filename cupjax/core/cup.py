@@ -676,6 +676,8 @@ def conjugate_solve(Kinvh, Wq, Wfbar, Xbar, sx, limit, steps: int = 7) -> Conjug
     reverse.  ``Kinvh`` (6, 6) the scaled compliance, ``Wq`` (6,) the query (N, N·m),
     ``Wfbar`` (6,) the neighbours' mean ΓW, ``Xbar`` (6,) their mean X (m, rad), ``sx`` (6,)
     the X scales, ``limit`` the ball's radius (scaled units)."""
+    if steps < 1:
+        raise ValueError(f"conj_steps must be at least 1 (Newton steps), got {steps}")
     sg = jax.lax.stop_gradient
     dt = Xbar.dtype
 
@@ -717,7 +719,7 @@ def conjugate_solve(Kinvh, Wq, Wfbar, Xbar, sx, limit, steps: int = 7) -> Conjug
 
     z = jnp.zeros(6, dt)
     g0, D = lin(z)
-    lams = [0.5] + [0.0] * (steps - 1) if steps > 1 else [0.0]
+    lams = [0.5] + [0.0] * (steps - 1) if steps > 1 else [0.0]  # the targets λ
     u, Gu, d0 = z, g0, None
     for lam in lams[:-1]:
         u, _, det = step(u, g0, lam, Gu, D, L)
