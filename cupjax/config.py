@@ -13,16 +13,29 @@
 
 :func:`low_latency_cpu` (no async dispatch, the non-concurrent scheduler) is separate because
 ``XLA_FLAGS`` must be set before the backend starts and is the caller's choice.
+
+:data:`QUICK_COMPILE_CPU` is a per-program choice, not a process setting: XLA options for
+one ``jax.jit`` (``compiler_options=``), which the MJX episodes take as
+``make_episode(..., compiler_options=QUICK_COMPILE_CPU)``.
 """
 
 from __future__ import annotations
 
 import os
+import types
 from pathlib import Path
 
 import jax
 
-__all__ = ["configure", "low_latency_cpu", "require_x64", "default_cache_dir"]
+__all__ = ["configure", "low_latency_cpu", "require_x64", "default_cache_dir", "QUICK_COMPILE_CPU"]
+
+#: XLA options (``jax.jit(..., compiler_options=...)``) that shorten the CPU compilation of the
+#: large MJX closed loops: XLA's MLIR fusion emitters off (``xla_cpu_use_fusion_emitters``), so
+#: fusions are emitted by the classic LLVM IR emitters.  On the 2-core x86_64 VM, the vmapped
+#: closed loop of ``examples/04_vmap_sweep.py`` compiles in about half the time and runs no
+#: slower (docs in ``examples/README.md``); values are unchanged up to floating-point
+#: reassociation.  Applies to the programs it is passed to only; other backends ignore it.
+QUICK_COMPILE_CPU = types.MappingProxyType({"xla_cpu_use_fusion_emitters": False})
 
 
 def default_cache_dir() -> str:

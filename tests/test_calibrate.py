@@ -14,12 +14,15 @@ from cupjax.sim.sensor import NOISE_STD
 
 # the main job's plant (sticky contact, 10 Hz F/T filter), short: 2 ms physics, 20 ms control
 SC = R.main_job_scenario(physics_dt=0.002, control_dt=0.02, sensor_dt=0.002, robot_dt=0.002)
+SETTLE = 0.05  # s
 
 
 @pytest.fixture(scope="module")
 def log_and_episode():
     p, q = pivot_tilt_commands(SC, np.radians(6.0), 8)
-    ep = R.make_episode(SC, n_steps=len(p), settle=0.04)
+    # a 50 ms settle: 25 physics steps, not a whole number of 20 ms periods (the replay's
+    # first settle period skips 5 substeps; the C plant below just steps 25 times)
+    ep = R.make_episode(SC, n_steps=len(p), settle=SETTLE)
     truth = dict(table_offset=1.2e-3, stiffness_scale=1.1)
     P, Rm = jnp.asarray(p), spatial.quat_to_matrix(jnp.asarray(q))
     clean = CAL.simulate_log(ep, R.episode_scenario(**truth), P, Rm, noise=False)
@@ -80,14 +83,14 @@ def test_replay_reads_what_the_c_plant_sensor_reads(log_and_episode):
     (``calibrate.simulate_log_c``, the C-engine log)."""
     ep, clean, _, truth = log_and_episode
     q = np.asarray(spatial.matrix_to_quat(clean.R))
-    W = np.asarray(CAL.simulate_log_c(SC, np.asarray(clean.p), q, noise=False, settle=0.04, **truth).W)
+    W = np.asarray(CAL.simulate_log_c(SC, np.asarray(clean.p), q, noise=False, settle=SETTLE, **truth).W)
     err = np.abs(W - np.asarray(clean.W))
     assert np.ptp(W[:, 4]) > 0.01  # the readings change along the tilt (N·m) …
     # … identically in both engines (measured with the 40 ms hand lag of f58385e: ≤ 1.1 mN, 0.11 mN·m
     # on readings of ~0.25 N·m; the engines' elliptic solvers differ in detail)
     assert np.all(err <= np.r_[[2e-3] * 3, [2e-4] * 3]), err.max(0)
     # with its sensor model on, the C log differs from the clean one by about one reading's noise
-    Wn = np.asarray(CAL.simulate_log_c(SC, np.asarray(clean.p), q, seed=3, settle=0.04, **truth).W)
+    Wn = np.asarray(CAL.simulate_log_c(SC, np.asarray(clean.p), q, seed=3, settle=SETTLE, **truth).W)
     r = (Wn - W) / R.reading_noise_std(SC)
     assert 0.3 < float(np.std(r[1:])) < 3.0
     with pytest.raises(ValueError, match="simulate_log_c"):

@@ -1,5 +1,6 @@
 """Closed-loop episodes on the MJX plant (the main job's sticky contact and F/T filter):
-vmap = loop, forward derivatives = finite differences, sharded = unsharded (2 host devices
+vmap = loop (the batch compiled with ``config.QUICK_COMPILE_CPU``, the loop with XLA's
+defaults), forward derivatives = finite differences, sharded = unsharded (2 host devices
 in a subprocess), the sensor filter's closed form = the C plant's recursion.
 
 Compile budget: one batched function (``rollout_batch``) and one single-episode function
@@ -18,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from cupjax.config import QUICK_COMPILE_CPU
 from cupjax.core import system as S
 from cupjax.core.controller import ControllerParams
 from cupjax.core.plan import TiltPlan
@@ -32,7 +34,8 @@ SC = R.main_job_scenario(physics_dt=0.002, control_dt=0.02, sensor_dt=0.002, rob
 
 
 def _same(a, b, name):
-    """vmap = loop = sharded: two compilations of one episode agree up to MJX's solver
+    """vmap = loop = sharded (and the quick CPU compiler options = XLA's defaults): two
+    compilations of one episode agree up to MJX's solver
     tolerance (elliptic cones, Newton to 1e-10: measured ≤ 6e-7 N on readings of ~9 N),
     so each field is compared to 1e-5 relative, 1e-6 of its largest value absolute; a
     mixed-up batch would be off by the scenarios' differences (> 1e-3 rad of tilt)."""
@@ -67,7 +70,9 @@ def setup():
     items = _batch(3)
     # item 3: item 0's scenario with another noise seed
     items.append(dataclasses.replace(items[0], key=jax.random.key_data(jax.random.PRNGKey(99))))
-    tb = R.rollout_batch(params, ep, R.stack_scenarios(items), shard=False)
+    # the batch is compiled with cupjax.config.QUICK_COMPILE_CPU, the jvp with XLA's defaults
+    ep_quick = ep._replace(compiler_options=tuple(QUICK_COMPILE_CPU.items()))
+    tb = R.rollout_batch(params, ep_quick, R.stack_scenarios(items), shard=False)
     return params, ep, jvp, items, tb
 
 

@@ -45,6 +45,7 @@ from cupjax.core import spatial
 from cupjax.core.cup import LocalLinearCup
 from cupjax.experiments.rollout import (
     episode_fn,
+    episode_jit,
     episode_scenario,
     reading_noise_std,
     replay_open_loop,
@@ -76,7 +77,7 @@ def simulate_log(episode, truth, p, R, seed: int = 0, noise: bool = True) -> Cal
     ``rollout.reading_noise_std(episode.base)``: ``sensor.NOISE_STD`` for raw samples,
     less through the sensor's low-pass)."""
 
-    W, _ = _replay_fn(episode)(truth, jnp.asarray(p), jnp.asarray(R))
+    W, _ = _replay_jvp_fn(episode, _DEFAULT_NAMES)(truth, jnp.asarray(p), jnp.asarray(R))
     if noise:
         W = W + jnp.asarray(reading_noise_std(episode.base)) * jax.random.normal(jax.random.PRNGKey(seed), W.shape)
     return CalibrationLog(jnp.asarray(p), jnp.asarray(R), W)
@@ -125,35 +126,35 @@ class CalibrationResult:
     history: np.ndarray
 
 
-def _replay_fn(episode):
-    """``jit(replay_open_loop)`` of the episode, (es, p, R) → (W, tilt); compiled once per
-    episode (and log length), shared by :func:`simulate_log` and the line searches."""
-
-    return episode_fn("calibrate.replay", episode, None,
-                      lambda: jax.jit(lambda es, p, R: replay_open_loop(episode, es, p, R)))
+#: the parameters :func:`simulate_log` differentiates (the default fit's), so that the log
+#: and a default calibration share one compiled program
+_DEFAULT_NAMES = ("table_offset", "stiffness_scale")
 
 
-def _residual_jacobian_fn(episode, names):
-    """jit of (z, base, p, R, W, wts) → (r, J): the weighted residual ``(Ŵ(θ) − W)·wts``
-    (flattened, T·6) and its forward Jacobian (T·6, k) at the scaled parameters z
-    (θ = z ⊙ scale), from one ``vmap`` of ``jvp`` over the k unit tangents (the primal is
-    computed once, as ``jax.jacfwd`` does)."""
+def _replay_jvp_fn(episode, names):
+    """jit of (es, p, R) → (W (T, 6), dW (T, 6, k)): the open-loop replay's wrench readings
+    at scenario ``es`` and their forward derivatives w.r.t. the k scaled parameters
+    z_i = θ_i / ``CAL_PARAMS[names[i]]`` (one ``vmap`` of ``jvp`` over the k unit tangents; the
+    primal is computed once, as ``jax.jacfwd`` does, and is exactly the replay at ``es``).
+    One program serves :func:`simulate_log`, the Gauss–Newton steps and the line searches;
+    compiled once per episode, names and log length."""
 
     names = tuple(names)
     scale = jnp.asarray([CAL_PARAMS[n] for n in names])
 
     def build():
-        def res_jac(z, base, p, R, W, wts):
-            def resid(zz):
-                es = dataclasses.replace(base, **{n: zz[i] * scale[i] for i, n in enumerate(names)})
-                Wh, _ = replay_open_loop(episode, es, p, R)
-                return ((Wh - W) * wts).ravel()
+        def replay_jvp(es, p, R):
+            def W_of(dz):
+                return replay_open_loop(episode, dataclasses.replace(
+                    es, **{n: getattr(es, n) + dz[i] * scale[i] for i, n in enumerate(names)}), p, R)[0]
 
-            return jax.vmap(lambda t: jax.jvp(resid, (z,), (t,)), out_axes=(None, 1))(jnp.eye(len(names), dtype=z.dtype))
+            eye = jnp.eye(len(names), dtype=jnp.float64)
+            return jax.vmap(lambda t: jax.jvp(W_of, (jnp.zeros(len(names), jnp.float64),), (t,)),
+                            out_axes=(None, -1))(eye)
 
-        return jax.jit(res_jac)
+        return episode_jit(episode, replay_jvp)
 
-    return episode_fn("calibrate.res_jac", episode, names, build)
+    return episode_fn("calibrate.replay_jvp", episode, names, build)
 
 
 def calibrate_scenario(episode, log: CalibrationLog, names=("table_offset", "stiffness_scale"), init=None,
@@ -179,16 +180,19 @@ def calibrate_scenario(episode, log: CalibrationLog, names=("table_offset", "sti
     z0 = jnp.asarray([float(init.get(n, getattr(base, n))) for n in names]) / scale
     wts = jnp.asarray(1.0 / reading_noise_std(episode.base) if weights is None else weights)
 
-    rj = _residual_jacobian_fn(episode, names)
-    replay = _replay_fn(episode)
+    fn = _replay_jvp_fn(episode, names)
 
-    def res_jac(z):
-        return rj(z, base, log.p, log.R, log.W, wts)
+    def replay(z):
+        return fn(dataclasses.replace(base, **{n: z[i] * scale[i] for i, n in enumerate(names)}), log.p, log.R)
+
+    def res_jac(z):  # the weighted residual (T·6,) and its Jacobian (T·6, k) w.r.t. z
+        W, dW = replay(z)
+        return ((W - log.W) * wts).ravel(), (dW * wts[:, None]).reshape(T * 6, len(names))
 
     def cost_fn(z):
-        es = dataclasses.replace(base, **{n: z[i] * scale[i] for i, n in enumerate(names)})
-        W, _ = replay(es, log.p, log.R)
+        W, _ = replay(z)
         return 0.5 * jnp.sum(((W - log.W) * wts) ** 2)
+
     opt = optax.sgd(1.0)  # the update is the Gauss–Newton step times a line-searched factor
     z, st = z0, opt.init(z0)
     hist = []

@@ -1,7 +1,8 @@
 """Whole closed-loop episodes (MJX plant + compiled controller) as one pure function.
 
-``rollout(params, model, scen, n_steps)`` runs one tilt: an outer ``lax.scan`` over
-control steps, each one
+``rollout(params, model, scen, n_steps)`` runs one tilt: an outer ``lax.scan`` over the
+settle periods (the hand held at its start pose, no controller) and the control steps,
+each control step one
 
 1. builds the controller's :class:`~cupjax.core.controller.Observation` from the plant state
    at the end of the previous period: the flange pose (robot feedback), the wrist
@@ -14,6 +15,11 @@ control steps, each one
 3. runs an inner ``lax.scan`` over the period's physics substeps with the same
    per-substep kernel as the MJX plant (``cupjax.sim.mjx_plant.physics_step`` →
    ``kernel.substep`` → ``mjx.step``).
+
+The settle and the control periods share that one scan, so an episode's program holds one
+compiled MJX step and one controller; XLA options for its programs (e.g.
+:data:`cupjax.config.QUICK_COMPILE_CPU`, about half the CPU compile time) are the
+episode's (``make_episode(compiler_options=...)``, :func:`episode_jit`).
 
 Everything is pure, so ``jax.vmap(rollout, (None, None, 0, None))`` runs a batch of
 scenarios, :func:`rollout_batch` shards the batch over every local device, and
@@ -39,8 +45,9 @@ SI units throughout (m, rad, N, N·m, kg, s).
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -66,7 +73,7 @@ from cupjax.sim.collect import CollectConfig, sample_deformations
 from cupjax.sim.cup_truth import CupTruthParams, tip_wrench
 from cupjax.sim.scene import Scenario
 
-__all__ = ["EpisodeScenario", "EpisodeTrajectory", "Episode", "make_episode", "episode_scenario",
+__all__ = ["EpisodeScenario", "EpisodeTrajectory", "Episode", "make_episode", "episode_jit", "episode_scenario",
            "stack_scenarios", "rollout", "rollout_batch", "place_batch", "summary_batch_fn", "summarize", "synthetic_cup_dataset",
            "default_cup_model", "replay_open_loop", "reading_noise_std", "main_job_scenario", "SWEPT"]
 
@@ -108,13 +115,15 @@ def stack_scenarios(items) -> EpisodeScenario:
 
 
 class Episode(NamedTuple):
-    """Static pieces of an episode: the nominal Scenario (Python), its MJX model and the
-    number of control steps."""
+    """Static pieces of an episode: the nominal Scenario (Python), its MJX model, the
+    number of control steps and the XLA options its programs are compiled with
+    (:func:`episode_jit`)."""
 
     base: Scenario
     model: mjx_plant.MjxModel
     n_steps: int
     arrays: mjx_plant.ScenarioArrays  # the nominal scenario's traced values (built outside jit)
+    compiler_options: tuple = ()  # (name, value) pairs of XLA options; () = XLA's defaults
 
 
 def main_job_scenario(block: str = "wood", plant_contact: str | None = None, ft_lowpass_hz: float | None = None,
@@ -130,13 +139,16 @@ def main_job_scenario(block: str = "wood", plant_contact: str | None = None, ft_
 
 
 def make_episode(base: Scenario | None = None, n_steps: int | None = None, params=None,
-                 settle_steps: int = 10, settle: float = 0.3, solver: mjx_plant.MjxSolver | None = None) -> Episode:
+                 settle_steps: int = 10, settle: float = 0.3, solver: mjx_plant.MjxSolver | None = None,
+                 compiler_options: Mapping[str, Any] | None = None) -> Episode:
     """Build the nominal MJX model once (outside jit).  ``base`` default: the main job's
     plant (:func:`main_job_scenario`: sticky contact, 10 Hz F/T filter).  ``n_steps``
     default: the plan's steps + ``settle_steps`` (as ``experiments.tilt.run_tilt``); ``settle``
     (s) before the loop.  The plant's contact model (cone, impratio, solimp) and the
     sensor's low-pass come from ``base``; ``solver``: MJX solver overrides
     (:class:`~cupjax.sim.mjx_plant.MjxSolver`; None: the scene's, as the C plant).
+    ``compiler_options``: XLA options for every program compiled over this episode
+    (:func:`episode_jit`; e.g. :data:`cupjax.config.QUICK_COMPILE_CPU`; None: XLA's defaults).
     RuntimeError unless float64 is on (the MJX plant's arrays are float64: ``cupjax.configure()``)."""
     require_x64("the MJX episodes (cupjax.experiments.rollout)")
     base = main_job_scenario() if base is None else base
@@ -150,8 +162,17 @@ def make_episode(base: Scenario | None = None, n_steps: int | None = None, param
     if int(n_steps) < 1:
         raise ValueError(f"n_steps must be ≥ 1, got {n_steps}")
     _lowpass_weights(base, base.substeps)  # checks the sensor rate against the control period
+    opts = tuple(sorted(dict(compiler_options or {}).items()))
     return Episode(base, mjx_plant.make_mjx_model(base, settle=settle, solver=solver), int(n_steps),
-                   mjx_plant.scenario_arrays(base))
+                   mjx_plant.scenario_arrays(base), opts)
+
+
+def episode_jit(episode: Episode, fun, **jit_kwargs):
+    """``jax.jit(fun, **jit_kwargs)`` compiled with the episode's XLA options
+    (``make_episode(compiler_options=...)``)."""
+    if episode.compiler_options:
+        jit_kwargs["compiler_options"] = dict(episode.compiler_options)
+    return jax.jit(fun, **jit_kwargs)
 
 
 # ----------------------------------------------------------------------------- scenario → plant arrays
@@ -189,27 +210,44 @@ def _plant_model(model: mjx_plant.MjxModel, sa: mjx_plant.ScenarioArrays, mass_s
     )
 
 
-def _plant_init(model: mjx_plant.MjxModel, m, sa: mjx_plant.ScenarioArrays):
-    """Carry after the settle period: (mjx.Data, p_h, R_h, sealed), and the last coupling.
+def _plant_start(model: mjx_plant.MjxModel, m, sa: mjx_plant.ScenarioArrays):
+    """The plant's carry at t = 0: (mjx.Data at the start poses, hand p_h, R_h, sealed 1.0).
 
-    Same as the start of ``mjx_plant.mjx_rollout`` (which does not expose it)."""
+    ``mjx.make_data``'s leaves have the dtypes and shapes a physics step returns, so one
+    ``scan`` carries it from the first step on (a mismatch would be a TypeError of the
+    scan).  ``mjx.step`` runs ``mjx.forward`` on entry and reads no output of an earlier
+    forward (the solver's warm start is ``qacc_warmstart``, which only a step writes), so the
+    start needs no forward of its own."""
 
-    kp = sa.kernel
     qpos0 = sa.block_qpos0.at[2].add(sa.table_offset)
     d = mjx.make_data(m, impl="jax")
     d = d.replace(qpos=qpos0.astype(d.qpos.dtype), mocap_pos=sa.hand_p0[None].astype(d.mocap_pos.dtype),
                   mocap_quat=spatial.matrix_to_quat(sa.hand_R0)[None].astype(d.mocap_quat.dtype))
-    d = mjx_plant.forward(m, d)
-    carry = (d, sa.hand_p0, sa.hand_R0, jnp.asarray(1.0, jnp.float64))
-    # one step outside any scan fixes every carried dtype (MJX contact ids change dtype)
-    carry, c = mjx_plant.physics_step(model, m, kp, carry, (sa.hand_p0, sa.hand_R0))
+    return d, sa.hand_p0, sa.hand_R0, jnp.asarray(1.0, jnp.float64)
 
-    def body(carry, _):
-        carry, c = mjx_plant.physics_step(model, m, kp, carry, (sa.hand_p0, sa.hand_R0))
-        return carry, c.flange
 
-    carry, fl = jax.lax.scan(body, carry, None, length=model.settle_steps - 1)
-    return carry, fl[-1] if model.settle_steps > 1 else c.flange
+def _tied(tree, es: EpisodeScenario):
+    """``tree`` with every leaf made a function of the scenario's values (x + 0·s: the same
+    values), so that under ``vmap`` / ``jvp`` a ``scan`` started from it carries a batched /
+    tangent-bearing value from the first iteration: JAX then traces each scan body once
+    instead of again for every carry that turns batched (or differentiated) inside it, at
+    every level of the nested scans and loops (the episode's tracing time halves)."""
+    s = 0.0 * (sum(getattr(es, n) for n in SWEPT) + es.key[0].astype(jnp.float64))
+
+    def tie(x):
+        x = jnp.asarray(x)
+        return x | s.astype(bool) if x.dtype == bool else x + s.astype(x.dtype)
+
+    return jax.tree.map(tie, tree)
+
+
+def _settle_periods(model: mjx_plant.MjxModel) -> tuple[int, int]:
+    """The settle (``model.settle_steps`` physics steps holding the start pose) as control
+    periods, so that it runs in the same ``scan`` (one compiled physics step) as the
+    episode: ``(n, skip)``, n ≥ 1 periods of which the first skips its first ``skip``
+    substeps (0 when the settle is a whole number of periods)."""
+    n = max(1, -(-model.settle_steps // model.substeps))
+    return n, n * model.substeps - max(1, model.settle_steps)
 
 
 def _lowpass_weights(base: Scenario, substeps: int):
@@ -255,21 +293,30 @@ def reading_noise_std(base: Scenario) -> np.ndarray:
     return sd * a * np.sqrt((1.0 + 2.0 * rho * b) / (1.0 - b * b))
 
 
-def _period(model, m, kp, carry, target, y=None, lp=None):
+def _period(model, m, kp, carry, target, y=None, lp=None, skip=None):
     """One control period: ``model.substeps`` physics steps holding ``target``.
 
     ``y``: the sensor's low-pass state (6,) before the period, ``lp``: ``_lowpass_weights``
     (None: no filter).  ``out["reading"]`` is the noise-free reading at the period's end
-    (the filter state, or the last substep's flange wrench)."""
+    (the filter state, or the last substep's flange wrench); ``out["flange"]`` the last
+    substep's flange wrench.  ``skip`` (traced int, or None: 0): the first ``skip`` substeps
+    leave the plant as it is (a settle shorter than whole periods)."""
 
-    def sub(carry, _):
-        carry, c = mjx_plant.physics_step(model, m, kp, carry, target)
-        return carry, (c.margin, c.flange, c.lam, c.X)
+    def sub(carry, i):
+        new, c = mjx_plant.physics_step(model, m, kp, carry, target)
+        if skip is not None:
+            new = jax.tree.map(lambda a, b: jnp.where(i >= skip, a, b), new, carry)
+        return new, (c.margin, c.flange, c.lam, c.X)
 
-    carry, (margins, fl, lam, X) = jax.lax.scan(sub, carry, None, length=model.substeps)
+    carry, (margins, fl, lam, X) = jax.lax.scan(sub, carry, jnp.arange(model.substeps))
     reading = fl[-1] if lp is None else lp[0] * y + jnp.asarray(lp[1]) @ fl
     return carry, dict(min_margin=jnp.min(margins), flange=fl[-1], reading=reading, cup_wrench=lam[-1], X=X[-1],
                        peak_cup_force=jnp.max(jnp.linalg.norm(lam[:, :3], axis=-1)))
+
+
+def _settle_skip(j, skip0: int):
+    """``skip`` of period j (traced) when the first settle period skips ``skip0`` substeps."""
+    return None if skip0 == 0 else jnp.where(j == 0, skip0, 0)
 
 
 def _table_normal(m, d):
@@ -355,13 +402,14 @@ def rollout(params, episode: Episode, es: EpisodeScenario, noise: bool = True) -
     sa = plant_arrays(episode, es)
     m = _plant_model(model, sa, es.mass_scale)
     kp = sa.kernel
-    carry, flange = _plant_init(model, m, sa)
+    carry = _plant_start(model, m, sa)
     key = es.key
     tare = _tare_error(key) if noise else jnp.zeros(6)
     # the sensor's on-board low-pass (Scenario.ft_lowpass_hz): started on the first sample
     # at the end of the settle period, as the C plant; its reading's noise std is smaller
     lp = _lowpass_weights(episode.base, model.substeps)
     std_f = reading_noise_std(episode.base)
+    std_raw = np.asarray(_sensor.NOISE_STD)
 
     def observe(carry, w_clean, k, std):
         d, p_h, R_h, sealed = carry
@@ -371,27 +419,50 @@ def rollout(params, episode: Episode, es: EpisodeScenario, noise: bool = True) -
             w, valid = w_clean, jnp.asarray(True)
         return C.Observation(p_h, spatial.matrix_to_quat(R_h), w, valid, sealed > 0.5)
 
-    obs0 = observe(carry, flange, 0, np.asarray(_sensor.NOISE_STD))  # the filter's first (raw) sample
-    state = C.init(params, obs0)
+    # one scan over the settle periods (the hand held at its start pose, no controller) and
+    # the n_steps control periods: one compiled physics step and one controller serve both
+    n_settle, skip0 = _settle_periods(model)
+    f64 = jnp.float64
+    hold = (sa.hand_p0, sa.hand_R0)
+    w0 = jnp.zeros(6, f64)
+    # a placeholder controller state for the settle periods (C.init's types, traced abstractly)
+    sds = lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x))  # noqa: E731
+    obs_t = C.Observation(sds(sa.hand_p0), jax.ShapeDtypeStruct((4,), f64), sds(w0), jax.ShapeDtypeStruct((), bool),
+                          jax.ShapeDtypeStruct((), bool))
+    state0 = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype),
+                          jax.eval_shape(C.init, jax.tree.map(sds, params), obs_t))
 
-    def control_step(c, k):
-        carry, reading, state = c
+    def settle(carry, reading, state, k):
+        return state, hold, (jnp.zeros((), f64), jnp.zeros((), jnp.int32), jnp.asarray(False), jnp.zeros(6, f64))
+
+    def control(carry, reading, state, k):
+        # the first control step: the controller starts on the settle's last (raw) sample
+        state = jax.lax.cond(k == 0, lambda: C.init(params, observe(carry, reading, 0, std_raw)), lambda: state)
         obs = observe(carry, reading, k + 1, std_f)
         state, cmd, info = C.step(params, state, obs)
         R_cmd = spatial.quat_to_matrix(cmd.q)
         p_t = jnp.where(cmd.valid, cmd.p, carry[1])
         R_t = jnp.where(cmd.valid, R_cmd, carry[2])
-        carry, out = _period(model, m, kp, carry, (p_t, R_t), reading, lp)
+        return state, (p_t, R_t), (jnp.asarray(info.tilt, f64), jnp.asarray(cmd.mode, jnp.int32),
+                                   jnp.asarray(info.good, bool), jnp.asarray(obs.wrench, f64))
+
+    def period(c, j):
+        carry, reading, state = c
+        k = j - n_settle  # the control step (< 0: settling)
+        state, target, (est, mode, good, wrench) = jax.lax.cond(k >= 0, control, settle, carry, reading, state, k)
+        carry, out = _period(model, m, kp, carry, target, reading, lp, _settle_skip(j, skip0))
         d, p_h, R_h, sealed = carry
         R_o = spatial.quat_to_matrix(d.qpos[3:7])
         tr = EpisodeTrajectory(
-            tilt=kernel.tilt_angle(R_o), est_tilt=info.tilt, mode=cmd.mode, good=info.good, sealed=sealed,
+            tilt=kernel.tilt_angle(R_o), est_tilt=est, mode=mode, good=good, sealed=sealed,
             min_margin=out["min_margin"], cup_wrench=out["cup_wrench"], peak_cup_force=out["peak_cup_force"],
-            table_normal=_table_normal(m, d), wrench=obs.wrench, hand_p=p_h, X=out["X"])
-        return (carry, out["reading"], state), tr
+            table_normal=_table_normal(m, d), wrench=wrench, hand_p=p_h, X=out["X"])
+        # the filter starts on the settle's last sample (raw), then filters every period
+        reading = jnp.where(k < 0, out["flange"], out["reading"])
+        return (carry, reading, state), tr
 
-    _, traj = jax.lax.scan(control_step, (carry, flange, state), jnp.arange(episode.n_steps))
-    return traj
+    _, traj = jax.lax.scan(period, _tied((carry, w0, state0), es), jnp.arange(n_settle + episode.n_steps))
+    return jax.tree.map(lambda x: x[n_settle:], traj)
 
 
 def summarize(traj: EpisodeTrajectory, goal: float, tol: float = np.radians(1.0)) -> dict:
@@ -452,7 +523,7 @@ def summary_batch_fn(episode: Episode, noise: bool, goal: float, tol: float):
     with :func:`place_batch` first; ``fn.lower(params, es).compile()`` separates the
     compilation from the runs."""
     return episode_fn("summary_batch", episode, (bool(noise), float(goal), float(tol)),
-                      lambda: jax.jit(lambda p, e: summarize(
+                      lambda: episode_jit(episode, lambda p, e: summarize(
                           jax.vmap(lambda x: rollout(p, episode, x, noise))(e), goal, tol)))
 
 
@@ -474,7 +545,8 @@ def episode_fn(kind: str, episode: Episode, extra, build):
 
 def _batched_fn(episode: Episode, noise: bool):
     return episode_fn("rollout_batch", episode, bool(noise),
-                      lambda: jax.jit(jax.vmap(lambda p, e: rollout(p, episode, e, noise), in_axes=(None, 0))))
+                      lambda: episode_jit(episode, jax.vmap(lambda p, e: rollout(p, episode, e, noise),
+                                                            in_axes=(None, 0))))
 
 
 # ----------------------------------------------------------------------------- open-loop replay (calibration)
@@ -486,17 +558,25 @@ def replay_open_loop(episode: Episode, es: EpisodeScenario, p_cmd, R_cmd):
     model = episode.model
     sa = plant_arrays(episode, es)
     m = _plant_model(model, sa, es.mass_scale)
-    carry, flange0 = _plant_init(model, m, sa)
+    carry = _plant_start(model, m, sa)
     lp = _lowpass_weights(episode.base, model.substeps)
+    # the settle periods (hand held at its start pose) and the logged ones in one scan
+    n_settle, skip0 = _settle_periods(model)
+    p_cmd, R_cmd = jnp.asarray(p_cmd), jnp.asarray(R_cmd)
+    p_all = jnp.concatenate([jnp.broadcast_to(sa.hand_p0, (n_settle, 3)).astype(p_cmd.dtype), p_cmd])
+    R_all = jnp.concatenate([jnp.broadcast_to(sa.hand_R0, (n_settle, 3, 3)).astype(R_cmd.dtype), R_cmd])
 
-    def body(c, tgt):
+    def body(c, x):
         carry, reading = c
-        carry, out = _period(model, m, sa.kernel, carry, tgt, reading, lp)
+        j, tgt = x
+        carry, out = _period(model, m, sa.kernel, carry, tgt, reading, lp, _settle_skip(j, skip0))
         R_o = spatial.quat_to_matrix(carry[0].qpos[3:7])
-        return (carry, out["reading"]), (reading, kernel.tilt_angle(R_o))
+        # the filter starts on the settle's last sample (raw), then filters every period
+        return (carry, jnp.where(j < n_settle, out["flange"], out["reading"])), (reading, kernel.tilt_angle(R_o))
 
-    _, (W, tilt) = jax.lax.scan(body, (carry, flange0), (jnp.asarray(p_cmd), jnp.asarray(R_cmd)))
-    return W, tilt
+    _, (W, tilt) = jax.lax.scan(body, _tied((carry, jnp.zeros(6, jnp.float64)), es),
+                                (jnp.arange(n_settle + p_cmd.shape[0]), (p_all, R_all)))
+    return W[n_settle:], tilt[n_settle:]
 
 
 # ----------------------------------------------------------------------------- the controller's cup model

@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cupjax.experiments.rollout import SWEPT, episode_scenario, rollout
+from cupjax.experiments.rollout import SWEPT, episode_jit, episode_scenario, rollout
 
 __all__ = ["outcomes", "sensitivities", "OUTCOMES", "FD_STEPS", "COARSE_STEPS"]
 
@@ -71,8 +71,8 @@ def sensitivities(params, episode, x0=None, rtol: float = 0.05, atol=(1e-2, 1e-1
 
     x0 = np.array([0.0, 0.0, 1.0, 1.0, 1.0]) if x0 is None else np.asarray(x0, float)
     steps = {**FD_STEPS, **(steps or {})}
-    f = jax.jit(lambda x: outcomes(params, episode, x))
-    J_fn = jax.jit(jax.jacfwd(lambda x: outcomes(params, episode, x)))
+    f = episode_jit(episode, lambda x: outcomes(params, episode, x))
+    J_fn = episode_jit(episode, jax.jacfwd(lambda x: outcomes(params, episode, x)))
     t0 = time.perf_counter()
     J = np.asarray(J_fn(jnp.asarray(x0)))
     tj = time.perf_counter() - t0
