@@ -14,9 +14,9 @@
 :func:`low_latency_cpu` (no async dispatch, the non-concurrent scheduler) is separate because
 ``XLA_FLAGS`` must be set before the backend starts and is the caller's choice.
 
-:data:`QUICK_COMPILE_CPU` is a per-program choice, not a process setting: XLA options for
-one ``jax.jit`` (``compiler_options=``), which the MJX episodes take as
-``make_episode(..., compiler_options=QUICK_COMPILE_CPU)``.
+:data:`QUICK_COMPILE_CPU` and :data:`QUICKEST_COMPILE_CPU` are per-program choices, not
+process settings: XLA options for one ``jax.jit`` (``compiler_options=``), which the MJX
+episodes take as ``make_episode(..., compiler_options=QUICK_COMPILE_CPU)``.
 """
 
 from __future__ import annotations
@@ -27,15 +27,22 @@ from pathlib import Path
 
 import jax
 
-__all__ = ["configure", "low_latency_cpu", "require_x64", "default_cache_dir", "QUICK_COMPILE_CPU"]
+__all__ = ["configure", "low_latency_cpu", "require_x64", "default_cache_dir", "QUICK_COMPILE_CPU",
+           "QUICKEST_COMPILE_CPU"]
 
 #: XLA options (``jax.jit(..., compiler_options=...)``) that shorten the CPU compilation of the
 #: large MJX closed loops: XLA's MLIR fusion emitters off (``xla_cpu_use_fusion_emitters``), so
-#: fusions are emitted by the classic LLVM IR emitters.  On the 2-core x86_64 VM, the vmapped
-#: closed loop of ``examples/04_vmap_sweep.py`` compiles in about half the time and runs no
-#: slower (docs in ``examples/README.md``); values are unchanged up to floating-point
-#: reassociation.  Applies to the programs it is passed to only; other backends ignore it.
+#: fusions are emitted by the classic LLVM IR emitters.  On the 2-core x86_64 VM the vmapped
+#: closed loop of ``examples/04_vmap_sweep.py`` (6 scenarios) compiled in 56 s instead of 104 s
+#: and its batch ran in 0.13 s instead of 0.30 s (wall, load average 4–5); the episodes agree
+#: with XLA's defaults to MJX's solver tolerance (``tests/test_rollout.py``).  Applies to the
+#: programs it is passed to only; other backends ignore it.
 QUICK_COMPILE_CPU = types.MappingProxyType({"xla_cpu_use_fusion_emitters": False})
+#: :data:`QUICK_COMPILE_CPU` and LLVM's optimisation off (``xla_backend_optimization_level`` 0):
+#: for programs run a few times, where compiling is all the cost (the examples).  On the same
+#: VM that closed loop compiled in 36 s instead of 96 s with :data:`QUICK_COMPILE_CPU` and its
+#: batch ran in 0.5 s instead of 0.2 s (wall, load average 4–7; ``examples/README.md``).
+QUICKEST_COMPILE_CPU = types.MappingProxyType({**QUICK_COMPILE_CPU, "xla_backend_optimization_level": 0})
 
 
 def default_cache_dir() -> str:

@@ -31,7 +31,10 @@ GOAL_DEG = 5.0
 base = cupjax.main_job_scenario("wood", physics_dt=0.002, sensor_dt=0.002, robot_dt=0.004)
 plan = cupjax.TiltPlan.make(goal_deg=GOAL_DEG, rate_deg=1.0)
 params = cupjax.ControllerParams.make(cupjax.make_task(base), default_cup_model(), plan, backend="interior")
-episode = cupjax.make_episode(base, params=params, settle_steps=2)
+# compiled for a short life (cupjax.config.QUICKEST_COMPILE_CPU: XLA's classic CPU emitters, no LLVM
+# optimisation): about a third of XLA's default compile time; the programs run slower, which costs little here
+episode = cupjax.make_episode(base, params=params, settle_steps=2,
+                              compiler_options=cupjax.config.QUICKEST_COMPILE_CPU)
 
 # 3 table offsets × 2 pads (SI: m), everything else nominal, one sensor-noise seed
 table = grid_table(dict(table_offset=(-2e-3, 2e-3, 3), pad=(0.0, 5e-3, 2)))

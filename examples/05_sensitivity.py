@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import cupjax
-from cupjax.experiments.rollout import default_cup_model
+from cupjax.experiments.rollout import default_cup_model, episode_jit
 from cupjax.experiments.sensitivity import outcomes
 
 cupjax.configure()
@@ -30,7 +30,10 @@ cupjax.configure()
 base = cupjax.main_job_scenario("wood", physics_dt=0.002, sensor_dt=0.002, robot_dt=0.004)
 plan = cupjax.TiltPlan.make(goal_deg=5.0, rate_deg=1.0)
 params = cupjax.ControllerParams.make(cupjax.make_task(base), default_cup_model(), plan, backend="interior")
-episode = cupjax.make_episode(base, params=params, settle_steps=2)
+# compiled for a short life (cupjax.config.QUICKEST_COMPILE_CPU: XLA's classic CPU emitters, no LLVM
+# optimisation): about a third of XLA's default compile time; the programs run slower, which costs little here
+episode = cupjax.make_episode(base, params=params, settle_steps=2,
+                              compiler_options=cupjax.config.QUICKEST_COMPILE_CPU)
 
 # scenario vector (SI): table offset (m), pad (m), mass scale, stiffness scale, friction
 x0 = jnp.array([0.0, 0.0, 1.0, 1.0, 1.0])
@@ -44,7 +47,7 @@ def final_tilt(z):
 
 z0 = jnp.array([0.0, 1.0])
 # one compiled function serves both: jax.jvp returns the value and one directional derivative
-value_and_tangent = jax.jit(lambda z, t: jax.jvp(final_tilt, (z,), (t,)))
+value_and_tangent = episode_jit(episode, lambda z, t: jax.jvp(final_tilt, (z,), (t,)))  # jax.jit, episode's options
 E = np.eye(2)
 f0, _ = value_and_tangent(z0, E[0])
 J = np.array([float(value_and_tangent(z0, e)[1]) for e in E])  # forward mode: rad/m, rad/unit

@@ -31,7 +31,10 @@ cupjax.configure()
 # the main job's plant at 2 ms physics and a 20 ms control period (short)
 base = cupjax.main_job_scenario(physics_dt=0.002, control_dt=0.02, sensor_dt=0.002, robot_dt=0.002)
 p, q = pivot_tilt_commands(base, np.radians(6.0), 8)  # 8 flange targets (m, w-first)
-episode = cupjax.make_episode(base, n_steps=len(p), settle=0.04)
+# compiled for a short life (cupjax.config.QUICKEST_COMPILE_CPU: XLA's classic CPU emitters, no LLVM
+# optimisation): about a third of XLA's default compile time; the programs run slower, which costs little here
+episode = cupjax.make_episode(base, n_steps=len(p), settle=0.04,
+                              compiler_options=cupjax.config.QUICKEST_COMPILE_CPU)
 
 truth = dict(table_offset=1.2e-3, stiffness_scale=1.1)
 R = cupjax.spatial.quat_to_matrix(jnp.asarray(q))
