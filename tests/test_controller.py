@@ -130,7 +130,9 @@ def test_specialized_step_gives_the_step_s_commands(params_ip):
         state, cmd, info = JSTEP(params_ip, state, obs)
         s_state, s_cmd, s_info = sstep(s_state, obs)
         np.testing.assert_allclose(np.asarray(s_cmd.p), np.asarray(cmd.p), rtol=0, atol=1e-10)  # m
-        np.testing.assert_allclose(np.asarray(s_cmd.q), np.asarray(cmd.q), rtol=0, atol=1e-10)
+        # the same rotation: q and −q (the flange points down, w ≈ 0, so roundoff picks the sign)
+        sq, q = np.asarray(s_cmd.q), np.asarray(cmd.q)
+        assert min(np.max(np.abs(sq - q)), np.max(np.abs(sq + q))) < 1e-10, (sq, q)
         assert int(s_cmd.mode) == int(cmd.mode) == int(log[t][1].mode)
         np.testing.assert_allclose(float(s_info.tilt), float(info.tilt), rtol=0, atol=1e-10)  # rad
         if bool(cmd.valid):

@@ -63,8 +63,13 @@ KNOWN = {
 }
 
 #: (plant path, controller path, value) equal by coincidence: unrelated quantities, same number
-#: (none: the test plants' own dynamics take odd values, see ``_plants``)
-COINCIDENCES: dict = {}
+#: (the test plants' own dynamics take odd values, see ``_plants``; the default analytic cup's
+#: coupling constant is kept in the first plant, and the second plant's 6.87 shows the
+#: controller's value does not follow it)
+COINCIDENCES: dict = {
+    ("scenario.cup.k_couple", "cup.conj_steps", 7.0): "the conjugate solve's Newton step count (7) vs the "
+                                                       "analytic cup's bending–shear coupling (7, N-scaled)",
+}
 
 #: numbers too common to identify anything (identity entries, halves): never compared
 TRIVIAL = (0.0, 1.0, 0.5, 2.0)
