@@ -32,6 +32,13 @@ SPLIT_SEED = 0
 _CACHE: dict = {}
 
 
+@jax.jit
+def _predict(model, W):
+    """(K, X') of ``model`` at each wrench of W (N, 6); the model an argument, not a constant, so
+    one compiled program serves every collection of the same shape (and the persistent cache)."""
+    return jax.vmap(model.local_fit)(W)
+
+
 def heldout_errors(X, W, holdout: float = HOLDOUT, seed: int = SPLIT_SEED, **fit_kw) -> dict:
     """Held-out accuracy of a :class:`~cupjax.core.cup.LocalLinearCup` (:meth:`~LocalLinearCup.fit`
     with ``fit_kw``: ``k``, ``coords``, …) fitted on all but a share ``holdout`` of the pairs
@@ -52,7 +59,7 @@ def heldout_errors(X, W, holdout: float = HOLDOUT, seed: int = SPLIT_SEED, **fit
     if n_te < 10 or len(tr) <= k:
         raise ValueError(f"heldout_errors: {len(X)} pairs are too few for a {holdout:g} hold-out with k = {k}")
     model = LocalLinearCup.fit(CupDataset(X[tr], W[tr], {}), **fit_kw)
-    K, Xp = jax.jit(jax.vmap(model.local_fit))(jnp.asarray(W[te]))
+    K, Xp = _predict(model, jnp.asarray(W[te]))
     e = np.asarray(Xp) - X[te]
     fe = np.einsum("nij,nj->ni", np.asarray(K), e)
     return {"deformation": np.sqrt(np.mean(e**2, axis=0)), "force": np.sqrt(np.mean(fe**2, axis=0)), "n": int(n_te)}
