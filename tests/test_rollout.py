@@ -250,3 +250,79 @@ def test_default_cup_model_follows_the_main_jobs_coordinates(tmp_path):
     assert load_dataset(path).n == 200
     with pytest.raises(ValueError, match="coords"):
         R.default_cup_model(path, coords="body")
+
+
+# ----------------------------------------------------------------------------- the fitted plant cup
+# the main job's plant with the cup law fitted to the paper's real cup (and that law's own seal)
+SC_FIT = R.main_job_scenario(plant_cup="fitted", physics_dt=0.002, control_dt=0.02, sensor_dt=0.002,
+                             robot_dt=0.002, ft_lowpass_hz=50.0)
+
+
+def _leaves(tree):
+    return {jax.tree_util.keystr(k): np.asarray(v) for k, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
+@pytest.mark.parametrize("errors", [{}, dict(stiffness_scale=1.2), dict(pad=8e-3),
+                                    dict(pad=8e-3, stiffness_scale=0.8, table_offset=1e-3, friction=0.7)],
+                         ids=["none", "stiffness-1.2", "pad-8mm", "all"])
+def test_plant_arrays_of_the_fitted_cup_equal_the_c_scenarios(errors):
+    """``plant_arrays`` (jnp, traced) of the fitted plant equals ``mjx_plant.scenario_arrays`` of the
+    C engine's Scenario with the same errors (``Scenario.true_cup``: stiffness, pad in series),
+    field by field, with the plant cup's own seal; an episode that may carry a pad traces the
+    pad's Newton steps with zero compliance where there is none."""
+    from cupjax.sim import mjx_plant as M
+    from cupjax.sim.cup_fitted import PAD_ITERS, FittedCupParams
+    from cupjax.sim.scene import PAPER_CUP_SEAL
+
+    es = R.episode_scenario(**errors)
+    sc = SC_FIT.replace(table_offset=float(es.table_offset), pad_thickness=float(es.pad),
+                        cup_stiffness_scale=float(es.stiffness_scale), friction=float(es.friction))
+    ref = M.scenario_arrays(sc)
+    assert isinstance(ref.kernel.cup, FittedCupParams) and sc.seal is PAPER_CUP_SEAL
+    for pad in (True, False):
+        if not pad and es.pad > 0:
+            continue
+        ep = R.make_episode(SC_FIT, n_steps=1, settle=0.04, pad=pad)
+        got = jax.jit(lambda e, ep=ep: R.plant_arrays(ep, e))(es)  # traced, as in an episode
+        assert got.kernel.cup.pad_iters == (PAD_ITERS if pad else 0)
+        a, b = _leaves(got), _leaves(ref)
+        assert a.keys() == b.keys()
+        for k in b:
+            np.testing.assert_allclose(a[k], b[k], rtol=1e-14, atol=0, err_msg=k)
+        np.testing.assert_array_equal(np.asarray(got.kernel.seal.vacuum_force), PAPER_CUP_SEAL.vacuum_force)
+        if es.pad > 0:
+            assert got.kernel.cup.pad_iters == ref.kernel.cup.pad_iters
+        else:
+            assert np.all(np.asarray(got.kernel.cup.pad_compliance) == 0.0)
+
+
+def test_the_fitted_cups_pad_switches_off_exactly_and_differentiably():
+    """``pad_iters`` > 0 with zero compliance (a pad-free scenario of a batch that has pads)
+    gives the pad-free wrench (to rounding), and finite derivatives w.r.t. the pad (m) and the
+    stiffness scale at pad = 0, equal to central differences (the pad's compliance switches on
+    for pad > 0; its thickness moves the contact frame)."""
+    from cupjax.sim import cup_law as CL
+
+    ep = R.make_episode(SC_FIT, n_steps=1, settle=0.04, pad=True)
+    ep0 = R.make_episode(SC_FIT, n_steps=1, settle=0.04, pad=False)
+    X = jnp.array([1e-3, -5e-4, -0.012, 0.05, 0.1, 0.01])
+
+    def lam(episode, pad, s):
+        cup = R.plant_arrays(episode, R.episode_scenario(pad=pad, stiffness_scale=s)).kernel.cup
+        return CL.object_wrench(cup, X)
+
+    f = jax.jit(lambda pad, s: lam(ep, pad, s))
+    # the same law, to rounding: two programs, fused differently (measured 1.2e-15 relative)
+    np.testing.assert_allclose(np.asarray(f(0.0, 1.1)), np.asarray(jax.jit(lambda s: lam(ep0, 0.0, s))(1.1)),
+                               rtol=1e-13, atol=0)
+    for t in ((1.0, 0.0), (0.0, 1.0)):
+        _, d = jax.jvp(lambda pad, s: lam(ep, pad, s), (0.0, 1.1), t)
+        assert np.all(np.isfinite(np.asarray(d)))
+    _, ds = jax.jvp(lambda s: lam(ep, 0.0, s), (1.1,), (1.0,))
+    fd = (np.asarray(f(0.0, 1.1 + 1e-6)) - np.asarray(f(0.0, 1.1 - 1e-6))) / 2e-6
+    np.testing.assert_allclose(np.asarray(ds), fd, rtol=1e-6, atol=1e-8)
+    assert np.max(np.abs(fd)) > 1.0  # N per unit scale: the stiffness does act
+    # the pad-free episode refuses a pad it does not carry (and NaNs a traced one)
+    with pytest.raises(ValueError, match="pad=False"):
+        R.plant_arrays(ep0, R.episode_scenario(pad=1e-3))
+    assert np.isnan(float(jax.jit(lambda p: R.plant_arrays(ep0, R.episode_scenario(pad=p)).kernel.cup.stiffness_scale)(1e-3)))

@@ -21,6 +21,7 @@ from cupjax.experiments.calibrate import (
     simulate_log_c,
 )
 from cupjax.experiments.rollout import episode_scenario, main_job_scenario, make_episode
+from cupjax.sim.cup_law import plant_cup_name
 from cupjax.sim.scene import pivot_tilt_commands
 
 SUMMARY = "recover table offset (mm) and cup stiffness scale from logged poses + wrenches (Gauss-Newton/optax through the MJX plant)"
@@ -38,6 +39,7 @@ def main(
              "plant with its own sensor model (noise, filter, tare; independent of the fit's engine)")] = "mjx",
     block: O.Block = "wood",
     plant_contact: O.PlantContact = "sticky",
+    plant_cup: O.PlantCup = None,
     ft_lowpass_hz: Annotated[float, O.arg("ft-lowpass-hz", "the one the log was read through")] = 10.0,
     iters: Annotated[int, tyro.conf.arg(help="Gauss–Newton iterations (count)")] = 8,
     seed: Annotated[int, O.arg("seed", "of the simulated log's sensor noise")] = 0,
@@ -65,11 +67,11 @@ def main(
                 raise O.UsageError(f"--log {str(log)!r}: missing array {key!r} (need p (T,3) m, q (T,4), W (T,6) N, N·m)")
         with z:  # read once, here, before the MJX plant compiles
             p, q, W = (np.asarray(z[k], float) for k in ("p", "q", "W"))
-    base = main_job_scenario(block, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz)
+    base = main_job_scenario(block, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz, plant_cup=plant_cup)
     truth = None
     if log is None:
         p, q = pivot_tilt_commands(base, np.radians(tilt_deg), steps)
-        ep = make_episode(base, n_steps=len(p))
+        ep = make_episode(base, n_steps=len(p), pad=False)  # fits the offset and stiffness; no pad
         truth = dict(table_offset=true_table_offset_mm * 1e-3, stiffness_scale=true_stiffness_scale)
         if log_engine == "c":
             data = simulate_log_c(base, p, q, seed=seed, **truth)
@@ -77,14 +79,14 @@ def main(
             data = simulate_log(ep, episode_scenario(**truth), jnp.asarray(p), spatial.quat_to_matrix(jnp.asarray(q)),
                                 seed=seed)
     else:
-        ep = make_episode(base, n_steps=len(p))
+        ep = make_episode(base, n_steps=len(p), pad=False)
         data = CalibrationLog(jnp.asarray(p), spatial.quat_to_matrix(jnp.asarray(q)), jnp.asarray(W))
     t0 = time.perf_counter()
     res = calibrate_scenario(ep, data, iters=iters, progress=not json_out)
     s = dict(recovered=dict(table_offset_mm=res.values["table_offset"] * 1e3, stiffness_scale=res.values["stiffness_scale"]),
              stderr=dict(table_offset_mm=res.stderr["table_offset"] * 1e3, stiffness_scale=res.stderr["stiffness_scale"]),
              cost=res.cost, iterations=res.iterations, rms_residual=res.rms.tolist(),
-             seconds=time.perf_counter() - t0, steps=int(len(p)))
+             seconds=time.perf_counter() - t0, steps=int(len(p)), plant_cup=plant_cup_name(base.cup))
     if truth is not None:
         s["truth"] = dict(table_offset_mm=true_table_offset_mm, stiffness_scale=true_stiffness_scale)
         s["log_engine"] = log_engine

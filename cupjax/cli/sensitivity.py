@@ -19,6 +19,7 @@ from cupjax.experiments.rollout import (
     make_episode,
 )
 from cupjax.experiments.sensitivity import OUTCOMES, sensitivities
+from cupjax.sim.cup_law import plant_cup_name
 
 _MAIN_JOB = TiltConfig()
 
@@ -36,6 +37,7 @@ def main(
     rate_deg: O.RateDeg = 1.0,
     settle_steps: O.SettleSteps = 3,
     plant_contact: O.PlantContact = "sticky",
+    plant_cup: O.PlantCup = None,
     ft_lowpass_hz: O.FtLowpassHz = 10.0,
     cup_coords: O.CupCoords = _MAIN_JOB.cup_coords,
     rtol: Annotated[float, tyro.conf.arg(help="relative agreement tolerance vs finite differences (ratio)")] = 0.05,
@@ -52,14 +54,15 @@ def main(
                        ("rate-deg", rate_deg), ("settle-steps", settle_steps), ("ft-lowpass-hz", ft_lowpass_hz)):
         O.check(concept, v)  # before the closed loop is compiled
     O.check_range("--rtol", rtol, 0.0, 1.0, "(ratio)", lo_open=True)
-    base = main_job_scenario(block, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz)
-    params = ControllerParams.make(make_task(base), default_cup_model(coords=cup_coords), TiltPlan.make(goal_deg=goal_deg, rate_deg=rate_deg),
+    base = main_job_scenario(block, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz, plant_cup=plant_cup)
+    cup = default_cup_model(coords=cup_coords, plant_cup=plant_cup)
+    params = ControllerParams.make(make_task(base), cup, TiltPlan.make(goal_deg=goal_deg, rate_deg=rate_deg),
                                    backend="interior")
     ep = make_episode(base, params=params, settle_steps=settle_steps)
     x0 = [table_offset_mm * 1e-3, pad_mm * 1e-3, mass_scale, stiffness_scale, friction]
     r = sensitivities(params, ep, x0, rtol=rtol)
     units = dict(table_offset="m", pad="m", mass_scale="1", stiffness_scale="1", friction="1")
-    summary = dict(parameters=list(SWEPT), parameter_units=units, outcomes=list(OUTCOMES),
+    summary = dict(plant_cup=plant_cup_name(base.cup), parameters=list(SWEPT), parameter_units=units, outcomes=list(OUTCOMES),
                outcome_units=dict(final_tilt="rad", peak_cup_force="N", peak_table_normal="N"),
                x0=r["x0"].tolist(), values=r["values"].tolist(),
                jacobian=r["jacobian"].tolist(), finite_difference=r["finite_difference"].tolist(),

@@ -19,6 +19,7 @@ from cupjax.experiments.rollout import (
     main_job_scenario,
     make_episode,
 )
+from cupjax.sim.cup_law import plant_cup_name
 from cupjax.sim.mjx_plant import MjxSolver
 
 GRID = "a grid LO:HI:N or one value"
@@ -47,9 +48,12 @@ def main(
     backend: O.Backend = "boxosqp",
     init_height: O.InitHeight = _MAIN_JOB.init_height,
     height_prior_mm: O.HeightPriorMm = _MAIN_JOB.height_prior_mm,
-    dataset: Annotated[Path | None, O.arg("dataset", "default: the shipped data/cup_dataset, else a synthetic one from the nominal cup law")] = None,
+    dataset: Annotated[Path | None, O.arg("dataset", "default: the shipped collection of the plant's cup law, "
+                                                     "data/cup_dataset (analytic; else a synthetic one from the nominal "
+                                                     "analytic law) or data/fitted_cup_dataset (fitted)")] = None,
     cup_coords: O.CupCoords = _MAIN_JOB.cup_coords,
     plant_contact: O.PlantContact = "sticky",
+    plant_cup: O.PlantCup = None,
     ft_lowpass_hz: O.FtLowpassHz = 10.0,
     mjx_iterations: Annotated[int | None, tyro.conf.arg(help="MJX Newton iterations cap (count; default: the scene's 50, as the C plant)")] = None,
     mjx_ls_iterations: Annotated[int | None, tyro.conf.arg(help="MJX line-search iterations cap (count; default: the scene's 20; 8 diverges on this contact)")] = None,
@@ -95,16 +99,18 @@ def main(
         table = SW.grid_table(ranges, seeds)
     dt = physics_dt_ms * 1e-3
     # the episode reads sensor and robot once per control period; keep their rates multiples of dt
-    base = main_job_scenario(block, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz,
+    base = main_job_scenario(block, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz, plant_cup=plant_cup,
                              physics_dt=dt, sensor_dt=dt, robot_dt=dt * max(1, round(0.004 / dt)))
-    cup = default_cup_model(dataset, coords=cup_coords)
+    cup = default_cup_model(dataset, coords=cup_coords, plant_cup=plant_cup)
     plan = TiltPlan.make(goal_deg=goal_deg, rate_deg=rate_deg)
     hp = tuple(float(x) for x in height_prior_mm)
     params = ControllerParams.make(make_task(base), cup, plan, estimator=estimator, backend=backend,
                                     init_height=init_height, height_prior=height_prior_si(hp))
 
     solver = MjxSolver(mjx_iterations, mjx_ls_iterations, mjx_tolerance)
-    episode = make_episode(base, params=params, settle_steps=settle_steps, solver=solver)
+    # the fitted law's pad minimisation is traced only when some scenario has a pad
+    episode = make_episode(base, params=params, settle_steps=settle_steps, solver=solver,
+                           pad=bool(np.any(table["pad"] > 0)))
     res = SW.run_sweep(params, episode, table, batch=batch, progress=not json_out, noise=noise)
     path = SW.save_sweep(res, results.path(".npz")) if results is not None else None
     png = SW.plot_sweep(res, results.path(".png")) if results is not None else None
@@ -116,7 +122,7 @@ def main(
                    seal_loss_fraction=float(np.mean(res["seal_lost"])),
                    median_abs_error_deg=float(np.median(err)), max_abs_error_deg=float(np.max(err)),
                    median_abs_est_error_deg=float(np.median(np.degrees(np.abs(res["est_error"])))),
-                   goal_deg=goal_deg, init_height=init_height, height_prior_mm=list(hp), cup_coords=cup.coords, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz,
+                   goal_deg=goal_deg, init_height=init_height, height_prior_mm=list(hp), cup_coords=cup.coords, plant_contact=plant_contact, plant_cup=plant_cup_name(base.cup), ft_lowpass_hz=ft_lowpass_hz,
                    mjx_solver=dict(iterations=int(episode.model.m.opt.iterations),
                                    ls_iterations=int(episode.model.m.opt.ls_iterations),
                                    tolerance=float(episode.model.m.opt.tolerance)),

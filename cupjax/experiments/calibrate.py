@@ -44,6 +44,8 @@ from tqdm import tqdm
 from cupjax.core import spatial
 from cupjax.core.cup import LocalLinearCup
 from cupjax.experiments.rollout import (
+    carries_pad,
+    check_pad,
     episode_fn,
     episode_jit,
     episode_scenario,
@@ -175,6 +177,9 @@ def calibrate_scenario(episode, log: CalibrationLog, names=("table_offset", "sti
     if log.p.shape != (T, 3) or log.R.shape != (T, 3, 3) or log.W.shape != (T, 6):
         raise ValueError(f"calibrate: log shapes p {log.p.shape}, R {log.R.shape}, W {log.W.shape}; need (T,3),(T,3,3),(T,6)")
     base = episode_scenario() if base is None else base
+    if "pad" in names and not carries_pad(episode):
+        raise ValueError("calibrate: fitting the pad needs an episode that carries one (make_episode(..., pad=True))")
+    check_pad(episode, base.pad)
     scale = jnp.asarray([CAL_PARAMS[n] for n in names])
     init = {} if init is None else dict(init)
     z0 = jnp.asarray([float(init.get(n, getattr(base, n))) for n in names]) / scale

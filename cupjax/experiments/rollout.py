@@ -35,7 +35,16 @@ The scenario values that vary are a :class:`EpisodeScenario` (traced arrays):
 table offset (m), pad thickness (m), mass scale, cup stiffness scale, friction and the
 noise key.  :func:`episode_scenario` builds one from the swept numbers *differentiably*
 (``scene.Scenario.true_cup`` / ``true_contact_in_object`` reimplemented in jnp: the
-Scenario methods use Python floats).  The mass enters by scaling the block's
+Scenario methods use Python floats).
+
+The plant's cup law is the base scenario's (``Scenario.cup``: the analytic ``cup_truth`` law
+or the law fitted to the paper's real cup, ``cup_fitted``; :func:`main_job_scenario`'s
+``plant_cup``), with that law's own true seal (``scene.plant_seal``).  For the fitted law a
+pad is an inner minimisation of a fixed number of Newton steps (``cup_fitted.PAD_ITERS``),
+traced for every scenario of a batch whether it has a pad or not (zero compliance gives the
+pad-free law exactly); an episode whose scenarios never have one is built with
+``make_episode(..., pad=False)`` and leaves it out (its Newton steps, each a Hessian and a
+line search of the law, are most of the cup's work in a physics step).  The mass enters by scaling the block's
 ``body_mass`` and ``body_inertia`` in the MJX model (MuJoCo's constraint
 ``invweight0`` is left at the nominal mass: a small change of contact softness only).
 
@@ -63,6 +72,7 @@ from cupjax.core.cup import CupDataset, LocalLinearCup
 from cupjax.experiments.config import (
     CUP_COORDS_SIMULATED,
     TiltConfig,
+    controller_dataset,
     load_cup_model,
     make_scenario,
 )
@@ -70,12 +80,13 @@ from cupjax.paths import shipped_dataset
 from cupjax.sim import kernel, mjx_plant
 from cupjax.sim import sensor as _sensor
 from cupjax.sim.collect import CollectConfig, sample_deformations
+from cupjax.sim.cup_fitted import PAD_ITERS, FittedCupParams
 from cupjax.sim.cup_truth import CupTruthParams, tip_wrench
 from cupjax.sim.scene import Scenario
 
 __all__ = ["EpisodeScenario", "EpisodeTrajectory", "Episode", "make_episode", "episode_jit", "episode_scenario",
            "stack_scenarios", "rollout", "rollout_batch", "place_batch", "summary_batch_fn", "summarize", "synthetic_cup_dataset",
-           "default_cup_model", "replay_open_loop", "reading_noise_std", "main_job_scenario", "SWEPT"]
+           "default_cup_model", "replay_open_loop", "reading_noise_std", "main_job_scenario", "carries_pad", "check_pad", "SWEPT"]
 
 #: the swept scenario parameters (names of :class:`EpisodeScenario` fields; SI)
 SWEPT = ("table_offset", "pad", "mass_scale", "stiffness_scale", "friction")
@@ -116,31 +127,36 @@ def stack_scenarios(items) -> EpisodeScenario:
 
 class Episode(NamedTuple):
     """Static pieces of an episode: the nominal Scenario (Python), its MJX model, the
-    number of control steps and the XLA options its programs are compiled with
-    (:func:`episode_jit`)."""
+    number of control steps, the XLA options its programs are compiled with
+    (:func:`episode_jit`) and whether its scenarios may carry a pad (``pad``: with the fitted
+    cup law a pad is traced as the inner minimisation of ``cup_fitted``; False leaves it out,
+    and a scenario with a pad is then refused, :func:`check_pad`)."""
 
     base: Scenario
     model: mjx_plant.MjxModel
     n_steps: int
     arrays: mjx_plant.ScenarioArrays  # the nominal scenario's traced values (built outside jit)
     compiler_options: tuple = ()  # (name, value) pairs of XLA options; () = XLA's defaults
+    pad: bool = True  # the scenarios may carry a pad (static)
 
 
 def main_job_scenario(block: str = "wood", plant_contact: str | None = None, ft_lowpass_hz: float | None = None,
-                      **overrides) -> Scenario:
+                      plant_cup: str | None = None, **overrides) -> Scenario:
     """The plant of the main job (``cupjax tilt``'s defaults, ``experiments.config.make_scenario(TiltConfig())``):
     the nominal ``block`` ("wood" | "metal") on the sticking pivot contact (elliptic cones,
     impratio 10, solimp (0.99, 0.9999, 0.001)) with the wrist sensor's 10 Hz low-pass.
-    ``plant_contact`` ("sticky" | "soft") and ``ft_lowpass_hz`` (Hz) as ``TiltConfig``
-    (None: its default); ``overrides`` (``Scenario`` fields, SI) on top."""
+    ``plant_contact`` ("sticky" | "soft"), ``ft_lowpass_hz`` (Hz) and ``plant_cup``
+    ("analytic" | "fitted": the cup law, with its own true seal, ``scene.plant_seal``) as
+    ``TiltConfig`` (None: its default); ``overrides`` (``Scenario`` fields, SI) on top."""
 
-    kw = {k: v for k, v in dict(plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz).items() if v is not None}
+    kw = {k: v for k, v in dict(plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz,
+                                plant_cup=plant_cup).items() if v is not None}
     return make_scenario(TiltConfig(block=block, **kw)).replace(**overrides)
 
 
 def make_episode(base: Scenario | None = None, n_steps: int | None = None, params=None,
                  settle_steps: int = 10, settle: float = 0.3, solver: mjx_plant.MjxSolver | None = None,
-                 compiler_options: Mapping[str, Any] | None = None) -> Episode:
+                 compiler_options: Mapping[str, Any] | None = None, pad: bool = True) -> Episode:
     """Build the nominal MJX model once (outside jit).  ``base`` default: the main job's
     plant (:func:`main_job_scenario`: sticky contact, 10 Hz F/T filter).  ``n_steps``
     default: the plan's steps + ``settle_steps`` (as ``experiments.tilt.run_tilt``); ``settle``
@@ -149,6 +165,8 @@ def make_episode(base: Scenario | None = None, n_steps: int | None = None, param
     (:class:`~cupjax.sim.mjx_plant.MjxSolver`; None: the scene's, as the C plant).
     ``compiler_options``: XLA options for every program compiled over this episode
     (:func:`episode_jit`; e.g. :data:`cupjax.config.QUICK_COMPILE_CPU`; None: XLA's defaults).
+    ``pad``: the episode's scenarios may carry a pad (``EpisodeScenario.pad`` > 0); False
+    leaves the fitted cup law's pad minimisation out of the program (module doc).
     RuntimeError unless float64 is on (the MJX plant's arrays are float64: ``cupjax.configure()``)."""
     require_x64("the MJX episodes (cupjax.experiments.rollout)")
     base = main_job_scenario() if base is None else base
@@ -164,7 +182,7 @@ def make_episode(base: Scenario | None = None, n_steps: int | None = None, param
     _lowpass_weights(base, base.substeps)  # checks the sensor rate against the control period
     opts = tuple(sorted(dict(compiler_options or {}).items()))
     return Episode(base, mjx_plant.make_mjx_model(base, settle=settle, solver=solver), int(n_steps),
-                   mjx_plant.scenario_arrays(base), opts)
+                   mjx_plant.scenario_arrays(base), opts, bool(pad))
 
 
 def episode_jit(episode: Episode, fun, **jit_kwargs):
@@ -176,24 +194,58 @@ def episode_jit(episode: Episode, fun, **jit_kwargs):
 
 
 # ----------------------------------------------------------------------------- scenario → plant arrays
+def carries_pad(episode: Episode) -> bool:
+    """Whether the episode's plant honours a pad (``EpisodeScenario.pad`` > 0): always on the
+    analytic law; on the fitted law when built with ``make_episode(..., pad=True)``."""
+    return bool(episode.pad) or not isinstance(episode.arrays.kernel.cup, FittedCupParams)
+
+
+def check_pad(episode: Episode, pad) -> None:
+    """ValueError when a pad (m, any of ``pad`` > 0) is asked of an episode that does not
+    carry one (:func:`carries_pad`); traced values are not checked (:func:`plant_arrays`
+    makes such a scenario's outcome NaN instead)."""
+    if carries_pad(episode) or isinstance(pad, jax.core.Tracer):
+        return
+    if np.any(np.asarray(pad) > 0):
+        raise ValueError(f"a pad of {1e3 * float(np.max(pad)):g} mm on an episode built with make_episode(..., "
+                         f"pad=False) on the fitted cup law; build it with pad=True")
+
+
 def plant_arrays(episode: Episode, es: EpisodeScenario) -> mjx_plant.ScenarioArrays:
     """``mjx_plant.ScenarioArrays`` of the episode's nominal scenario with the errors of
     ``es`` (differentiable in every float field; mirrors ``Scenario.true_cup`` and
-    ``true_contact_in_object``)."""
+    ``true_contact_in_object``) for either cup law:
+
+    * analytic (``CupTruthParams``): stiffness scaled, and its k_z, k_b, k_c replaced by the
+      series values with the pad spring (pad > 0);
+    * fitted (``FittedCupParams``): stiffness scaled; the pad as the law's exact series
+      combination, ``pad_compliance = (1/k_p, 1/k_pb, 1/k_pb)`` where pad > 0 and 0 elsewhere
+      (k_p = ``pad_stiffness`` N/m, k_pb = k_p r²/4 N·m/rad, r the seal radius) with the static
+      ``pad_iters = cup_fitted.PAD_ITERS`` when the episode may carry a pad
+      (``Episode.pad``); without, a pad > 0 makes the scenario's cup (and outcome) NaN and a
+      concrete one is refused (:func:`check_pad`)."""
     base, sa = episode.base, episode.arrays
     kp = sa.kernel
     cup0 = kp.cup
     s = cup0.stiffness_scale * es.stiffness_scale
     kpad = jnp.asarray(base.pad_stiffness, jnp.float64)
     r = jnp.asarray(base.seal.radius, jnp.float64)
-    kz, kb = cup0.k_axial * s, cup0.k_bend * s
     kpb = kpad * r**2 / 4.0
     has_pad = es.pad > 0
-    # the pad spring in series (Scenario.true_cup), switched on for pad > 0 only
-    fz = jnp.where(has_pad, kpad / (kz + kpad), 1.0)
-    fb = jnp.where(has_pad, kpb / (kb + kpb), 1.0)
-    cup = dataclasses.replace(cup0, stiffness_scale=s, k_axial=cup0.k_axial * fz, k_bend=cup0.k_bend * fb,
-                              k_couple=cup0.k_couple * jnp.sqrt(fb))
+    if isinstance(cup0, FittedCupParams):
+        check_pad(episode, es.pad)
+        if episode.pad:
+            pc = jnp.where(has_pad, jnp.stack([1.0 / kpad, 1.0 / kpb, 1.0 / kpb]), 0.0)
+            cup = cup0.replace(stiffness_scale=s, pad_compliance=pc, pad_iters=PAD_ITERS)
+        else:  # no pad traced: a traced pad > 0 cannot be honoured, so its outcome is NaN
+            cup = cup0.replace(stiffness_scale=jnp.where(has_pad, jnp.nan, s))
+    else:
+        kz, kb = cup0.k_axial * s, cup0.k_bend * s
+        # the pad spring in series (Scenario.true_cup), switched on for pad > 0 only
+        fz = jnp.where(has_pad, kpad / (kz + kpad), 1.0)
+        fb = jnp.where(has_pad, kpb / (kb + kpb), 1.0)
+        cup = dataclasses.replace(cup0, stiffness_scale=s, k_axial=cup0.k_axial * fz, k_bend=cup0.k_bend * fb,
+                                  k_couple=cup0.k_couple * jnp.sqrt(fb))
     p_oc = kp.p_oc.at[2].add(es.pad)
     kp = dataclasses.replace(kp, cup=cup, p_oc=p_oc)
     return dataclasses.replace(sa, table_offset=es.table_offset, friction=es.friction, kernel=kp)
@@ -596,12 +648,16 @@ def synthetic_cup_dataset(n: int = 3000, seed: int = 0, noise: bool = True, cup=
                                       seed=str(seed)))
 
 
-def default_cup_model(dataset=None, k: int = 20, coords: str | None = None):
-    """The controller's cup model: the shipped/given dataset if present, else a
-    :class:`LocalLinearCup` on :func:`synthetic_cup_dataset` (3000 samples).  ``coords``:
-    the SPD fit's wrench coordinates ("conjugate" or "physical"; default: the main job's,
+def default_cup_model(dataset=None, k: int = 20, coords: str | None = None, plant_cup: str | None = None):
+    """The controller's cup model: the given dataset, else the shipped collection of the
+    plant's cup law ``plant_cup`` (as ``cupjax tilt``, :func:`~cupjax.experiments.config.controller_dataset`:
+    ``data/fitted_cup_dataset`` for "fitted"; ``data/cup_dataset`` for "analytic"), else — analytic
+    law, nothing shipped — a :class:`LocalLinearCup` on :func:`synthetic_cup_dataset` (3000
+    samples).  ``plant_cup`` None: ``cup_law.DEFAULT_PLANT_CUP``.  ``coords``: the SPD fit's
+    wrench coordinates ("conjugate" or "physical"; default: the main job's,
     ``TiltConfig().cup_coords``, :data:`~cupjax.experiments.config.CUP_COORDS_SIMULATED`)."""
     coords = CUP_COORDS_SIMULATED if coords is None else coords
+    dataset = controller_dataset(TiltConfig(dataset=None if dataset is None else str(dataset), plant_cup=plant_cup))
     if dataset is not None or shipped_dataset().exists():
         return load_cup_model(dataset, k=int(k), coords=coords)
     return LocalLinearCup.fit(synthetic_cup_dataset(), k=int(k), coords=coords)

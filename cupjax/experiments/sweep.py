@@ -23,6 +23,7 @@ from tqdm import tqdm
 from cupjax.experiments.rollout import (
     SWEPT,
     EpisodeScenario,
+    check_pad,
     place_batch,
     summary_batch_fn,
 )
@@ -123,6 +124,7 @@ def run_sweep(params, episode, table: dict[str, np.ndarray], batch: int = 256, p
 
 
     table = _check({k: np.asarray(v) for k, v in table.items()})
+    check_pad(episode, table["pad"])
     n = len(table["seed"])
     ndev = len(jax.devices())
     batch = max(1, min(int(batch), n))

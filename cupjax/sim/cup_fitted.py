@@ -47,6 +47,7 @@ import numpy as np
 from cupjax.core import spatial
 
 __all__ = [
+    "PAD_ITERS",
     "VACUUM_FORCE",
     "FitResult",
     "FittedCupParams",
@@ -71,6 +72,9 @@ __all__ = [
 
 #: suction of the paper's cup (N): ``paper-hardware/README.md`` ("about 12 N of suction")
 VACUUM_FORCE = 12.0
+#: Newton steps of the series pad's inner minimisation that a plant with a pad runs
+#: (``Scenario.true_cup``, the MJX episodes' ``plant_arrays``); a static count
+PAD_ITERS = 12
 KIND = "PlantCup"
 _ARRAYS = ("x_centre", "x_scale", "e_scale", "chol", "floor", "axial_centres", "axial_width", "axial_raw", "w1", "b1", "w2", "a2", "b2", "w3", "quartic_raw",
            "vacuum_force", "stiffness_scale", "damping_linear", "damping_angular", "smooth", "pad_compliance")
@@ -216,7 +220,11 @@ _PAD_B[2, 0] = _PAD_B[3, 1] = _PAD_B[4, 2] = 1.0  # the pad deforms in p_z, θ_x
 
 
 def sealed_energy(P: FittedCupParams, X: jnp.ndarray) -> jnp.ndarray:
-    """E_s(X) (J), sealed; with a pad, the series combination (inner Newton, module doc)."""
+    """E_s(X) (J), sealed; with a pad, the series combination (inner Newton, module doc).
+
+    A zero ``pad_compliance`` with ``pad_iters`` > 0 (a batch where only some scenarios have a
+    pad) is exactly the pad-free energy, value and derivatives: the pad's deformation stays
+    at 0 (masked gradient, identity Hessian) and its term vanishes."""
     if int(P.pad_iters) == 0:
         return _cup_sealed(P, X)
     B = jnp.asarray(_PAD_B, X.dtype)

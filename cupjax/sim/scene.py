@@ -29,7 +29,7 @@ import numpy as np
 
 from cupjax.core.seal import RingSeal
 from cupjax.core.spatial import matrix_to_quat, quat_to_matrix, so3_exp
-from cupjax.sim.cup_fitted import FittedCupParams
+from cupjax.sim.cup_fitted import PAD_ITERS, FittedCupParams
 from cupjax.sim.cup_law import CupParams, plant_cup_params
 from cupjax.sim.cup_truth import CupTruthParams
 
@@ -272,7 +272,7 @@ class Scenario:
             if self.pad_thickness > 0:
                 kp = float(self.pad_stiffness)
                 kpb = kp * float(self.seal.radius) ** 2 / 4.0
-                cup = cup.replace(pad_compliance=jnp.asarray([1.0 / kp, 1.0 / kpb, 1.0 / kpb]), pad_iters=12)
+                cup = cup.replace(pad_compliance=jnp.asarray([1.0 / kp, 1.0 / kpb, 1.0 / kpb]), pad_iters=PAD_ITERS)
             return cup
         cup = dataclasses.replace(self.cup, stiffness_scale=float(self.cup.stiffness_scale) * float(self.cup_stiffness_scale))
         if self.pad_thickness > 0:
