@@ -136,6 +136,9 @@ BAD = [  # (argv, text the one line must hold)
     (["sweep", "--estimator", "kalman"], "--estimator 'kalman'"),
     (["sensitivity", "--plant-contact", "glue"], "--plant-contact 'glue'"),
     (["calibrate", "--iters", "1.5"], "--iters"),
+    (["sweep", "--plant-cup", "glued"], "--plant-cup 'glued'"),
+    (["sensitivity", "--plant-cup", "glued"], "--plant-cup 'glued'"),
+    (["calibrate", "--plant-cup", "glued"], "--plant-cup 'glued'"),
     (["bench", "--steps", "x"], "--steps"),
 ]
 

@@ -326,3 +326,44 @@ def test_the_fitted_cups_pad_switches_off_exactly_and_differentiably():
     with pytest.raises(ValueError, match="pad=False"):
         R.plant_arrays(ep0, R.episode_scenario(pad=1e-3))
     assert np.isnan(float(jax.jit(lambda p: R.plant_arrays(ep0, R.episode_scenario(pad=p)).kernel.cup.stiffness_scale)(1e-3)))
+
+
+@pytest.mark.parametrize("pad", [0.0, pytest.param(8e-3, marks=pytest.mark.slow)], ids=["no-pad", "pad-8mm"])
+def test_fitted_episode_plant_equals_the_c_engine(pad):
+    """The episode's plant on the fitted cup — stiffness × 1.2, table + 1 mm, and a pad of 8 mm or
+    none — under a scripted open-loop tilt (``replay_open_loop``: the episode's plant arrays,
+    model and periods) equals the C-engine ``MujocoPlant`` of the same Scenario: the tilt and
+    the noise-free wrist readings through the sensor's low-pass (``calibrate.simulate_log_c``).
+    MuJoCo's pyramidal cones (plant_contact "soft") at 1 ms physics, where both engines agree
+    to rounding (measured: 6e-16 rad without the pad, 1.4e-10 rad with it, whose inner
+    minimisation picks a line-search step by comparing energies).  At 2 ms physics the fitted
+    law's engines drift apart by 3e-4 rad over this tilt (rounding amplified; the analytic
+    law's stay at 4e-16 rad)."""
+    from cupjax.config import QUICKEST_COMPILE_CPU
+    from cupjax.core import spatial
+    from cupjax.experiments import calibrate as CAL
+    from cupjax.sim.plant import MujocoPlant
+    from cupjax.sim.scene import pivot_tilt_commands
+
+    base = R.main_job_scenario(plant_cup="fitted", plant_contact="soft", physics_dt=0.001, control_dt=0.02,
+                               sensor_dt=0.001, robot_dt=0.001, ft_lowpass_hz=50.0)
+    truth = dict(table_offset=1e-3, stiffness_scale=1.2)
+    settle = 0.04
+    p, q = pivot_tilt_commands(base, np.radians(10.0), 6)
+    ep = R.make_episode(base, n_steps=len(p), settle=settle, compiler_options=QUICKEST_COMPILE_CPU, pad=pad > 0)
+    es = R.episode_scenario(pad=pad, **truth)
+    W, tilt = R.episode_jit(ep, lambda e, P, Rm: R.replay_open_loop(ep, e, P, Rm))(
+        es, jnp.asarray(p), spatial.quat_to_matrix(jnp.asarray(q)))
+    sc = base.replace(pad_thickness=pad)
+    plant = MujocoPlant(sc.replace(table_offset=truth["table_offset"], cup_stiffness_scale=truth["stiffness_scale"]),
+                        settle=settle)
+    tilt_c = []
+    for pk, qk in zip(p, q):
+        assert plant.robot.command(pk, qk)
+        plant.advance(base.control_dt)
+        tilt_c.append(plant.truth().tilt)
+    Wc = np.asarray(CAL.simulate_log_c(sc, p, q, noise=False, settle=settle, **truth).W)
+    tilt_c = np.asarray(tilt_c)
+    assert np.degrees(tilt_c[-1]) > 3.0  # the block does tilt
+    np.testing.assert_allclose(np.asarray(tilt), tilt_c, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(W), Wc, rtol=0, atol=1e-8 * np.max(np.abs(Wc)))

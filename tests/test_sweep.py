@@ -69,3 +69,46 @@ def test_sweep_verb_rejects_a_bad_height_prior(tmp_path):
     for bad in ((1.0,), (2.0, -4.0), (1.0, 2.0, 3.0, 4.0, 5.0)):
         with pytest.raises(ValueError, match="height-prior-mm"):
             main(random=2, batch=2, height_prior_mm=bad, out=tmp_path / "x", json_out=True)
+
+
+@pytest.mark.parametrize("plant_cup", [None, "analytic", "fitted"])
+def test_sweep_verb_plant_cup(plant_cup, monkeypatch, capsys):
+    """``cupjax sweep --plant-cup``: the episode's plant runs that cup law with its own seal
+    (``scene.plant_seal``), the controller learns from that law's shipped collection (as
+    ``cupjax tilt``, ``config.controller_dataset``), the fitted law's pad is traced only when a
+    scenario has a pad, and the summary names the law; default (None): unchanged, the library's
+    ``DEFAULT_PLANT_CUP``.  The sweep itself is replaced by a stub (its episodes: the slow tier)."""
+    from cupjax import cli
+    from cupjax.cli import sweep as CS
+    from cupjax.experiments.config import TiltConfig, controller_dataset
+    from cupjax.io.datasets import read_dataset
+    from cupjax.paths import shipped_dataset
+    from cupjax.sim.cup_law import DEFAULT_PLANT_CUP, plant_cup_name
+    from cupjax.sim.scene import plant_seal
+
+    seen = []
+
+    def stub(params, episode, table, **kw):
+        seen.append((params, episode, table))
+        n = len(table["seed"])
+        z = np.zeros(n)
+        return dict(success_fraction=1.0, scenarios=n, seconds=0.0, scenarios_per_s=1.0, compile_seconds=0.0,
+                    run_seconds=0.0, batch=n, devices=1, backend="cpu", seal_lost=z > 0, error=z, est_error=z)
+
+    monkeypatch.setattr(CS.SW, "run_sweep", stub)
+    law = plant_cup or DEFAULT_PLANT_CUP
+    for pad in ("0", "0:4:2"):
+        argv = ["sweep", "--pad-mm", pad, "--json"] + ([] if plant_cup is None else ["--plant-cup", plant_cup])
+        assert cli.main(argv) == 0
+        s = json.loads(capsys.readouterr().out)
+        params, ep, table = seen[-1]
+        assert s["plant_cup"] == law == plant_cup_name(ep.base.cup)
+        assert ep.base.seal is plant_seal(ep.base.cup)
+        np.testing.assert_array_equal(np.asarray(ep.arrays.kernel.seal.mu), plant_seal(ep.base.cup).mu)
+        assert ep.pad == (pad != "0")
+    data = controller_dataset(TiltConfig(plant_cup=law)) or shipped_dataset()
+    np.testing.assert_array_equal(np.asarray(params.cup.X), np.asarray(read_dataset(data).X))
+    # a law that is not one: one line naming the option and the value, exit 2
+    assert cli.main(["sweep", "--plant-cup", "glued"]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(err) == 1 and err[0].startswith("cupjax sweep: ") and "--plant-cup 'glued'" in err[0], err

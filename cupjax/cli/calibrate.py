@@ -39,7 +39,7 @@ def main(
              "plant with its own sensor model (noise, filter, tare; independent of the fit's engine)")] = "mjx",
     block: O.Block = "wood",
     plant_contact: O.PlantContact = "sticky",
-    plant_cup: O.PlantCup = None,
+    plant_cup: Annotated[Literal["analytic", "fitted"] | None, O.arg("plant-cup", "the plant the simulated log comes from and the fit replays")] = None,
     ft_lowpass_hz: Annotated[float, O.arg("ft-lowpass-hz", "the one the log was read through")] = 10.0,
     iters: Annotated[int, tyro.conf.arg(help="Gauss–Newton iterations (count)")] = 8,
     seed: Annotated[int, O.arg("seed", "of the simulated log's sensor noise")] = 0,

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 import tyro
@@ -37,7 +37,7 @@ def main(
     rate_deg: O.RateDeg = 1.0,
     settle_steps: O.SettleSteps = 3,
     plant_contact: O.PlantContact = "sticky",
-    plant_cup: O.PlantCup = None,
+    plant_cup: Annotated[Literal["analytic", "fitted"] | None, O.arg("plant-cup", "the controller learns from that law's shipped collection, data/cup_dataset (analytic) or data/fitted_cup_dataset (fitted), as cupjax tilt")] = None,
     ft_lowpass_hz: O.FtLowpassHz = 10.0,
     cup_coords: O.CupCoords = _MAIN_JOB.cup_coords,
     rtol: Annotated[float, tyro.conf.arg(help="relative agreement tolerance vs finite differences (ratio)")] = 0.05,

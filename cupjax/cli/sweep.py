@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 import tyro
@@ -53,7 +53,7 @@ def main(
                                                      "analytic law) or data/fitted_cup_dataset (fitted)")] = None,
     cup_coords: O.CupCoords = _MAIN_JOB.cup_coords,
     plant_contact: O.PlantContact = "sticky",
-    plant_cup: O.PlantCup = None,
+    plant_cup: Annotated[Literal["analytic", "fitted"] | None, O.arg("plant-cup", "the controller learns from that law's shipped collection, data/cup_dataset (analytic) or data/fitted_cup_dataset (fitted), as cupjax tilt, unless --dataset")] = None,
     ft_lowpass_hz: O.FtLowpassHz = 10.0,
     mjx_iterations: Annotated[int | None, tyro.conf.arg(help="MJX Newton iterations cap (count; default: the scene's 50, as the C plant)")] = None,
     mjx_ls_iterations: Annotated[int | None, tyro.conf.arg(help="MJX line-search iterations cap (count; default: the scene's 20; 8 diverges on this contact)")] = None,
