@@ -4,7 +4,9 @@ defaults), forward derivatives = finite differences, sharded = unsharded (2 host
 in a subprocess), the sensor filter's closed form = the C plant's recursion.
 
 Compile budget: one batched function (``rollout_batch``) and one single-episode function
-(the ``jax.jvp`` of ``rollout``, whose primal is the episode) serve every test here."""
+(the ``jax.jvp`` of ``rollout``, whose primal is the episode) serve every closed-loop test
+here; the fitted plant cup's tests compile its plant arrays, its cup wrench and one open-loop
+replay (``config.QUICKEST_COMPILE_CPU``) per pad setting."""
 
 from __future__ import annotations
 
