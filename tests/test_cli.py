@@ -139,6 +139,7 @@ BAD = [  # (argv, text the one line must hold)
     (["sweep", "--plant-cup", "glued"], "--plant-cup 'glued'"),
     (["sensitivity", "--plant-cup", "glued"], "--plant-cup 'glued'"),
     (["calibrate", "--plant-cup", "glued"], "--plant-cup 'glued'"),
+    (["tilt", "--stiffness-from", "torque"], "--stiffness-from 'torque'"),
     (["bench", "--steps", "x"], "--steps"),
 ]
 

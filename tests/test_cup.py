@@ -354,3 +354,52 @@ def test_coords_is_validated():
     ds = CupDataset(X=np.random.default_rng(0).normal(size=(30, 6)) * 1e-3, W=np.random.default_rng(1).normal(size=(30, 6)))
     with pytest.raises(ValueError, match="coords"):
         LocalLinearCup.fit(ds, k=10, coords="body")
+
+
+def test_stiffness_from_deformation_recovers_linear_data_and_keeps_the_prediction():
+    """On exactly linear data both neighbourhoods give the true K; X' is the wrench fit's in
+    both modes (only K's source changes)."""
+    rng = np.random.default_rng(4)
+    K, c, X, W = linear_data(rng, n=300)
+    ds = CupDataset(X, W)
+    w = LocalLinearCup.fit(ds, k=12, clip=np.inf, guard=np.inf)
+    d = LocalLinearCup.fit(ds, k=12, clip=np.inf, guard=np.inf, stiffness_from="deformation")
+    Wq = jnp.asarray(W[:6] + 0.3 * (W[6:12] - W[:6]))
+    (Kw, Xw), (Kd, Xd) = w.local_fit(Wq), d.local_fit(Wq)
+    for Kf in (Kw, Kd):
+        assert np.max(np.abs(np.asarray(Kf) - K)) / np.max(np.abs(K)) < 1e-8
+    np.testing.assert_allclose(np.asarray(Xd), np.asarray(Xw), rtol=1e-12, atol=1e-15)  # one program apart
+    # the neighbours of K are the k samples nearest to X' in scaled deformation space
+    sx = np.asarray(d.x_scale)
+    near = np.argsort(np.sum(((X - np.asarray(Xd[0])) / sx) ** 2, 1))[:12]
+    Kref = spd_geometric_fit(jnp.asarray((X[near] - X[near].mean(0)) / sx), jnp.asarray((W[near] - W[near].mean(0)) * sx))[0]
+    np.testing.assert_allclose(np.asarray(Kd[0]), np.asarray(Kref) / np.outer(sx, sx), rtol=1e-10)
+
+
+def test_stiffness_from_deformation_is_the_tangent_of_a_bent_force_curve():
+    """On the fitted plant's own collection (data/fitted_cup_dataset) against the plant law's
+    exact tangent ∂W/∂X (an independent reference): along the pure-compression line through the
+    knee (1–5 mm past the rest, 3–7.6 N) the wrench-space fit's axial stiffness is 0.5–0.7 of
+    the tangent, so a force step planned with it moves the cup 1.4–1.9 times as far as planned
+    (the loop gain K_true/K_model); the deformation-space fit keeps that gain below 1.3."""
+    from cupjax.io.datasets import read_dataset
+    from cupjax.paths import shipped_fitted_dataset
+    from cupjax.sim.cup_law import plant_cup_params, rest_deformation, tip_wrench
+
+    P = plant_cup_params("fitted")
+    ds = read_dataset(shipped_fitted_dataset())
+    X0 = np.asarray(rest_deformation(P))
+    Xq = X0 + np.outer(-np.arange(1.0, 5.5, 1.0) * 1e-3, np.eye(6)[2])
+    Wq = jax.vmap(lambda x: tip_wrench(P, x))(jnp.asarray(Xq))
+    Kt = np.asarray(jax.vmap(jax.jacfwd(lambda x: tip_wrench(P, x)))(jnp.asarray(Xq)))[:, 2, 2]
+    ratio = {s: np.asarray(LocalLinearCup.fit(ds, k=20, stiffness_from=s).local_fit(Wq)[0])[:, 2, 2] / Kt
+             for s in ("wrench", "deformation")}
+    gain = {s: 1.0 / r for s, r in ratio.items()}
+    assert np.all(gain["wrench"] > 1.4), gain
+    assert np.all(gain["deformation"] < 1.3), gain
+
+
+def test_stiffness_from_is_validated():
+    ds = CupDataset(X=np.random.default_rng(0).normal(size=(30, 6)) * 1e-3, W=np.random.default_rng(1).normal(size=(30, 6)))
+    with pytest.raises(ValueError, match="stiffness_from"):
+        LocalLinearCup.fit(ds, k=10, stiffness_from="torque")

@@ -144,6 +144,17 @@ def test_the_controllers_collection_follows_the_plant_cup():
     assert str(controller_dataset(TiltConfig(plant_cup="fitted", dataset="x/y"))) == "x/y"
 
 
+def test_stiffness_from_reaches_the_controllers_cup_model():
+    """`--stiffness-from` (ScenarioArgs) → TiltConfig → the LocalLinearCup the controller and
+    the baseline fit (load_cup_model)."""
+    from cupjax.cli._scenario import ScenarioArgs
+    from cupjax.experiments.config import load_cup_model
+
+    cfg = ScenarioArgs(stiffness_from="deformation").config()
+    assert cfg.stiffness_from == "deformation" and TiltConfig().stiffness_from == "wrench"
+    assert load_cup_model(None, 20, coords="physical", stiffness_from=cfg.stiffness_from).stiffness_from == "deformation"
+
+
 @pytest.mark.slow
 def test_fitted_plant_tilt_with_its_own_collection_and_identified_seal():
     """The plant fitted to the paper's real cup, the controller knowing only its own collection

@@ -33,6 +33,7 @@ class ScenarioArgs:
     plant_cup: O.PlantCup = None
     dataset: O.PlantDataset = None
     k: O.K = 20
+    stiffness_from: O.StiffnessFrom = "wrench"
     ft_lowpass_hz: O.FtLowpassHz = 10.0
     init_height: O.InitHeight = "observe"
     height_prior_mm: O.HeightPriorMm = (2.0, 4.0, 0.5, 0.5)
@@ -64,6 +65,7 @@ class ScenarioArgs:
                           table_offset_mm=self.table_offset_mm, pad_mm=self.pad_mm, mass_scale=self.mass_scale,
                           stiffness_scale=self.stiffness_scale, friction=self.friction, seed=self.seed,
                           dataset=str(self.dataset) if self.dataset else None, k=self.k,
+                          stiffness_from=self.stiffness_from,
                           ft_lowpass_hz=self.ft_lowpass_hz, seal=self.seal, init_height=self.init_height,
                           seal_data=str(self.seal_data) if self.seal_data else None,
                           height_prior_mm=tuple(float(x) for x in self.height_prior_mm), plant_cup=self.plant_cup,

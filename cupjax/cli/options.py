@@ -37,7 +37,7 @@ __all__ = ["CONCEPTS", "EXIT_OK", "EXIT_FAILED", "EXIT_USAGE", "EXIT_INTERRUPTED
            "OptionError", "RANGES", "check", "check_range", "check_int_range", "check_count", "check_fraction",
            "check_height_prior", "check_pin_core", "check_path", "check_parent", "Results", "arg", "within_goal", "tilt_exit_code", "save_results", "print_written",
            "Block", "Task", "Contact", "GoalDeg", "RateDeg", "Estimator", "Backend", "CupCoords", "Dataset", "PlantDataset", "K",
-           "FtLowpassHz", "PlantContact", "InitHeight", "PlantCup", "HeightPriorMm", "SettleSteps", "Noise", "Out", "Plot",
+           "StiffnessFrom", "FtLowpassHz", "PlantContact", "InitHeight", "PlantCup", "HeightPriorMm", "SettleSteps", "Noise", "Out", "Plot",
            "JsonFlag", "BLOCKS", "ESTIMATORS", "BACKENDS", "CUP_COORDS", "PLANT_CONTACTS", "PLANT_CUPS", "INIT_HEIGHTS",
            "GOAL_TOLERANCE_DEG"]
 
@@ -86,6 +86,10 @@ CONCEPTS: dict[str, str] = {
     "dataset": "cup data of the local cup model: a CupDataset checkpoint directory (SI) or the paper's "
                "cup_calibration.json (mm, N·mm)",
     "k": "neighbours of the local cup model (count)",
+    "stiffness-from": "where the local cup model's stiffness K comes from: wrench = the SPD fit of the query's "
+                      "k neighbours in wrench space (the paper's), deformation = the SPD fit of the k samples "
+                      "nearest to the predicted deformation X' (the tangent there; docs/cup_model.md, "
+                      "\"Where K comes from\")",
     "table-offset-mm": "true table height minus nominal, unknown to the controller (mm; + = higher)",
     "pad-mm": "compliant foam pad on the block's top face, unknown to the controller (mm thick)",
     "mass-scale": "true block mass / nominal, unknown to the controller (ratio)",
@@ -134,6 +138,7 @@ Dataset = Annotated[Path | None, arg("dataset", "default: the shipped data/cup_d
 PlantDataset = Annotated[Path | None, arg("dataset", "default: the shipped collection of the plant's cup law, "
                                                      "data/cup_dataset (analytic) or data/fitted_cup_dataset (fitted)")]
 K = Annotated[int, arg("k")]
+StiffnessFrom = Annotated[Literal["wrench", "deformation"], arg("stiffness-from")]
 FtLowpassHz = Annotated[float, arg("ft-lowpass-hz")]
 PlantContact = Annotated[Literal["sticky", "soft"], arg("plant-contact")]
 InitHeight = Annotated[Literal["observe", "off", "table", "pad"], arg("init-height")]

@@ -28,7 +28,10 @@ from cupjax.core.spatial import cross, deformation_conjugate_map, hat, mm, mv
 
 __all__ = ["CupDataset", "validate_cup_arrays", "LocalLinearCup", "LocalFit", "GlobalLinearCup",
            "safe_eigh", "spd_geometric_fit", "smallest_k", "conjugate_solve",
-           "ConjugateSolve"]
+           "ConjugateSolve", "STIFFNESS_FROM"]
+
+#: where :class:`LocalLinearCup` takes its stiffness K from (``stiffness_from``)
+STIFFNESS_FROM = ("wrench", "deformation")
 
 # plausibility limits for SI data (the paper's cup: |p| ≲ 25 mm, |θ| ≲ 40°, |τ| ≲ 0.5 N·m)
 MAX_TRANSLATION_M = 0.2
@@ -395,7 +398,7 @@ def _safe_norm(v: jnp.ndarray) -> jnp.ndarray:
     jax.tree_util.register_dataclass,
     data_fields=["X", "W", "dist_weight", "x_scale", "unexcited_factor", "Wfit"],
     meta_fields=["k", "unexcited", "fixed_axes", "excite_tol", "eig_floor", "guard", "clip", "knn", "coords",
-                 "conj_steps"],
+                 "conj_steps", "stiffness_from"],
 )
 @dataclasses.dataclass(frozen=True)
 class LocalLinearCup:
@@ -427,6 +430,15 @@ class LocalLinearCup:
       (``clipped``), by ``conj_steps`` Newton steps (:func:`conjugate_solve`, differentiated
       implicitly); where the path folds or the steps do not settle, ``unsolved`` (and
       ``extrapolated``) is set.  K is then ``∂²E/∂X²`` (N/m, N, N·m/rad).
+    * ``stiffness_from``: where the returned K comes from.  ``"wrench"`` (default; the
+      paper's): the SPD fit of the k neighbours of the query in wrench space, the same fit
+      that predicts X'.  ``"deformation"``: X' is predicted as with ``"wrench"``, then K is
+      the SPD fit of the k samples nearest to X' in scaled deformation space
+      (``Σ_a ((X_a − X'_a)/x_scale_a)²``) — the tangent stiffness at X'.  A wrench-space
+      neighbourhood on a cup whose force curve bends (a knee, a plateau) spans a wide range
+      of deformations and averages the stiffness across it; a deformation-space one is the
+      local tangent (``docs/cup_model.md`` §Where K comes from; ``scripts/local_stiffness_study.py``).
+      One more neighbour search and SPD fit per query.  ``index`` stays the wrench-space one.
     * ``eig_floor``: relative eigenvalue floor. ``guard``: query-to-neighbourhood distance
       (in neighbour-spread units) above which ``extrapolated`` is raised. ``clip``: the K⁻¹
       correction is limited to ``clip`` × the neighbours' RMS X spread (scaled coordinates).
@@ -448,6 +460,7 @@ class LocalLinearCup:
     knn: str = "blocked"
     coords: str = "physical"
     conj_steps: int = 7
+    stiffness_from: str = "wrench"
 
     # -- construction (imperative shell: validation happens here, never under jit) --------
     @classmethod
@@ -467,6 +480,7 @@ class LocalLinearCup:
         clip: float = 3.0,
         knn: str = "blocked",
         coords: str = "physical",
+        stiffness_from: str = "wrench",
     ) -> LocalLinearCup:
         """Build the model from a :class:`CupDataset` (k neighbours; see the class doc).
 
@@ -486,6 +500,8 @@ class LocalLinearCup:
             raise ValueError(f"coords must be 'physical' or 'conjugate', got {coords!r}")
         if unexcited not in ("rigid", "free"):
             raise ValueError(f"unexcited must be 'rigid' or 'free', got {unexcited!r}")
+        if stiffness_from not in STIFFNESS_FROM:
+            raise ValueError(f"stiffness_from must be one of {STIFFNESS_FROM}, got {stiffness_from!r}")
         fixed_axes = tuple(sorted(set(int(a) for a in fixed_axes)))
         if any(a < 0 or a > 5 for a in fixed_axes):
             raise ValueError(f"fixed_axes must be X axes 0..5, got {fixed_axes}")
@@ -511,7 +527,7 @@ class LocalLinearCup:
             x_scale=jnp.asarray(xs),
             unexcited_factor=jnp.asarray(float(unexcited_factor)), k=k, unexcited=unexcited,
             fixed_axes=fixed_axes, excite_tol=float(excite_tol), eig_floor=float(eig_floor),
-            guard=float(guard), clip=float(clip), knn=knn, coords=coords,
+            guard=float(guard), clip=float(clip), knn=knn, coords=coords, stiffness_from=stiffness_from,
         )
 
     @property
@@ -525,8 +541,12 @@ class LocalLinearCup:
         ``d² = Σ_a (w_a (W_a − W'_a))²`` over the dataset, ascending.
         """
         W = jnp.asarray(W)
-        wt = (jnp.asarray(self.W) * self.dist_weight).T  # (6, N): contiguous rows vectorize well
-        qs = W * self.dist_weight
+        return self._nearest(jnp.asarray(self.W), W, self.dist_weight)
+
+    def _nearest(self, data: jnp.ndarray, q: jnp.ndarray, weight: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+        """The k rows of ``data`` (N, 6) nearest to ``q`` (…, 6) in ``Σ_a (w_a (q_a − d_a))²``."""
+        wt = (data * weight).T  # (6, N): contiguous rows vectorize well
+        qs = q * weight
         d2 = sum((wt[a] - qs[..., a, None]) ** 2 for a in range(6))  # (…, N)
         if self.knn == "top_k":
             neg, idx = jax.lax.top_k(-d2, self.k)
@@ -575,6 +595,14 @@ class LocalLinearCup:
         else:  # X' = X̄ + K⁻¹(Γ(X')W' − mean ΓW) on the homotopy path from X̄, inside the clip ball
             sol = conjugate_solve(Kinvh, Wq, Wfbar, Xbar, sx, limit, self.conj_steps)
             Xq, clipped, unsolved = Xbar + sol.u * sx, sol.clipped, sol.unsolved
+        if self.stiffness_from == "deformation":  # the tangent at X': the k samples nearest to it in X
+            j, _ = self._nearest(jnp.asarray(self.X), jax.lax.stop_gradient(Xq), 1.0 / sx)
+            Xj = jnp.asarray(self.X)[j]
+            Wj = (jnp.asarray(self.W) if self.coords == "physical" else jnp.asarray(self.Wfit))[j]
+            Kh = spd_geometric_fit(
+                (Xj - jnp.mean(Xj, 0)) / sx * mask, (Wj - jnp.mean(Wj, 0)) * sx * mask,
+                unexcited_stiffness_factor=self.unexcited_factor, excite_tol=self.excite_tol, eig_floor=self.eig_floor,
+            )[0]
         K = Kh / (sx[:, None] * sx[None, :])
         extrap = (dist > self.guard) | clipped | unsolved
         return LocalFit(K, Xq, Xbar, Wbar, dist, extrap, clipped, n_un, idx, unsolved)

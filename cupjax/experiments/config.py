@@ -65,7 +65,9 @@ class TiltConfig:
     seed: sensor-noise seed. estimator: "energy" | "paper" | "fit". backend: QP backend.
     finger: "cup" or "point". dataset: cup dataset checkpoint (default: the shipped collection
         of the plant's cup law, :func:`controller_dataset`).
-    k: neighbours of the local cup model. settle_steps: extra control steps after the plan.
+    k: neighbours of the local cup model. stiffness_from: where its stiffness K comes from,
+        "wrench" (the paper's: the fit of the wrench-space neighbours) or "deformation" (the
+        fit of the samples nearest to the predicted deformation; ``LocalLinearCup``). settle_steps: extra control steps after the plan.
     ft_lowpass_hz: the wrist sensor's on-board low-pass filter (Hz; 0 = raw samples).
     cup_coords: wrench coordinates of the cup model's SPD fit: "conjugate" (default: each
         sample's W mapped to the force conjugate to X, whose Jacobian is the symmetric strain-
@@ -112,6 +114,7 @@ class TiltConfig:
     finger: str = "cup"
     dataset: str | None = None
     k: int = 20
+    stiffness_from: str = "wrench"
     settle_steps: int = 10
     ft_lowpass_hz: float = 10.0
     cup_coords: str = CUP_COORDS_SIMULATED
@@ -177,16 +180,17 @@ def make_task(scenario, seal="paper", seal_data: str | Path | None = None, datas
     )
 
 
-def load_cup_model(dataset: str | Path | None = None, k: int = 20, coords: str = CUP_COORDS_HARDWARE) -> LocalLinearCup:
+def load_cup_model(dataset: str | Path | None = None, k: int = 20, coords: str = CUP_COORDS_HARDWARE,
+                   stiffness_from: str = "wrench") -> LocalLinearCup:
     """The local cup model (``k`` neighbours, wrench coordinates ``coords``) fitted on a dataset
     file (:func:`cupjax.io.datasets.read_dataset`; default: the shipped checkpoint,
     :func:`cupjax.paths.shipped_dataset`).  ``coords`` defaults to :data:`CUP_COORDS_HARDWARE`; the simulated tilt passes ``TiltConfig.cup_coords``
-    (:data:`CUP_COORDS_SIMULATED`).  FileNotFoundError naming the path when it is missing."""
+    (:data:`CUP_COORDS_SIMULATED`); ``stiffness_from`` as ``LocalLinearCup.fit``.  FileNotFoundError naming the path when it is missing."""
     path = Path(dataset) if dataset else shipped_dataset()
     if not path.exists():
         raise FileNotFoundError(
             f"cup dataset {path} not found; collect one with `cupjax collect --out {path}` or pass --dataset")
-    return LocalLinearCup.fit(read_dataset(path), k=int(k), coords=coords)
+    return LocalLinearCup.fit(read_dataset(path), k=int(k), coords=coords, stiffness_from=stiffness_from)
 
 
 def controller_seal(cfg: TiltConfig) -> str:
@@ -275,7 +279,7 @@ def make_controller(cfg: TiltConfig, scenario, cup=None, ctl_weights=None):
     ctl_weights = controller_weights(cfg) if ctl_weights is None else ctl_weights
     dataset = controller_dataset(cfg)
     task = make_task(scenario, controller_seal(cfg), seal_data=cfg.seal_data, dataset=dataset)
-    cup = load_cup_model(dataset, cfg.k, coords=cfg.cup_coords) if cup is None else cup
+    cup = load_cup_model(dataset, cfg.k, coords=cfg.cup_coords, stiffness_from=cfg.stiffness_from) if cup is None else cup
     plan = TiltPlan.make(goal_deg=float(cfg.goal_deg), rate_deg=float(cfg.rate_deg))
     return ControllerParams.make(task, cup, plan, estimator=cfg.estimator, finger=cfg.finger, backend=cfg.backend,
                                  init_height=cfg.init_height, ctl_weights=ctl_weights,
