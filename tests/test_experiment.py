@@ -164,3 +164,15 @@ def test_fitted_plant_tilt_with_its_own_collection_and_identified_seal():
     s = run_tilt(TiltConfig(plant_cup="fitted", init_height="off")).summary()
     assert abs(s["final_angle_deg"] - 60.0) <= 1.0, s
     assert s["max_abs_estimation_error_deg"] <= 1.0 and not s["seal_lost"], s
+
+
+@pytest.mark.slow
+def test_fitted_plant_tilt_with_the_observer_and_the_tangent_stiffness():
+    """The same plant and collection with the default height observer on: with K from the
+    deformation-space neighbours (the tangent at X', docs/cup_model.md "Where K comes from") and
+    the interior point, 60° within 1° (seeds 0–4 all within 0.63° on the 2-core VM; the
+    wrench-space K ends this seed at 64.2°, docs/plant.md §3c), the estimate within 1.5°, no
+    QP failure, the seal held."""
+    s = run_tilt(TiltConfig(plant_cup="fitted", stiffness_from="deformation", backend="interior")).summary()
+    assert abs(s["final_angle_deg"] - 60.0) <= 1.0, s
+    assert s["max_abs_estimation_error_deg"] <= 1.5 and not s["seal_lost"] and s["qp_failures"] == 0, s
