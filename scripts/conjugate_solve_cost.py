@@ -1,7 +1,8 @@
 """Cost of the cup model per query: ``jax.jit(model.local_fit)`` on one wrench at a time.
 
 The shipped ``data/cup_dataset`` (10⁴ samples, k = 20), conjugate coordinates (and physical
-with ``--coords physical``); 64 query wrenches drawn from the dataset and perturbed by 5 %
+with ``--coords physical``; K from the deformation-space neighbours with ``--stiffness-from
+deformation``, docs/cup_model.md "Where K comes from"); 64 query wrenches drawn from the dataset and perturbed by 5 %
 (seed 5), cycled.  Prints one JSON line: XLA CPU kernels per call (profiler trace,
 ``cupjax.benchmarks.controller.count_kernels``) and the median / fastest / p90 call (ms).
 Uses only the public API, so it also runs against another checkout's package.
@@ -36,6 +37,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--calls", type=int, default=15000, help="timed calls")
     ap.add_argument("--coords", choices=("conjugate", "physical"), default="conjugate")
+    ap.add_argument("--stiffness-from", choices=("wrench", "deformation"), default="wrench",
+                    help="where K comes from (LocalLinearCup.fit's stiffness_from)")
     ap.add_argument("--against", default=None, help="another cup.py to time beside this one")
     a = ap.parse_args()
     cupjax.configure()
@@ -51,7 +54,8 @@ def main() -> None:
     W = np.asarray(ds.W)[rng.integers(0, ds.n, 64)] * (1 + 0.05 * rng.standard_normal((64, 6)))
     runs = {}
     for name, (cls, dcls) in classes.items():
-        model = cls.fit(dcls(ds.X, ds.W), k=20, coords=a.coords)
+        extra = {} if a.stiffness_from == "wrench" else {"stiffness_from": a.stiffness_from}
+        model = cls.fit(dcls(ds.X, ds.W), k=20, coords=a.coords, **extra)
         args = [(model, jnp.asarray(w)) for w in W]
         f = jax.jit(lambda m, w: m.local_fit(w))
         runs[name] = (f, args, count_kernels(f, args, reps=20).get("kernels_per_call"))
@@ -66,7 +70,7 @@ def main() -> None:
             ts[name][i] = (time.perf_counter() - t0) * 1e3
     for name, (_, _, kernels) in runs.items():
         t = ts[name]
-        print(json.dumps({"cup": name, "coords": a.coords, "kernels": kernels, "median_ms": round(float(np.median(t)), 4),
+        print(json.dumps({"cup": name, "coords": a.coords, "stiffness_from": a.stiffness_from, "kernels": kernels, "median_ms": round(float(np.median(t)), 4),
                           "min_ms": round(float(t.min()), 4), "p90_ms": round(float(np.percentile(t, 90)), 4),
                           "load_avg_1min": round(os.getloadavg()[0], 2)}))
 
