@@ -3,6 +3,7 @@
     python scripts/replay_all.py [--runs ../shared/data/paper-hardware/runs] [--out FILE.md]
                                  [--estimators energy paper fit] [--json FILE.json]
     python scripts/replay_all.py --results docs/replay_results.md   # against the paper's measured angles
+    python scripts/replay_all.py --results FILE.md --stiffness-from deformation   # K from the deformation-space neighbours
 
 Table 1: per run, the paper's recorded final tilt and, per estimator mode, our final
 tilt and the largest per-step |ours − paper's| (deg).  Table 2: frame/unit evidence read
@@ -178,6 +179,8 @@ def main(argv=None) -> int:
                     help="cup calibration JSON (mm, N·mm)")
     ap.add_argument("--estimators", nargs="+", default=["energy", "paper", "fit"], help="estimator modes")
     ap.add_argument("--k", type=int, default=20, help="neighbours of the local cup model (count)")
+    ap.add_argument("--stiffness-from", choices=("wrench", "deformation"), default="wrench",
+                    help="where the cup model's stiffness K comes from (docs/cup_model.md, 'Where K comes from')")
     ap.add_argument("--out", type=Path, default=None, help="also write the markdown here")
     ap.add_argument("--json", type=Path, default=None, help="also write all summaries as JSON here")
     ap.add_argument("--results", type=Path, default=None,
@@ -200,7 +203,7 @@ def main(argv=None) -> int:
     from cupjax.core.task import load_task_file
     from cupjax.experiments.replay import cup_wrench, load_bag_run, replay_run
 
-    cup = load_cup(a.dataset, a.k)
+    cup = load_cup(a.dataset, a.k, a.stiffness_from)
     bags = sorted(a.runs.glob("*.bag"))
     if a.results is not None:
         res: dict = {}

@@ -140,6 +140,7 @@ BAD = [  # (argv, text the one line must hold)
     (["sensitivity", "--plant-cup", "glued"], "--plant-cup 'glued'"),
     (["calibrate", "--plant-cup", "glued"], "--plant-cup 'glued'"),
     (["tilt", "--stiffness-from", "torque"], "--stiffness-from 'torque'"),
+    (["replay", "--task", "t.json", "--stiffness-from", "torque"], "--stiffness-from 'torque'"),
     (["bench", "--steps", "x"], "--steps"),
 ]
 

@@ -402,3 +402,12 @@ def test_hardware_goal_against_the_measured_angles(hardware_dir, observe):
     contact = _replay_group(hardware_dir, CONTACT, lambda n: f"task_{n}.json", observe=observe)
     cf = np.array([s["estimated_final_angle_deg"] for s in contact])
     assert cf.max() - cf.min() <= 3.0
+
+
+def test_replay_cup_model_takes_the_stiffness_source():
+    """`cupjax replay --stiffness-from` and `scripts/replay_all.py --stiffness-from` reach the model."""
+    from cupjax.cli.replay import load_cup
+    from cupjax.paths import shipped_dataset
+
+    assert load_cup(shipped_dataset(), 20).stiffness_from == "wrench"
+    assert load_cup(shipped_dataset(), 20, "deformation").stiffness_from == "deformation"

@@ -33,14 +33,15 @@ def default_calibration(bag: Path | None) -> Path:
     return Path(bag).resolve().parent.parent / "calibration" / "cup_calibration.json"
 
 
-def load_cup(calibration: Path, k: int = 20):
+def load_cup(calibration: Path, k: int = 20, stiffness_from: str = "wrench"):
     """LocalLinearCup fitted on the paper's calibration JSON (mm, N·mm) or an orbax CupDataset (SI),
-    in the hardware's wrench coordinates (:data:`~cupjax.experiments.config.CUP_COORDS_HARDWARE`)."""
+    in the hardware's wrench coordinates (:data:`~cupjax.experiments.config.CUP_COORDS_HARDWARE`),
+    its stiffness from ``stiffness_from`` (``LocalLinearCup.fit``)."""
     path = Path(calibration)
     if not path.exists():
         raise O.UsageError(f"--dataset {str(path)!r}: not found (the paper's calibration/cup_calibration.json, "
                            "mm, N·mm, or a CupDataset checkpoint)")
-    return load_cup_model(path, k=int(k), coords=CUP_COORDS_HARDWARE)
+    return load_cup_model(path, k=int(k), coords=CUP_COORDS_HARDWARE, stiffness_from=stiffness_from)
 
 
 def main(
@@ -50,6 +51,7 @@ def main(
     dataset: Annotated[Path | None, O.arg("dataset", "default: with --bag, calibration/cup_calibration.json of the recordings the bag comes from; with --log, the shipped data/cup_dataset")] = None,
     estimator: O.Estimator = "energy",
     k: O.K = 20,
+    stiffness_from: O.StiffnessFrom = "wrench",
     observer: Annotated[bool, tyro.conf.arg(help="run the controller's online estimator: the estimation QP with the height observer (table height, contact offset, offset across the edge, contact compliance; prior 2 mm, 4 mm, 0.5 mm, 0.5 mm/N as `cupjax tilt`)")] = False,
     align_start: Annotated[bool, tyro.conf.arg(help="shift the tool point (mm, tool frame) so the first step's geometric deformation equals the cup model's at the first wrench")] = True,
     per_step: Annotated[bool, tyro.conf.arg(help="include per-step arrays (angles deg, wrench N and N·m, deformation mm and deg)")] = False,
@@ -81,7 +83,7 @@ def main(
         run = load_bag_run(bag, tf) if bag is not None else load_log_run(log)
     except BagError as e:  # names the file; the line names the option too
         raise O.UsageError(f"--bag: {e}") from None
-    cup = load_cup(dataset if dataset is not None else default_calibration(bag), k) if run.has_pose else None
+    cup = load_cup(dataset if dataset is not None else default_calibration(bag), k, stiffness_from) if run.has_pose else None
     if not json_out and run.has_pose:
         print(f"replaying {run.steps} steps of {run.name} (first call compiles the scan, ~20 s)…", file=sys.stderr)
     png = plot if plot is not None else results.path(".png") if results is not None and run.has_pose else None
