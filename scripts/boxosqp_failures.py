@@ -1,0 +1,105 @@
+"""The QPs BoxOSQP leaves unsolved in a simulated tilt, captured and examined (docs/plant.md §3c,
+"Where the stiffness comes from").
+
+    python scripts/boxosqp_failures.py [--plant-cup fitted] [--stiffness-from deformation] [--seed 2]
+        [--block wood] [--limit 6]
+
+Runs ``cupjax tilt``'s closed loop with those options (the other settings the main job's),
+records every reduced problem (``cupjax.core.qp_backends.Reduced``: ``min ½zᵀHz + gᵀz``,
+``lr ≤ Gz ≤ ur``, in the equilibrated units BoxOSQP is given them) whose BoxOSQP status is not
+SOLVED, and for up to ``--limit`` of them prints: the size, the condition number of H, what
+CVXOPT's interior point says of the same problem (status, optimal cost, rows within 1e-5 of
+their bound), and
+BoxOSQP restarted cold with 4000 and 20 000 iterations (status, iterations, cost, largest row
+violation).  The capture wraps ``BoxOSQPBackend.run`` with a host callback; nothing of the
+controller changes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import cupjax
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--plant-cup", choices=("analytic", "fitted"), default="fitted", help="the plant's cup law")
+    ap.add_argument("--stiffness-from", choices=("wrench", "deformation"), default="deformation",
+                    help="where the controller's cup stiffness K comes from")
+    ap.add_argument("--block", choices=("wood", "metal"), default="wood", help="the block")
+    ap.add_argument("--seed", type=int, default=2, help="sensor-noise seed (integer)")
+    ap.add_argument("--limit", type=int, default=6, help="unsolved QPs examined (count)")
+    a = ap.parse_args(argv)
+    if not 1 <= a.limit <= 100:
+        print(f"--limit must lie in [1, 100] (count), got {a.limit}", file=sys.stderr)
+        return 2
+    cupjax.configure()
+    import cvxopt
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from cupjax.core import qp_backends as QB
+    from cupjax.experiments.config import TiltConfig
+    from cupjax.experiments.tilt import run_tilt
+
+    saved: list[dict] = []
+    run0 = QB.BoxOSQPBackend.run
+
+    def run(self, red, init):
+        z, y, status, it = run0(self, red, init)
+        d, s = QB._admm_scaling(red.H, red.G)  # the problem as BoxOSQP gets it
+
+        def keep(H, g, G, lr, ur, st, n):
+            if int(st) != 1:
+                saved.append(dict(H=np.asarray(H), g=np.asarray(g), G=np.asarray(G), lr=np.asarray(lr),
+                                  ur=np.asarray(ur), status=int(st), iters=int(n)))
+
+        jax.debug.callback(keep, d[:, None] * red.H * d[None, :], d * red.g, red.G * d[None, :] / s[:, None],
+                           red.lr / s, red.ur / s, status, it)
+        return z, y, status, it
+
+    QB.BoxOSQPBackend.run = run
+    try:
+        cfg = TiltConfig(block=a.block, plant_cup=a.plant_cup, stiffness_from=a.stiffness_from, seed=a.seed)
+        s = run_tilt(cfg).summary()
+    finally:
+        QB.BoxOSQPBackend.run = run0
+    print(f"tilt: final {s['final_angle_deg']:.2f}°, estimate {s['estimated_final_angle_deg']:.2f}°, "
+          f"{s['qp_failures']} QP failures; {len(saved)} BoxOSQP problems not SOLVED "
+          f"(statuses {sorted({q['status'] for q in saved})})")
+    cvxopt.solvers.options["show_progress"] = False
+    print("\n| # | variables | rows | cond(H) | CVXOPT | CVXOPT cost | active rows | BoxOSQP in the loop | "
+          "cold, 4000 it: status, cost, violation | cold, 20 000 it: status, iterations, cost, violation |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for i, q in enumerate(saved[:a.limit]):
+        H, g, G, lr, ur = q["H"], q["g"], q["G"], q["lr"], q["ur"]
+        Hs = 0.5 * (H + H.T)
+        ev = np.linalg.eigvalsh(Hs)
+        fu, fl = np.abs(ur) < QB.BIG, np.abs(lr) < QB.BIG
+        Gi, hi = np.vstack([G[fu], -G[fl]]), np.concatenate([ur[fu], -lr[fl]])
+        ref = cvxopt.solvers.qp(cvxopt.matrix(Hs), cvxopt.matrix(g), cvxopt.matrix(Gi), cvxopt.matrix(hi))
+        zr = np.array(ref["x"]).ravel()
+        def cost(z, Hs=Hs, g=g):
+            return float(0.5 * z @ Hs @ z + g @ z)
+
+        def viol(z, Gi=Gi, hi=hi):
+            return max(0.0, float(np.max(Gi @ z - hi)))
+
+        cells = []
+        for iters in (4000, 20000):
+            sol = QB._boxosqp(1e-8, iters, "lu").run(None, params_obj=(jnp.asarray(H), jnp.asarray(g)),
+                                                      params_eq=jnp.asarray(G),
+                                                      params_ineq=(jnp.asarray(lr), jnp.asarray(ur)))
+            z = np.asarray(sol.params.primal[0])
+            cells.append(f"{int(sol.state.status)}, {int(sol.state.iter_num)}, {cost(z):.6g}, {viol(z):.1e}")
+        print(f"| {i} | {H.shape[0]} | {G.shape[0]} | {ev[-1] / max(ev[0], 1e-300):.3g} | {ref['status']} | "
+              f"{cost(zr):.6g} | {int(np.sum(np.abs(Gi @ zr - hi) < 1e-5))} | status {q['status']} after {q['iters']} | "
+              + " | ".join(cells) + " |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
