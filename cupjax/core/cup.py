@@ -562,20 +562,27 @@ class LocalLinearCup:
         idx, _ = self.neighbours(jax.lax.stop_gradient(Wq))
         return jax.vmap(self._one)(Wq, idx)
 
-    def _one(self, Wq: jnp.ndarray, idx: jnp.ndarray) -> LocalFit:
-        Xk, Wk = jnp.asarray(self.X)[idx], jnp.asarray(self.W)[idx]  # (k, 6)
-        Xbar, Wbar = jnp.mean(Xk, 0), jnp.mean(Wk, 0)
-        Wf = Wk if self.coords == "physical" else jnp.asarray(self.Wfit)[idx]
-        Wfbar = jnp.mean(Wf, 0)
+    def _fit(self, idx: jnp.ndarray):
+        """The SPD fit of the samples ``idx`` (k,): ``(K̂, K̂⁻¹, n_unexcited, X̃ (k, 6) scaled and
+        centred, X̄, mean of the fitted wrenches)`` (:func:`spd_geometric_fit`, scaled coordinates)."""
+        Xk = jnp.asarray(self.X)[idx]
+        Wf = jnp.asarray(self.W if self.coords == "physical" else self.Wfit)[idx]
+        Xbar, Wfbar = jnp.mean(Xk, 0), jnp.mean(Wf, 0)
         sx = self.x_scale
         mask = np.ones(6)
         mask[list(self.fixed_axes)] = 0.0
         Xt = (Xk - Xbar) / sx * mask
-        Wt = (Wf - Wfbar) * sx * mask
         Kh, Kinvh, n_un = spd_geometric_fit(
-            Xt, Wt, unexcited_stiffness_factor=self.unexcited_factor,
+            Xt, (Wf - Wfbar) * sx * mask, unexcited_stiffness_factor=self.unexcited_factor,
             excite_tol=self.excite_tol, eig_floor=self.eig_floor,
         )
+        return Kh, Kinvh, n_un, Xt, Xbar, Wfbar
+
+    def _one(self, Wq: jnp.ndarray, idx: jnp.ndarray) -> LocalFit:
+        Kh, Kinvh, n_un, Xt, Xbar, Wfbar = self._fit(idx)
+        Wk = jnp.asarray(self.W)[idx]
+        Wbar = jnp.mean(Wk, 0)
+        sx = self.x_scale
         # extrapolation guard (weighted wrench metric; X spread in scaled units)
         dq = (Wq - Wbar) * self.dist_weight
         spread = jnp.sqrt(jnp.mean(jnp.sum(((Wk - Wbar) * self.dist_weight) ** 2, -1)))
@@ -596,13 +603,7 @@ class LocalLinearCup:
             sol = conjugate_solve(Kinvh, Wq, Wfbar, Xbar, sx, limit, self.conj_steps)
             Xq, clipped, unsolved = Xbar + sol.u * sx, sol.clipped, sol.unsolved
         if self.stiffness_from == "deformation":  # the tangent at X': the k samples nearest to it in X
-            j, _ = self._nearest(jnp.asarray(self.X), jax.lax.stop_gradient(Xq), 1.0 / sx)
-            Xj = jnp.asarray(self.X)[j]
-            Wj = (jnp.asarray(self.W) if self.coords == "physical" else jnp.asarray(self.Wfit))[j]
-            Kh = spd_geometric_fit(
-                (Xj - jnp.mean(Xj, 0)) / sx * mask, (Wj - jnp.mean(Wj, 0)) * sx * mask,
-                unexcited_stiffness_factor=self.unexcited_factor, excite_tol=self.excite_tol, eig_floor=self.eig_floor,
-            )[0]
+            Kh = self._fit(self._nearest(jnp.asarray(self.X), jax.lax.stop_gradient(Xq), 1.0 / sx)[0])[0]
         K = Kh / (sx[:, None] * sx[None, :])
         extrap = (dist > self.guard) | clipped | unsolved
         return LocalFit(K, Xq, Xbar, Wbar, dist, extrap, clipped, n_un, idx, unsolved)
