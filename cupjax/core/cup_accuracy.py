@@ -67,11 +67,11 @@ def heldout_errors(X, W, holdout: float = HOLDOUT, seed: int = SPLIT_SEED, **fit
 
 def model_errors(model: LocalLinearCup, holdout: float = HOLDOUT, seed: int = SPLIT_SEED) -> dict:
     """:func:`heldout_errors` of a fitted model's own data with its own settings (k, wrench
-    coordinates, unexcited handling, guards).  Computed once per data and settings in a process
+    coordinates, stiffness source, unexcited handling, guards).  Computed once per data and settings in a process
     (cached by a digest of the arrays)."""
     kw = dict(k=int(model.k), unexcited=model.unexcited, fixed_axes=tuple(model.fixed_axes),
               excite_tol=float(model.excite_tol), eig_floor=float(model.eig_floor), guard=float(model.guard),
-              clip=float(model.clip), knn=model.knn, coords=model.coords)
+              clip=float(model.clip), knn=model.knn, coords=model.coords, stiffness_from=model.stiffness_from)
     X, W = np.asarray(model.X, float), np.asarray(model.W, float)
     h = hashlib.sha256(np.ascontiguousarray(X).tobytes() + np.ascontiguousarray(W).tobytes())
     key = (h.hexdigest(), float(holdout), int(seed), tuple(sorted(kw.items())))
