@@ -1,7 +1,7 @@
 """The QPs BoxOSQP leaves unsolved in a simulated tilt, captured and examined (docs/plant.md §3c,
 "Where the stiffness comes from").
 
-    python scripts/boxosqp_failures.py [--plant-cup fitted] [--stiffness-from deformation] [--seed 2]
+    python scripts/boxosqp_failures.py [--plant-cup fitted] [--stiffness-from deformation] [--seed 0]
         [--block wood] [--limit 6]
 
 Runs ``cupjax tilt``'s closed loop with those options (the other settings the main job's),
@@ -29,7 +29,7 @@ def main(argv=None) -> int:
     ap.add_argument("--stiffness-from", choices=("wrench", "deformation"), default="deformation",
                     help="where the controller's cup stiffness K comes from")
     ap.add_argument("--block", choices=("wood", "metal"), default="wood", help="the block")
-    ap.add_argument("--seed", type=int, default=2, help="sensor-noise seed (integer)")
+    ap.add_argument("--seed", type=int, default=0, help="sensor-noise seed (integer)")
     ap.add_argument("--limit", type=int, default=6, help="unsolved QPs examined (count)")
     a = ap.parse_args(argv)
     if not 1 <= a.limit <= 100:

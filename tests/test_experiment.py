@@ -170,7 +170,7 @@ def test_fitted_plant_tilt_with_its_own_collection_and_identified_seal():
 def test_fitted_plant_tilt_with_the_observer_and_the_tangent_stiffness():
     """The same plant and collection with the default height observer on: with K from the
     deformation-space neighbours (the tangent at X', docs/cup_model.md "Where K comes from") and
-    the interior point, 60° within 1° (seeds 0–4 all within 0.63° on the 2-core VM; the
+    the interior point, 60° within 1° (seeds 0–4 all within 0.43° on the 2-core VM; the
     wrench-space K ends this seed at 64.2°, docs/plant.md §3c), the estimate within 1.5°, no
     QP failure, the seal held."""
     s = run_tilt(TiltConfig(plant_cup="fitted", stiffness_from="deformation", backend="interior")).summary()
