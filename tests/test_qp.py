@@ -292,3 +292,79 @@ def test_boxosqp_solves_the_metal_blocks_control_qp_with_short_reduced_rows():
         sol = Q.solve(qp, backend)
         assert int(sol.status) == Q.SOLVED, (backend, sol.status, sol.iterations)
         np.testing.assert_allclose(np.asarray(sol.x) / d["x_scale"], x_ref / d["x_scale"], atol=1e-4)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_polish_makes_a_loose_admm_solution_exact(seed):
+    """OSQP's polishing (qp_backends.polish): ADMM stopped at tol 1e-3 leaves the solution 1e-4
+    off CVXOPT's; the KKT solve on its active set recovers it to 1e-9 and reports SOLVED."""
+    qp, data, scale = random_qp(seed)
+    x_ref = cvx_solve(*data)
+    loose = Q.solve(qp, Q.BoxOSQPBackend(tol=1e-3, polish=False))
+    assert np.max(np.abs(np.asarray(loose.x) - x_ref) / scale) > 1e-5  # ADMM alone is not exact
+    sol = Q.solve(qp, Q.BoxOSQPBackend(tol=1e-3))
+    assert int(sol.status) == Q.SOLVED
+    assert int(sol.iterations) == int(loose.iterations)
+    np.testing.assert_allclose(np.asarray(sol.x) / scale, x_ref / scale, atol=1e-9)
+
+
+def test_polish_corrects_a_wrong_active_set():
+    """After 10 ADMM iterations OSQP's active-set guess is wrong (the polished point is rejected
+    with no correction); the primal–dual active-set steps of polish reach CVXOPT's solution."""
+    from cupjax.core import qp_backends as QB
+
+    qp, data, scale = random_qp(0)
+    x_ref = cvx_solve(*data)
+    red = Q.reduce_qp(qp)
+    d, s = QB._admm_scaling(red.H, red.G)
+    prob = (d[:, None] * red.H * d[None, :], d * red.g, red.G * d[None, :] / s[:, None], red.lr / s, red.ur / s)
+    sol = QB._boxosqp(1e-8, 10, "lu").run(None, params_obj=prob[:2], params_eq=prob[2], params_ineq=prob[3:])
+    z, y, status = sol.params.primal[0], sol.params.dual_eq, sol.state.status
+    assert int(status) == Q.UNSOLVED
+    assert int(QB.polish(*prob, z, y, status, 1e-8, iters=0)[2]) == Q.UNSOLVED  # the first set is wrong
+    zp, _, status = QB.polish(*prob, z, y, status, 1e-8)
+    assert int(status) == Q.SOLVED
+    x = np.asarray(red.D * (red.x0 + red.B @ (d * zp)))
+    np.testing.assert_allclose(x / scale, x_ref / scale, atol=1e-9)
+
+
+def test_polish_solves_the_fitted_plants_stalled_control_qp():
+    """A control QP on which ADMM stalls (saved by ``python scripts/boxosqp_failures.py --seed 4
+    --save tests/data/fitted_control_qp.npz``: the fitted plant cup, deformation-space stiffness;
+    the reduced problem in BoxOSQP's equilibrated units): 4000 ADMM iterations end UNSOLVED at a
+    cost off CVXOPT's, the polished point is CVXOPT's."""
+    from cupjax.core import qp_backends as QB
+
+    d = np.load(Path(__file__).parent / "data" / "fitted_control_qp.npz")
+    H, g, G, lr, ur = (d[k] for k in ("H", "g", "G", "lr", "ur"))
+    fu, fl = np.isfinite(ur), np.isfinite(lr)
+    Gi, hi = np.vstack([G[fu], -G[fl]]), np.concatenate([ur[fu], -lr[fl]])
+    ref = cvxopt.solvers.qp(cvxopt.matrix(H), cvxopt.matrix(g), cvxopt.matrix(Gi), cvxopt.matrix(hi))
+    z_ref = np.array(ref["x"]).ravel()
+    J = jnp.asarray
+    sol = QB._boxosqp(1e-8, 4000, "lu").run(None, params_obj=(J(H), J(g)), params_eq=J(G), params_ineq=(J(lr), J(ur)))
+    assert int(sol.state.status) == Q.UNSOLVED
+    z, _, status = QB.polish(J(H), J(g), J(G), J(lr), J(ur), sol.params.primal[0], sol.params.dual_eq,
+                             sol.state.status, 1e-8)
+    assert int(status) == Q.SOLVED
+    np.testing.assert_allclose(np.asarray(z), z_ref, atol=1e-7)
+
+
+def test_polished_gradient_matches_finite_differences():
+    """The derivative through the polished solve (the KKT system on the active set) against
+    central differences, with ADMM stopped early (tol 1e-3) so that the polish carries it."""
+    qp, _, _ = random_qp(4, n=6, me=2, mi=6, redundant=False)
+    w = jnp.linspace(0.5, 1.5, qp.n)
+    backend = Q.BoxOSQPBackend(tol=1e-3)
+
+    def f(theta):
+        p = Q.QP(qp.P, qp.q + theta * w, qp.A_eq, qp.b_eq.at[0].add(0.3 * theta), qp.C, qp.l + 0.1 * theta,
+                 qp.u, qp.x_scale, qp.eq_rank)
+        sol = Q.solve(p, backend)
+        return jnp.sum(sol.x * w), sol.status
+
+    (_, status), g = jax.value_and_grad(f, has_aux=True)(0.0)
+    assert int(status) == Q.SOLVED
+    eps = 1e-6
+    fd = (f(eps)[0] - f(-eps)[0]) / (2 * eps)
+    np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-10)

@@ -40,7 +40,7 @@ with warnings.catch_warnings():  # jaxopt 0.8.5 warns on import that it is no lo
     from jaxopt.base import KKTSolution
     from jaxopt.tree_util import tree_inf_norm
 
-__all__ = ["Reduced", "BoxOSQPBackend", "InteriorPointBackend", "parse_backend", "Status", "UNSOLVED", "SOLVED",
+__all__ = ["Reduced", "BoxOSQPBackend", "InteriorPointBackend", "parse_backend", "polish", "Status", "UNSOLVED", "SOLVED",
            "DUAL_INFEASIBLE", "PRIMAL_INFEASIBLE", "INVALID"]
 
 
@@ -102,11 +102,13 @@ class BoxOSQPBackend:
     tol: absolute/relative KKT tolerance in the normalised units of the reduced problem.
     maxiter: iteration cap (no max-iter status: it returns UNSOLVED).
     eq_qp_solve: 'lu' (dense, exact; default at these sizes) or 'cg'.
+    polish: OSQP's solution polishing (:func:`polish`) after ADMM.
     """
 
     tol: float = 1e-8
     maxiter: int = 4000
     eq_qp_solve: str = "lu"
+    polish: bool = True
 
     def solver(self):
         return _boxosqp(self.tol, self.maxiter, self.eq_qp_solve)
@@ -128,9 +130,91 @@ class BoxOSQPBackend:
             init_params = KKTSolution((z0, jnp.clip(Gz, *params_ineq)), y0,
                                       (jnp.minimum(y0, 0.0), jnp.maximum(y0, 0.0)))
             sol = solver.run(init_params, params_obj=params_obj, params_eq=Gs, params_ineq=params_ineq)
-        z = d * sol.params.primal[0]
-        y = sol.params.dual_eq / s  # multipliers of l ≤ Gz ≤ u (OSQP sign)
-        return z, y, sol.state.status, sol.state.iter_num
+        zs, ys, status = sol.params.primal[0], sol.params.dual_eq, sol.state.status
+        if self.polish:
+            zs, ys, status = polish(*params_obj, Gs, *params_ineq, zs, ys, status, self.tol)
+        z = d * zs
+        y = ys / s  # multipliers of l ≤ Gz ≤ u (OSQP sign)
+        return z, y, status, sol.state.iter_num
+
+
+POLISH_ITERS = 8  #: the most active-set corrections :func:`polish` makes
+
+
+def polish(H, g, G, l, u, z, y, status, tol: float, iters: int = POLISH_ITERS, rho: float = 1e4,
+           refine: int = 8):
+    """OSQP's solution polishing, continued as a primal–dual active-set method.
+
+    The rows taken active are OSQP's (Stellato et al. 2020, §5.2): lower where
+    ``Gz − l < −y``, upper where ``u − Gz < y``, first at ADMM's point.  On them the
+    equality-constrained QP ``min ½zᵀHz + gᵀz s.t. G_A z = b_A`` is solved by the method of
+    multipliers with penalty ``rho`` (in the problem's normalised units, where H has unit
+    diagonal): ``refine`` solves with ONE Cholesky factor of ``H + rho G_Aᵀ G_A`` (nz × nz),
+    each ``z ← argmin ½zᵀHz + gᵀz + y_Aᵀ(G_A z − b_A) + ½ rho‖G_A z − b_A‖²``,
+    ``y_A ← y_A + rho (G_A z − b_A)``: the multiplier error shrinks by
+    ``1 / (1 + rho σ)`` per solve, σ the smallest eigenvalue of ``G_A H⁻¹ G_Aᵀ`` (the role of
+    OSQP's regularised KKT solve with iterative refinement, at the reduced problem's size).
+    ``rho = 1e4`` keeps the factor's condition (≈ rho · cond H) low enough for the polished
+    value to be accurate to ≈ 1e-12, which central differences of a solution need; a point
+    not converged after ``refine`` solves fails the acceptance test below.  The point is accepted when it is finite,
+    satisfies every row and stationarity to ``tol`` and its multipliers have the right sign (to
+    ``tol``).  If not, the same rule applied at the polished point gives the next active set —
+    a violated row joins, a row whose multiplier has the wrong sign leaves: the primal–dual
+    active-set (semismooth Newton) step of Hintermüller, Ito & Kunisch (2002) — for at most
+    ``iters`` sets.  An accepted point replaces ADMM's and the status becomes SOLVED;
+    otherwise ADMM's point and status stand.
+
+    Derivatives: the active set carries none; through the final solve they are the QP's
+    implicit derivatives on that active set (strict complementarity); the fallback keeps
+    jaxopt's.  Returns ``(z, y, status)``."""
+    fl, fu = jnp.isfinite(l), jnp.isfinite(u)
+    sg = jax.lax.stop_gradient
+    Hc, gc, Gc, lc, uc = sg(H), sg(g), sg(G), sg(l), sg(u)
+
+    def active(zq, yq):
+        Gz = Gc @ zq
+        return fl & (Gz - lc < -yq), fu & (uc - Gz < yq)
+
+    def eq_qp(H, g, G, l, u, lo, up):
+        a = (lo | up).astype(H.dtype)
+        b = jnp.where(lo, jnp.where(fl, l, 0.0), jnp.where(up, jnp.where(fu, u, 0.0), 0.0))
+        Ga = G * a[:, None]
+        X = linalg.cholesky_solve_factor(H + rho * (Ga.T @ Ga), jnp.eye(H.shape[0], dtype=H.dtype))
+        Minv = X.T @ X  # (H + rho G_AᵀG_A)⁻¹: the solves below are matrix–vector products
+        ya = jnp.zeros_like(b)
+        for _ in range(refine):
+            zq = Minv @ (-g - Ga.T @ (ya - rho * b))
+            ya = ya + rho * (Ga @ zq - a * b)
+        return zq, ya
+
+    def accept(zp, yp, lo, up):
+        zq, yq = sg(zp), sg(yp)
+        Gz = Gc @ zq
+        viol = jnp.max(jnp.maximum(jnp.maximum(lc - Gz, Gz - uc), 0.0), initial=0.0)
+        stat = jnp.max(jnp.abs(Hc @ zq + gc + Gc.T @ yq))
+        sign = jnp.max(jnp.concatenate([jnp.where(lo & ~up, yq, 0.0), jnp.where(up & ~lo, -yq, 0.0)]),
+                       initial=0.0)
+        return jnp.isfinite(viol + stat + sign) & (viol <= tol) & (stat <= tol) & (sign <= tol)
+
+    lo, up = active(sg(z), sg(y))
+    zp, yp = eq_qp(H, g, G, l, u, lo, up)
+    ok = accept(zp, yp, lo, up)
+
+    def corrected(_):
+        def body(c):
+            lo, up, zq, yq, it, _ = c
+            lo, up = active(zq, yq)
+            zq, yq = eq_qp(Hc, gc, Gc, lc, uc, lo, up)
+            return lo, up, zq, yq, it + 1, accept(zq, yq, lo, up)
+
+        c = (lo, up, sg(zp), sg(yp), jnp.asarray(1), jnp.asarray(False))
+        lo2, up2, *_, ok2 = jax.lax.while_loop(lambda c: ~c[-1] & (c[-2] < iters), body, c)
+        z2, y2 = eq_qp(H, g, G, l, u, lo2, up2)  # the derivative's solve, on the final set
+        return z2, y2, ok2
+
+    zp, yp, ok = jax.lax.cond(ok, lambda _: (zp, yp, ok), corrected, None)
+    return (jnp.where(ok, zp, z), jnp.where(ok, yp, y),
+            jnp.where(ok, jnp.asarray(SOLVED, jnp.asarray(status).dtype), status))
 
 
 def _admm_scaling(H, G):
