@@ -112,3 +112,45 @@ def test_sweep_verb_plant_cup(plant_cup, monkeypatch, capsys):
     assert cli.main(["sweep", "--plant-cup", "glued"]) == 2
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
     assert len(err) == 1 and err[0].startswith("cupjax sweep: ") and "--plant-cup 'glued'" in err[0], err
+
+
+@pytest.mark.parametrize("verb", ["sweep", "sensitivity"])
+def test_sweep_and_sensitivity_run_the_tilts_controller(verb, monkeypatch, capsys):
+    """``cupjax sweep`` and ``cupjax sensitivity`` give the episode the controller of
+    ``cupjax tilt`` (``config.make_controller``): the seal identified from the collection (not
+    the paper's published box, not the plant's) and its σ̂ control margin.  Their batched
+    runs are replaced by stubs (the episodes: the slow tier)."""
+    import jax
+
+    from cupjax import cli
+    from cupjax.cli import sensitivity as CSe
+    from cupjax.cli import sweep as CS
+    from cupjax.core.control import ControlWeights
+    from cupjax.core.seal import PAPER_BOX
+    from cupjax.experiments.config import TiltConfig, make_controller
+    from cupjax.sim.cup_law import DEFAULT_PLANT_CUP
+
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def stub(params, episode, *a, **kw):
+        seen.append((params, episode))
+        raise Stop
+
+    monkeypatch.setattr(CS.SW, "run_sweep", stub)
+    monkeypatch.setattr(CSe, "sensitivities", stub)
+    with pytest.raises(Stop):
+        cli.main([verb, "--json"])
+    params, ep = seen[-1]
+    ref = make_controller(TiltConfig(plant_cup=DEFAULT_PLANT_CUP), ep.base)
+    assert type(params.task.seal) is type(ref.task.seal)
+    for a, b in zip(jax.tree.leaves(params.task.seal), jax.tree.leaves(ref.task.seal)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(params.ctl_weights.seal_margin), np.asarray(ref.ctl_weights.seal_margin))
+    # σ̂ of the identified seal, not ControlWeights' 1 N of the paper's box
+    assert float(params.ctl_weights.seal_margin) != float(ControlWeights().seal_margin)
+    paper = [np.asarray(x) for x in jax.tree.leaves(PAPER_BOX)]
+    mine = [np.asarray(x) for x in jax.tree.leaves(params.task.seal)]
+    assert len(paper) != len(mine) or not all(np.array_equal(p, m) for p, m in zip(paper, mine))

@@ -9,9 +9,7 @@ import numpy as np
 import tyro
 
 from cupjax.cli import options as O
-from cupjax.core.controller import ControllerParams
-from cupjax.core.plan import TiltPlan
-from cupjax.experiments.config import TiltConfig, make_task
+from cupjax.experiments.config import TiltConfig, make_controller
 from cupjax.experiments.rollout import (
     SWEPT,
     default_cup_model,
@@ -56,8 +54,11 @@ def main(
     O.check_range("--rtol", rtol, 0.0, 1.0, "(ratio)", lo_open=True)
     base = main_job_scenario(block, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz, plant_cup=plant_cup)
     cup = default_cup_model(coords=cup_coords, plant_cup=plant_cup)
-    params = ControllerParams.make(make_task(base), cup, TiltPlan.make(goal_deg=goal_deg, rate_deg=rate_deg),
-                                   backend="interior")
+    # the controller of `cupjax tilt` for these settings (identified seal, σ̂ margin), on the
+    # interior point: its derivatives are the closed loop's
+    cfg = TiltConfig(block=block, goal_deg=goal_deg, rate_deg=rate_deg, backend="interior", cup_coords=cup.coords,
+                     plant_cup=plant_cup)
+    params = make_controller(cfg, base, cup=cup)
     ep = make_episode(base, params=params, settle_steps=settle_steps)
     x0 = [table_offset_mm * 1e-3, pad_mm * 1e-3, mass_scale, stiffness_scale, friction]
     r = sensitivities(params, ep, x0, rtol=rtol)

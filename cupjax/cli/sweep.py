@@ -10,10 +10,8 @@ import numpy as np
 import tyro
 
 from cupjax.cli import options as O
-from cupjax.core.controller import ControllerParams
-from cupjax.core.plan import TiltPlan
 from cupjax.experiments import sweep as SW
-from cupjax.experiments.config import TiltConfig, height_prior_si, make_task
+from cupjax.experiments.config import TiltConfig, make_controller
 from cupjax.experiments.rollout import (
     default_cup_model,
     main_job_scenario,
@@ -102,10 +100,13 @@ def main(
     base = main_job_scenario(block, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz, plant_cup=plant_cup,
                              physics_dt=dt, sensor_dt=dt, robot_dt=dt * max(1, round(0.004 / dt)))
     cup = default_cup_model(dataset, coords=cup_coords, plant_cup=plant_cup)
-    plan = TiltPlan.make(goal_deg=goal_deg, rate_deg=rate_deg)
     hp = tuple(float(x) for x in height_prior_mm)
-    params = ControllerParams.make(make_task(base), cup, plan, estimator=estimator, backend=backend,
-                                    init_height=init_height, height_prior=height_prior_si(hp))
+    # the controller of `cupjax tilt` for these settings: the task's nominal values, the seal
+    # identified from the collection with its σ̂ margin (make_controller), never the plant's
+    cfg = TiltConfig(block=block, goal_deg=goal_deg, rate_deg=rate_deg, estimator=estimator, backend=backend,
+                     dataset=None if dataset is None else str(dataset), cup_coords=cup.coords, plant_cup=plant_cup,
+                     init_height=init_height, height_prior_mm=hp)
+    params = make_controller(cfg, base, cup=cup)
 
     solver = MjxSolver(mjx_iterations, mjx_ls_iterations, mjx_tolerance)
     # the fitted law's pad minimisation is traced only when some scenario has a pad
