@@ -263,6 +263,8 @@ def test_parse_backend_names():
     """One parser for every backend name (controller, benchmarks, command line); objects pass."""
     assert Q.parse_backend(None) == Q.BoxOSQPBackend() == Q.parse_backend("boxosqp")
     assert Q.parse_backend("boxosqp:1e-6") == Q.BoxOSQPBackend(tol=1e-6)
+    assert Q.parse_backend("boxosqp-admm") == Q.BoxOSQPBackend(polish=False)
+    assert Q.parse_backend("boxosqp-admm:1e-4") == Q.BoxOSQPBackend(tol=1e-4, polish=False)
     assert Q.parse_backend("interior") == Q.InteriorPointBackend()
     assert Q.parse_backend("interior:12") == Q.InteriorPointBackend(iters=12)
     assert Q.parse_backend("interior-fast") == Q.InteriorPointBackend(early_exit=True)
@@ -270,7 +272,7 @@ def test_parse_backend_names():
     assert Q.parse_backend("interior-scan:7") == Q.InteriorPointBackend(iters=7, early_exit=False)
     b = Q.InteriorPointBackend(iters=3)
     assert Q.parse_backend(b) is b
-    for bad in ("osqp", "interior:x", "boxosqp:", "interior-fast:3", ""):
+    for bad in ("osqp", "interior:x", "boxosqp:", "boxosqp-admm:", "interior-fast:3", ""):
         with pytest.raises(ValueError, match="unknown QP backend"):
             Q.parse_backend(bad)
 

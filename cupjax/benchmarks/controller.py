@@ -801,7 +801,7 @@ def main(
     n_samples: Annotated[int, tyro.conf.arg(help="cup dataset size (samples)")] = 10_000,
     k: Annotated[int, tyro.conf.arg(help="neighbours of the local cup model (count)")] = 20,
     jitter: Annotated[float, tyro.conf.arg(help="synthetic dataset: Gaussian jitter (fraction of each column's std)")] = 0.02,
-    backend: Annotated[tuple[str, ...] | None, tyro.conf.arg(help="controllers timed for the full step, BACKEND[@COORDS] (first = headline; default: the main job's, i.e. `cupjax tilt`'s TiltConfig() backend and cup coordinates, then the other backend, then the interior point in the other coordinates): BACKEND interior (early exit), interior:ITERS, interior-scan:ITERS, boxosqp, boxosqp:TOL; COORDS physical | conjugate")] = None,
+    backend: Annotated[tuple[str, ...] | None, tyro.conf.arg(help="controllers timed for the full step, BACKEND[@COORDS] (first = headline; default: the main job's, i.e. `cupjax tilt`'s TiltConfig() backend and cup coordinates, then the other backend, then the interior point in the other coordinates): BACKEND interior (early exit), interior:ITERS, interior-scan:ITERS, boxosqp, boxosqp:TOL, boxosqp-admm[:TOL] (ADMM without polishing); COORDS physical | conjugate")] = None,
     lever: Annotated[tuple[str, ...], tyro.conf.arg(help="extra backend variants to time (same syntax), e.g. interior:12")] = (),
     batch: Annotated[tuple[int, ...], tyro.conf.arg(help="vmap batch sizes (independent steps per call); on a GPU add 16384")] = (1, 64, 1024),
     batch_backend: Annotated[tuple[str, ...] | None, tyro.conf.arg(help="QP backends for the vmap runs (default: --backend)")] = None,

@@ -603,6 +603,7 @@ def parse_backend(spec: Any = None) -> Any:
     """A QP backend from its name (a backend object is returned as it is).
 
     ``None`` / ``"boxosqp"``: :class:`BoxOSQPBackend`; ``"boxosqp:TOL"``: with tolerance TOL;
+    ``"boxosqp-admm"`` / ``"boxosqp-admm:TOL"``: its ADMM alone (``polish=False``);
     ``"interior"`` / ``"interior-fast"``: :class:`InteriorPointBackend` (early exit);
     ``"interior:ITERS"``: early exit, at most ITERS iterations; ``"interior-scan"`` /
     ``"interior-scan:ITERS"``: a fixed iteration count (unrolled derivatives).
@@ -617,6 +618,8 @@ def parse_backend(spec: Any = None) -> Any:
             pass
         elif name == "boxosqp":
             return BoxOSQPBackend(tol=float(arg)) if arg else BoxOSQPBackend()
+        elif name == "boxosqp-admm":  # ADMM alone, without the polishing solve
+            return BoxOSQPBackend(tol=float(arg), polish=False) if arg else BoxOSQPBackend(polish=False)
         elif name == "interior" and not arg:
             return InteriorPointBackend()
         elif name == "interior":
@@ -627,5 +630,6 @@ def parse_backend(spec: Any = None) -> Any:
             return InteriorPointBackend(iters=int(arg), early_exit=False) if arg else InteriorPointBackend(early_exit=False)
     except ValueError:
         pass
-    raise ValueError(f"unknown QP backend {spec!r} (boxosqp, boxosqp:TOL, interior, interior:ITERS, interior-fast, "
+    raise ValueError(f"unknown QP backend {spec!r} (boxosqp, boxosqp:TOL, boxosqp-admm, boxosqp-admm:TOL, interior, "
+                     "interior:ITERS, interior-fast, "
                      "interior-scan, interior-scan:ITERS)")
