@@ -54,8 +54,8 @@ def main(argv=None) -> int:
     run0 = QB.BoxOSQPBackend.run
 
     def run(self, red, init):
-        z, y, status, it = run0(dataclasses.replace(self, polish=self.polish and not a.no_polish), red, init)
-        status_admm = run0(dataclasses.replace(self, polish=False), red, init)[2]
+        z, y, status, it = run0(dataclasses.replace(self, polish="never" if a.no_polish else self.polish), red, init)
+        status_admm = run0(dataclasses.replace(self, polish="never"), red, init)[2]
         d, s = QB._admm_scaling(red.H, red.G)  # the problem as BoxOSQP gets it
 
         def keep(H, g, G, lr, ur, st, n):

@@ -263,8 +263,8 @@ def test_parse_backend_names():
     """One parser for every backend name (controller, benchmarks, command line); objects pass."""
     assert Q.parse_backend(None) == Q.BoxOSQPBackend() == Q.parse_backend("boxosqp")
     assert Q.parse_backend("boxosqp:1e-6") == Q.BoxOSQPBackend(tol=1e-6)
-    assert Q.parse_backend("boxosqp-admm") == Q.BoxOSQPBackend(polish=False)
-    assert Q.parse_backend("boxosqp-admm:1e-4") == Q.BoxOSQPBackend(tol=1e-4, polish=False)
+    assert Q.parse_backend("boxosqp-admm") == Q.BoxOSQPBackend(polish="never")
+    assert Q.parse_backend("boxosqp-admm:1e-4") == Q.BoxOSQPBackend(tol=1e-4, polish="never")
     assert Q.parse_backend("interior") == Q.InteriorPointBackend()
     assert Q.parse_backend("interior:12") == Q.InteriorPointBackend(iters=12)
     assert Q.parse_backend("interior-fast") == Q.InteriorPointBackend(early_exit=True)
@@ -302,9 +302,9 @@ def test_polish_makes_a_loose_admm_solution_exact(seed):
     off CVXOPT's; the KKT solve on its active set recovers it to 1e-9 and reports SOLVED."""
     qp, data, scale = random_qp(seed)
     x_ref = cvx_solve(*data)
-    loose = Q.solve(qp, Q.BoxOSQPBackend(tol=1e-3, polish=False))
+    loose = Q.solve(qp, Q.BoxOSQPBackend(tol=1e-3, polish="never"))
     assert np.max(np.abs(np.asarray(loose.x) - x_ref) / scale) > 1e-5  # ADMM alone is not exact
-    sol = Q.solve(qp, Q.BoxOSQPBackend(tol=1e-3))
+    sol = Q.solve(qp, Q.BoxOSQPBackend(tol=1e-3, polish="always"))
     assert int(sol.status) == Q.SOLVED
     assert int(sol.iterations) == int(loose.iterations)
     np.testing.assert_allclose(np.asarray(sol.x) / scale, x_ref / scale, atol=1e-9)
@@ -350,6 +350,14 @@ def test_polish_solves_the_fitted_plants_stalled_control_qp():
                              sol.state.status, 1e-8)
     assert int(status) == Q.SOLVED
     np.testing.assert_allclose(np.asarray(z), z_ref, atol=1e-7)
+    # through the front end: the default BoxOSQP polishes what ADMM leaves unsolved
+    qp = Q.QP.make(H, g, C=G, l=lr, u=ur)
+    assert int(Q.solve(qp, Q.BoxOSQPBackend(polish="never")).status) == Q.UNSOLVED
+    sol = Q.solve(qp, Q.BoxOSQPBackend())
+    assert int(sol.status) == Q.SOLVED
+    np.testing.assert_allclose(np.asarray(sol.x), z_ref, atol=1e-7)
+    with pytest.raises(ValueError, match="polish"):
+        Q.solve(qp, Q.BoxOSQPBackend(polish="sometimes"))
 
 
 def test_polished_gradient_matches_finite_differences():
@@ -357,7 +365,7 @@ def test_polished_gradient_matches_finite_differences():
     central differences, with ADMM stopped early (tol 1e-3) so that the polish carries it."""
     qp, _, _ = random_qp(4, n=6, me=2, mi=6, redundant=False)
     w = jnp.linspace(0.5, 1.5, qp.n)
-    backend = Q.BoxOSQPBackend(tol=1e-3)
+    backend = Q.BoxOSQPBackend(tol=1e-3, polish="always")
 
     def f(theta):
         p = Q.QP(qp.P, qp.q + theta * w, qp.A_eq, qp.b_eq.at[0].add(0.3 * theta), qp.C, qp.l + 0.1 * theta,

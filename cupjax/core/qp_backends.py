@@ -102,13 +102,15 @@ class BoxOSQPBackend:
     tol: absolute/relative KKT tolerance in the normalised units of the reduced problem.
     maxiter: iteration cap (no max-iter status: it returns UNSOLVED).
     eq_qp_solve: 'lu' (dense, exact; default at these sizes) or 'cg'.
-    polish: OSQP's solution polishing (:func:`polish`) after ADMM.
+    polish: OSQP's solution polishing (:func:`polish`) after ADMM: "unsolved" (default: only
+      where ADMM did not report SOLVED — on one problem the polish then costs nothing when
+      ADMM converged; under vmap both branches run), "always", or "never" (ADMM alone).
     """
 
     tol: float = 1e-8
     maxiter: int = 4000
     eq_qp_solve: str = "lu"
-    polish: bool = True
+    polish: str = "unsolved"
 
     def solver(self):
         return _boxosqp(self.tol, self.maxiter, self.eq_qp_solve)
@@ -131,8 +133,14 @@ class BoxOSQPBackend:
                                       (jnp.minimum(y0, 0.0), jnp.maximum(y0, 0.0)))
             sol = solver.run(init_params, params_obj=params_obj, params_eq=Gs, params_ineq=params_ineq)
         zs, ys, status = sol.params.primal[0], sol.params.dual_eq, sol.state.status
-        if self.polish:
+        if self.polish not in ("unsolved", "always", "never"):
+            raise ValueError(f"BoxOSQPBackend.polish must be 'unsolved', 'always' or 'never', got {self.polish!r}")
+        if self.polish == "always":
             zs, ys, status = polish(*params_obj, Gs, *params_ineq, zs, ys, status, self.tol)
+        elif self.polish == "unsolved":
+            zs, ys, status = jax.lax.cond(
+                status == SOLVED, lambda a: a,
+                lambda a: polish(*params_obj, Gs, *params_ineq, *a, self.tol), (zs, ys, status))
         z = d * zs
         y = ys / s  # multipliers of l ≤ Gz ≤ u (OSQP sign)
         return z, y, status, sol.state.iter_num
@@ -603,7 +611,7 @@ def parse_backend(spec: Any = None) -> Any:
     """A QP backend from its name (a backend object is returned as it is).
 
     ``None`` / ``"boxosqp"``: :class:`BoxOSQPBackend`; ``"boxosqp:TOL"``: with tolerance TOL;
-    ``"boxosqp-admm"`` / ``"boxosqp-admm:TOL"``: its ADMM alone (``polish=False``);
+    ``"boxosqp-admm"`` / ``"boxosqp-admm:TOL"``: its ADMM alone (``polish="never"``);
     ``"interior"`` / ``"interior-fast"``: :class:`InteriorPointBackend` (early exit);
     ``"interior:ITERS"``: early exit, at most ITERS iterations; ``"interior-scan"`` /
     ``"interior-scan:ITERS"``: a fixed iteration count (unrolled derivatives).
@@ -619,7 +627,7 @@ def parse_backend(spec: Any = None) -> Any:
         elif name == "boxosqp":
             return BoxOSQPBackend(tol=float(arg)) if arg else BoxOSQPBackend()
         elif name == "boxosqp-admm":  # ADMM alone, without the polishing solve
-            return BoxOSQPBackend(tol=float(arg), polish=False) if arg else BoxOSQPBackend(polish=False)
+            return BoxOSQPBackend(tol=float(arg), polish="never") if arg else BoxOSQPBackend(polish="never")
         elif name == "interior" and not arg:
             return InteriorPointBackend()
         elif name == "interior":
