@@ -1,0 +1,50 @@
+"""scripts/metal_fitted_diagnosis.py: its LP row analysis and its tipping test against closed forms."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("scipy")
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("metal_fitted_diagnosis", REPO / "scripts" / "metal_fitted_diagnosis.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_analyse_finds_the_conflicting_groups_and_the_least_relaxations():
+    m = _script()
+    # x0 + x1 = 1 (the goal), "seal" x0 ≤ 0.2, "v_bound" |x1| ≤ 0.5: inconsistent; x1 ≥ 0.8 needs a
+    # v_bound factor of 1.6, x0 ≥ 0.5 a seal relaxation of 0.3; "other" x0 ≥ −5 is slack
+    A, b = np.array([[1.0, 1.0]]), np.array([1.0])
+    C = np.array([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    lo, hi = np.array([-5.0, -np.inf, -0.5]), np.array([np.inf, 0.2, 0.5])
+    rows = {"other": np.array([0]), "seal": np.array([1]), "v_bound": np.array([2])}
+    assert not m._lp_feasible(A, b, C, lo, hi)
+    without, no_goal, v_fac, s_rel = m.analyse(A, b, C, lo, hi, rows, 1)
+    assert without == ["seal", "v_bound"] and no_goal
+    assert v_fac == pytest.approx(1.6, rel=1e-3) and s_rel == pytest.approx(0.3, abs=1e-3)
+
+
+def test_tip_test_gravity_moment_and_linearity():
+    import jax.numpy as jnp
+
+    from cupjax.experiments.config import TiltConfig, make_scenario, make_task
+
+    m = _script()
+    sc = make_scenario(TiltConfig(block="metal"))
+    task = make_task(sc, "paper")
+    test = m.tip_test(task, 0.05)
+    mom0 = float(test(jnp.zeros((1, 6)))[0][0])
+    assert mom0 == pytest.approx(-sc.mass * 9.81 * sc.half_size[0], rel=2e-3)  # m g l_x about the pivot edge
+    lam = jnp.array([[0.0, 0.0, 0.0, 0.0, 0.01, 0.0], [0.0, 0.0, 0.0, 0.0, 0.02, 0.0]])
+    d = np.asarray(test(lam)[0]) - mom0  # a pure couple adds its component along the pivot axis, linearly
+    assert abs(d[0]) == pytest.approx(0.01, rel=1e-6) and d[1] == pytest.approx(2 * d[0], rel=1e-9)
