@@ -29,3 +29,17 @@ def hardware_dir() -> Path:
     if not HARDWARE.is_dir():
         pytest.skip("../shared/data/paper-hardware is not present")
     return HARDWARE
+
+
+@pytest.fixture(scope="session")
+def load_script():
+    """``load_script("name")``: the repository's ``scripts/name.py`` imported as a module."""
+    import importlib.util
+
+    def load(name: str):
+        spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+
+    return load

@@ -2,27 +2,19 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _api_docs():
-    spec = importlib.util.spec_from_file_location("api_docs", REPO / "scripts" / "api_docs.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_api_page_is_up_to_date():
-    api = _api_docs()
+def test_api_page_is_up_to_date(load_script):
+    api = load_script("api_docs")
     text = api.render()
     assert (REPO / "docs" / "api.md").read_text() == text, "docs/api.md is out of date: run python scripts/api_docs.py"
 
 
-def test_api_page_lists_the_public_names_with_their_docs():
-    api = _api_docs()
+def test_api_page_lists_the_public_names_with_their_docs(load_script):
+    api = load_script("api_docs")
     text = api.render()
     import cupjax
 

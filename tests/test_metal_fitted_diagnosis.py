@@ -2,26 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 pytest.importorskip("scipy")
 
-REPO = Path(__file__).resolve().parents[1]
 
-
-def _script():
-    spec = importlib.util.spec_from_file_location("metal_fitted_diagnosis", REPO / "scripts" / "metal_fitted_diagnosis.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_analyse_finds_the_conflicting_groups_and_the_least_relaxations():
-    m = _script()
+def test_analyse_finds_the_conflicting_groups_and_the_least_relaxations(load_script):
+    m = load_script("metal_fitted_diagnosis")
     # x0 + x1 = 1 (the goal), "seal" x0 ≤ 0.2, "v_bound" |x1| ≤ 0.5: inconsistent; x1 ≥ 0.8 needs a
     # v_bound factor of 1.6, x0 ≥ 0.5 a seal relaxation of 0.3; "other" x0 ≥ −5 is slack
     A, b = np.array([[1.0, 1.0]]), np.array([1.0])
@@ -34,12 +22,12 @@ def test_analyse_finds_the_conflicting_groups_and_the_least_relaxations():
     assert v_fac == pytest.approx(1.6, rel=1e-3) and s_rel == pytest.approx(0.3, abs=1e-3)
 
 
-def test_tip_test_gravity_moment_and_linearity():
+def test_tip_test_gravity_moment_and_linearity(load_script):
     import jax.numpy as jnp
 
     from cupjax.experiments.config import TiltConfig, make_scenario, make_task
 
-    m = _script()
+    m = load_script("metal_fitted_diagnosis")
     sc = make_scenario(TiltConfig(block="metal"))
     task = make_task(sc, "paper")
     test = m.tip_test(task, 0.05)
