@@ -38,6 +38,7 @@ def main(
     plant_cup: Annotated[Literal["analytic", "fitted"] | None, O.arg("plant-cup", "the controller learns from that law's shipped collection, data/cup_dataset (analytic) or data/fitted_cup_dataset (fitted), as cupjax tilt")] = None,
     ft_lowpass_hz: O.FtLowpassHz = 10.0,
     cup_coords: O.CupCoords = _MAIN_JOB.cup_coords,
+    init_height: O.InitHeight = _MAIN_JOB.init_height,
     rtol: Annotated[float, tyro.conf.arg(help="relative agreement tolerance vs finite differences (ratio)")] = 0.05,
     out: O.Out = None,
     json_out: O.JsonFlag = False,
@@ -57,7 +58,7 @@ def main(
     # the controller of `cupjax tilt` for these settings (identified seal, σ̂ margin), on the
     # interior point: its derivatives are the closed loop's
     cfg = TiltConfig(block=block, goal_deg=goal_deg, rate_deg=rate_deg, backend="interior", cup_coords=cup.coords,
-                     plant_cup=plant_cup)
+                     plant_cup=plant_cup, init_height=init_height)
     params = make_controller(cfg, base, cup=cup)
     ep = make_episode(base, params=params, settle_steps=settle_steps)
     x0 = [table_offset_mm * 1e-3, pad_mm * 1e-3, mass_scale, stiffness_scale, friction]
