@@ -164,9 +164,9 @@ def polish(H, g, G, l, u, z, y, status, tol: float, iters: int = POLISH_ITERS, r
     OSQP's regularised KKT solve with iterative refinement, at the reduced problem's size).
     ``rho = 1e4`` keeps the factor's condition (≈ rho · cond H) low enough for the polished
     value to be accurate to ≈ 1e-12, which central differences of a solution need; a point
-    not converged after ``refine`` solves fails the acceptance test below.  The point is accepted when it is finite,
-    satisfies every row and stationarity to ``tol`` and its multipliers have the right sign (to
-    ``tol``).  If not, the same rule applied at the polished point gives the next active set —
+    not converged after ``refine`` (≥ 1) solves fails the acceptance test: the point is
+    accepted when it is finite, satisfies every row and stationarity to ``tol`` and its
+    multipliers have the right sign (to ``tol``).  If not, the same rule applied at the polished point gives the next active set —
     a violated row joins, a row whose multiplier has the wrong sign leaves: the primal–dual
     active-set (semismooth Newton) step of Hintermüller, Ito & Kunisch (2002) — for at most
     ``iters`` sets.  An accepted point replaces ADMM's and the status becomes SOLVED;
