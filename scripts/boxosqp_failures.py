@@ -56,15 +56,13 @@ def main(argv=None) -> int:
     def run(self, red, init):
         z, y, status, it = run0(dataclasses.replace(self, polish="never" if a.no_polish else self.polish), red, init)
         status_admm = run0(dataclasses.replace(self, polish="never"), red, init)[2]
-        d, s = QB._admm_scaling(red.H, red.G)  # the problem as BoxOSQP gets it
 
         def keep(H, g, G, lr, ur, st, n):
             if int(st) != 1:
                 saved.append(dict(H=np.asarray(H), g=np.asarray(g), G=np.asarray(G), lr=np.asarray(lr),
                                   ur=np.asarray(ur), status=int(st), iters=int(n)))
 
-        jax.debug.callback(keep, d[:, None] * red.H * d[None, :], d * red.g, red.G * d[None, :] / s[:, None],
-                           red.lr / s, red.ur / s, status_admm, it)
+        jax.debug.callback(keep, *QB.equilibrate(red)[:5], status_admm, it)  # the problem as BoxOSQP gets it
         return z, y, status, it
 
     QB.BoxOSQPBackend.run = run
@@ -100,9 +98,9 @@ def main(argv=None) -> int:
 
         cells, pol = [], ""
         for iters in (4000, 20000):
-            sol = QB._boxosqp(1e-8, iters, "lu").run(None, params_obj=(jnp.asarray(H), jnp.asarray(g)),
-                                                      params_eq=jnp.asarray(G),
-                                                      params_ineq=(jnp.asarray(lr), jnp.asarray(ur)))
+            sol = QB.BoxOSQPBackend(maxiter=iters).solver().run(
+                None, params_obj=(jnp.asarray(H), jnp.asarray(g)), params_eq=jnp.asarray(G),
+                params_ineq=(jnp.asarray(lr), jnp.asarray(ur)))
             z = np.asarray(sol.params.primal[0])
             cells.append(f"{int(sol.state.status)}, {int(sol.state.iter_num)}, {cost(z):.6g}, {viol(z):.1e}")
             if iters == 4000:

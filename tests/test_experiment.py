@@ -173,7 +173,7 @@ def test_fitted_plant_tilt_with_the_observer_and_the_tangent_stiffness(backend, 
     deformation-space neighbours (the tangent at X', docs/cup_model.md "Where K comes from"),
     60° within 1° (seeds 0–4 all within 0.43° on the 2-core VM with either backend; the
     wrench-space K ends seed 0 at 64.2°, docs/plant.md §3c), the estimate within 1.5°, no
-    QP failure, the seal held.  Seed 4 with BoxOSQP: ADMM alone leaves 12 of its control QPs
+    QP failure, the seal held.  Seed 4 with BoxOSQP: ADMM alone leaves 11 of its control QPs
     unsolved and the run stops near 29°; polished, every one is solved."""
     s = run_tilt(TiltConfig(plant_cup="fitted", stiffness_from="deformation", backend=backend, seed=seed)).summary()
     assert abs(s["final_angle_deg"] - 60.0) <= 1.0, s

@@ -318,9 +318,9 @@ def test_polish_corrects_a_wrong_active_set():
     qp, data, scale = random_qp(0)
     x_ref = cvx_solve(*data)
     red = Q.reduce_qp(qp)
-    d, s = QB._admm_scaling(red.H, red.G)
-    prob = (d[:, None] * red.H * d[None, :], d * red.g, red.G * d[None, :] / s[:, None], red.lr / s, red.ur / s)
-    sol = QB._boxosqp(1e-8, 10, "lu").run(None, params_obj=prob[:2], params_eq=prob[2], params_ineq=prob[3:])
+    *prob, d, _ = QB.equilibrate(red)
+    sol = Q.BoxOSQPBackend(maxiter=10).solver().run(None, params_obj=prob[:2], params_eq=prob[2],
+                                                    params_ineq=prob[3:])
     z, y, status = sol.params.primal[0], sol.params.dual_eq, sol.state.status
     assert int(status) == Q.UNSOLVED
     assert int(QB.polish(*prob, z, y, status, 1e-8, iters=0)[2]) == Q.UNSOLVED  # the first set is wrong
@@ -344,7 +344,7 @@ def test_polish_solves_the_fitted_plants_stalled_control_qp():
     ref = cvxopt.solvers.qp(cvxopt.matrix(H), cvxopt.matrix(g), cvxopt.matrix(Gi), cvxopt.matrix(hi))
     z_ref = np.array(ref["x"]).ravel()
     J = jnp.asarray
-    sol = QB._boxosqp(1e-8, 4000, "lu").run(None, params_obj=(J(H), J(g)), params_eq=J(G), params_ineq=(J(lr), J(ur)))
+    sol = Q.BoxOSQPBackend().solver().run(None, params_obj=(J(H), J(g)), params_eq=J(G), params_ineq=(J(lr), J(ur)))
     assert int(sol.state.status) == Q.UNSOLVED
     z, _, status = QB.polish(J(H), J(g), J(G), J(lr), J(ur), sol.params.primal[0], sol.params.dual_eq,
                              sol.state.status, 1e-8)

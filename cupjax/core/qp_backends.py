@@ -40,7 +40,7 @@ with warnings.catch_warnings():  # jaxopt 0.8.5 warns on import that it is no lo
     from jaxopt.base import KKTSolution
     from jaxopt.tree_util import tree_inf_norm
 
-__all__ = ["Reduced", "BoxOSQPBackend", "InteriorPointBackend", "parse_backend", "polish", "Status", "UNSOLVED", "SOLVED",
+__all__ = ["Reduced", "BoxOSQPBackend", "InteriorPointBackend", "parse_backend", "polish", "equilibrate", "Status", "UNSOLVED", "SOLVED",
            "DUAL_INFEASIBLE", "PRIMAL_INFEASIBLE", "INVALID"]
 
 
@@ -112,17 +112,17 @@ class BoxOSQPBackend:
     eq_qp_solve: str = "lu"
     polish: str = "unsolved"
 
+    def __post_init__(self):
+        if self.polish not in ("unsolved", "always", "never"):
+            raise ValueError(f"BoxOSQPBackend.polish must be 'unsolved', 'always' or 'never', got {self.polish!r}")
+
     def solver(self):
         return _boxosqp(self.tol, self.maxiter, self.eq_qp_solve)
 
     def run(self, red: Reduced, init: WarmStart | None):
         solver = self.solver()
-        # ADMM is not invariant to scaling: equilibrate the reduced problem (module doc,
-        # "Scaling"): z = d ⊙ z', rows of G d divided by their norms s
-        d, s = _admm_scaling(red.H, red.G)
-        Gs = red.G * d[None, :] / s[:, None]
-        params_obj = (d[:, None] * red.H * d[None, :], d * red.g)
-        params_ineq = (red.lr / s, red.ur / s)
+        Hs, gs, Gs, ls, us, d, s = equilibrate(red)
+        params_obj, params_ineq = (Hs, gs), (ls, us)
         if init is None:
             sol = solver.run(None, params_obj=params_obj, params_eq=Gs, params_ineq=params_ineq)
         else:
@@ -133,8 +133,6 @@ class BoxOSQPBackend:
                                       (jnp.minimum(y0, 0.0), jnp.maximum(y0, 0.0)))
             sol = solver.run(init_params, params_obj=params_obj, params_eq=Gs, params_ineq=params_ineq)
         zs, ys, status = sol.params.primal[0], sol.params.dual_eq, sol.state.status
-        if self.polish not in ("unsolved", "always", "never"):
-            raise ValueError(f"BoxOSQPBackend.polish must be 'unsolved', 'always' or 'never', got {self.polish!r}")
         if self.polish == "always":
             zs, ys, status = polish(*params_obj, Gs, *params_ineq, zs, ys, status, self.tol)
         elif self.polish == "unsolved":
@@ -166,10 +164,10 @@ def polish(H, g, G, l, u, z, y, status, tol: float, iters: int = POLISH_ITERS, r
     value to be accurate to ≈ 1e-12, which central differences of a solution need; a point
     not converged after ``refine`` (≥ 1) solves fails the acceptance test: the point is
     accepted when it is finite, satisfies every row and stationarity to ``tol`` and its
-    multipliers have the right sign (to ``tol``).  If not, the same rule applied at the polished point gives the next active set —
-    a violated row joins, a row whose multiplier has the wrong sign leaves: the primal–dual
-    active-set (semismooth Newton) step of Hintermüller, Ito & Kunisch (2002) — for at most
-    ``iters`` sets.  An accepted point replaces ADMM's and the status becomes SOLVED;
+    multipliers have the right sign (to ``tol``).  If not, the same rule applied at the
+    polished point gives the next active set — a violated row joins, a row whose multiplier
+    has the wrong sign leaves: the primal–dual active-set (semismooth Newton) step of
+    Hintermüller, Ito & Kunisch (2002) — for at most ``iters`` sets.  An accepted point replaces ADMM's and the status becomes SOLVED;
     otherwise ADMM's point and status stand.
 
     Derivatives: the active set carries none; through the final solve they are the QP's
@@ -223,6 +221,15 @@ def polish(H, g, G, l, u, z, y, status, tol: float, iters: int = POLISH_ITERS, r
     zp, yp, ok = jax.lax.cond(ok, lambda _: (zp, yp, ok), corrected, None)
     return (jnp.where(ok, zp, z), jnp.where(ok, yp, y),
             jnp.where(ok, jnp.asarray(SOLVED, jnp.asarray(status).dtype), status))
+
+
+def equilibrate(red: Reduced):
+    """The reduced problem as BoxOSQP solves it (module doc, "Scaling"; ADMM is not invariant to
+    scaling): ``(H', g', G', l', u', d, s)`` with ``z = d ⊙ z'``, ``H' = D H D``, ``g' = D g``
+    and every row of ``G D`` (with its bounds) divided by its norm ``s``."""
+    d, s = _admm_scaling(red.H, red.G)
+    return (d[:, None] * red.H * d[None, :], d * red.g, red.G * d[None, :] / s[:, None], red.lr / s, red.ur / s,
+            d, s)
 
 
 def _admm_scaling(H, G):
