@@ -53,6 +53,24 @@ def test_update_appends_a_section_and_refuses_broken_markers(rp):
         rp.update_results(rp.END + rp.BEGIN, {1: "z"}, "H")
 
 
+def test_the_fitted_plants_section_stands_beside_the_analytic_one(rp):
+    """``--plant-cup fitted`` rewrites only its own section; the analytic section, its blocks and
+    the hand-written text around both stay as they were."""
+    text = "# Results\n\nintro\n\n" + _section(rp, {1: "### 1. analytic one"}) + "\n\nby hand\n"
+    fb, fe = rp.markers("fitted")
+    assert (fb, fe) != (rp.BEGIN, rp.END) and rp.markers("analytic") == (rp.BEGIN, rp.END)
+    new = rp.update_results(text, {1: "### 1. fitted one"}, rp.header("fitted", "deformation"), "fitted")
+    assert new.startswith(text.rstrip())  # appended, nothing before it touched
+    i, j = new.index(fb), new.index(fe)
+    assert rp.parse_blocks(new[i:j]) == {1: "### 1. fitted one\n\n"}
+    assert rp.parse_blocks(new[:i])[1].strip() == "### 1. analytic one"
+    assert "--stiffness-from\ndeformation" in new[i:j] or "--stiffness-from deformation" in new[i:j]
+    again = rp.update_results(new, {2: "### 2. fitted two"}, rp.header("fitted", "deformation"), "fitted")
+    assert sorted(rp.parse_blocks(again[again.index(fb):again.index(fe)])) == [1, 2]
+    assert again[:i] == new[:i]  # the analytic section is untouched
+    assert rp.update_results(again, {1: "### 1. analytic again"}, "HEADER").count("fitted one") == 1
+
+
 def test_only_is_parsed_in_priority_order_and_bad_numbers_are_refused(rp):
     assert rp.parse_only(None) == [1, 3, 4, 6, 5, 7, 2]
     assert rp.parse_only("2,1, 4") == [1, 4, 2]

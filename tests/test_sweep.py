@@ -115,6 +115,32 @@ def test_sweep_verb_plant_cup(plant_cup, monkeypatch, capsys):
 
 
 @pytest.mark.parametrize("verb", ["sweep", "sensitivity"])
+def test_sweep_and_sensitivity_take_the_stiffness_source(verb, monkeypatch):
+    """``--stiffness-from deformation`` reaches the controller's cup model of ``cupjax sweep`` and
+    ``cupjax sensitivity`` (as ``cupjax tilt``'s); the default is the main job's."""
+    from cupjax import cli
+    from cupjax.cli import sensitivity as CSe
+    from cupjax.cli import sweep as CS
+    from cupjax.experiments.config import TiltConfig
+
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def stub(params, episode, *a, **kw):
+        seen.append(params.cup.stiffness_from)
+        raise Stop
+
+    monkeypatch.setattr(CS.SW, "run_sweep", stub)
+    monkeypatch.setattr(CSe, "sensitivities", stub)
+    for flag, want in (([], TiltConfig().stiffness_from), (["--stiffness-from", "deformation"], "deformation")):
+        with pytest.raises(Stop):
+            cli.main([verb, "--json", *flag])
+        assert seen[-1] == want
+
+
+@pytest.mark.parametrize("verb", ["sweep", "sensitivity"])
 def test_sweep_and_sensitivity_run_the_tilts_controller(verb, monkeypatch, capsys):
     """``cupjax sweep`` and ``cupjax sensitivity`` give the episode the controller of
     ``cupjax tilt`` (``config.make_controller``): the seal identified from the collection (not

@@ -38,6 +38,7 @@ def main(
     plant_cup: Annotated[Literal["analytic", "fitted"] | None, O.arg("plant-cup", "the controller learns from that law's shipped collection, data/cup_dataset (analytic) or data/fitted_cup_dataset (fitted), as cupjax tilt")] = None,
     ft_lowpass_hz: O.FtLowpassHz = 10.0,
     cup_coords: O.CupCoords = _MAIN_JOB.cup_coords,
+    stiffness_from: O.StiffnessFrom = _MAIN_JOB.stiffness_from,
     init_height: O.InitHeight = _MAIN_JOB.init_height,
     rtol: Annotated[float, tyro.conf.arg(help="relative agreement tolerance vs finite differences (ratio)")] = 0.05,
     out: O.Out = None,
@@ -54,17 +55,17 @@ def main(
         O.check(concept, v)  # before the closed loop is compiled
     O.check_range("--rtol", rtol, 0.0, 1.0, "(ratio)", lo_open=True)
     base = main_job_scenario(block, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz, plant_cup=plant_cup)
-    cup = default_cup_model(coords=cup_coords, plant_cup=plant_cup)
+    cup = default_cup_model(coords=cup_coords, plant_cup=plant_cup, stiffness_from=stiffness_from)
     # the controller of `cupjax tilt` for these settings (identified seal, σ̂ margin), on the
     # interior point: its derivatives are the closed loop's
     cfg = TiltConfig(block=block, goal_deg=goal_deg, rate_deg=rate_deg, backend="interior", cup_coords=cup.coords,
-                     plant_cup=plant_cup, init_height=init_height)
+                     stiffness_from=stiffness_from, plant_cup=plant_cup, init_height=init_height)
     params = make_controller(cfg, base, cup=cup)
     ep = make_episode(base, params=params, settle_steps=settle_steps)
     x0 = [table_offset_mm * 1e-3, pad_mm * 1e-3, mass_scale, stiffness_scale, friction]
     r = sensitivities(params, ep, x0, rtol=rtol)
     units = dict(table_offset="m", pad="m", mass_scale="1", stiffness_scale="1", friction="1")
-    summary = dict(plant_cup=plant_cup_name(base.cup), parameters=list(SWEPT), parameter_units=units, outcomes=list(OUTCOMES),
+    summary = dict(plant_cup=plant_cup_name(base.cup), stiffness_from=stiffness_from, parameters=list(SWEPT), parameter_units=units, outcomes=list(OUTCOMES),
                outcome_units=dict(final_tilt="rad", peak_cup_force="N", peak_table_normal="N"),
                x0=r["x0"].tolist(), values=r["values"].tolist(),
                jacobian=r["jacobian"].tolist(), finite_difference=r["finite_difference"].tolist(),

@@ -50,6 +50,7 @@ def main(
                                                      "data/cup_dataset (analytic; else a synthetic one from the nominal "
                                                      "analytic law) or data/fitted_cup_dataset (fitted)")] = None,
     cup_coords: O.CupCoords = _MAIN_JOB.cup_coords,
+    stiffness_from: O.StiffnessFrom = _MAIN_JOB.stiffness_from,
     plant_contact: O.PlantContact = "sticky",
     plant_cup: Annotated[Literal["analytic", "fitted"] | None, O.arg("plant-cup", "the controller learns from that law's shipped collection, data/cup_dataset (analytic) or data/fitted_cup_dataset (fitted), as cupjax tilt, unless --dataset")] = None,
     ft_lowpass_hz: O.FtLowpassHz = 10.0,
@@ -99,12 +100,12 @@ def main(
     # the episode reads sensor and robot once per control period; keep their rates multiples of dt
     base = main_job_scenario(block, plant_contact=plant_contact, ft_lowpass_hz=ft_lowpass_hz, plant_cup=plant_cup,
                              physics_dt=dt, sensor_dt=dt, robot_dt=dt * max(1, round(0.004 / dt)))
-    cup = default_cup_model(dataset, coords=cup_coords, plant_cup=plant_cup)
+    cup = default_cup_model(dataset, coords=cup_coords, plant_cup=plant_cup, stiffness_from=stiffness_from)
     hp = tuple(float(x) for x in height_prior_mm)
     # the controller of `cupjax tilt` for these settings: the task's nominal values, the seal
     # identified from the collection with its σ̂ margin (make_controller), never the plant's
     cfg = TiltConfig(block=block, goal_deg=goal_deg, rate_deg=rate_deg, estimator=estimator, backend=backend,
-                     dataset=None if dataset is None else str(dataset), cup_coords=cup.coords, plant_cup=plant_cup,
+                     dataset=None if dataset is None else str(dataset), cup_coords=cup.coords, stiffness_from=stiffness_from, plant_cup=plant_cup,
                      init_height=init_height, height_prior_mm=hp)
     params = make_controller(cfg, base, cup=cup)
 
@@ -123,7 +124,7 @@ def main(
                    seal_loss_fraction=float(np.mean(res["seal_lost"])),
                    median_abs_error_deg=float(np.median(err)), max_abs_error_deg=float(np.max(err)),
                    median_abs_est_error_deg=float(np.median(np.degrees(np.abs(res["est_error"])))),
-                   goal_deg=goal_deg, init_height=init_height, height_prior_mm=list(hp), cup_coords=cup.coords, plant_contact=plant_contact, plant_cup=plant_cup_name(base.cup), ft_lowpass_hz=ft_lowpass_hz,
+                   goal_deg=goal_deg, init_height=init_height, height_prior_mm=list(hp), cup_coords=cup.coords, stiffness_from=stiffness_from, plant_contact=plant_contact, plant_cup=plant_cup_name(base.cup), ft_lowpass_hz=ft_lowpass_hz,
                    mjx_solver=dict(iterations=int(episode.model.m.opt.iterations),
                                    ls_iterations=int(episode.model.m.opt.ls_iterations),
                                    tolerance=float(episode.model.m.opt.tolerance)),

@@ -648,16 +648,19 @@ def synthetic_cup_dataset(n: int = 3000, seed: int = 0, noise: bool = True, cup=
                                       seed=str(seed)))
 
 
-def default_cup_model(dataset=None, k: int = 20, coords: str | None = None, plant_cup: str | None = None):
+def default_cup_model(dataset=None, k: int = 20, coords: str | None = None, plant_cup: str | None = None,
+                      stiffness_from: str = "wrench"):
     """The controller's cup model: the given dataset, else the shipped collection of the
     plant's cup law ``plant_cup`` (as ``cupjax tilt``, :func:`~cupjax.experiments.config.controller_dataset`:
     ``data/fitted_cup_dataset`` for "fitted"; ``data/cup_dataset`` for "analytic"), else — analytic
     law, nothing shipped — a :class:`LocalLinearCup` on :func:`synthetic_cup_dataset` (3000
     samples).  ``plant_cup`` None: ``cup_law.DEFAULT_PLANT_CUP``.  ``coords``: the SPD fit's
     wrench coordinates ("conjugate" or "physical"; default: the main job's,
-    ``TiltConfig().cup_coords``, :data:`~cupjax.experiments.config.CUP_COORDS_SIMULATED`)."""
+    ``TiltConfig().cup_coords``, :data:`~cupjax.experiments.config.CUP_COORDS_SIMULATED`).
+    ``stiffness_from``: where the local stiffness K comes from (``LocalLinearCup.fit``: the
+    "wrench"- or "deformation"-space neighbours)."""
     coords = CUP_COORDS_SIMULATED if coords is None else coords
     dataset = controller_dataset(TiltConfig(dataset=None if dataset is None else str(dataset), plant_cup=plant_cup))
     if dataset is not None or shipped_dataset().exists():
-        return load_cup_model(dataset, k=int(k), coords=coords)
-    return LocalLinearCup.fit(synthetic_cup_dataset(), k=int(k), coords=coords)
+        return load_cup_model(dataset, k=int(k), coords=coords, stiffness_from=stiffness_from)
+    return LocalLinearCup.fit(synthetic_cup_dataset(), k=int(k), coords=coords, stiffness_from=stiffness_from)
