@@ -4,8 +4,9 @@
 
 Identifies the ring and the box (``cupjax.core.seal_id.identify``) from the kept and slipped
 samples of ``--data`` (default: the shipped ``data/seal_dataset``), then — evaluation only,
-the controller never sees it — measures them against the plant's true seal
-(``Scenario().seal``; the collection's own scenario is the default plant): the true margins of
+the controller never sees it — measures them against the plant's true seal (the one that goes
+with the collection's plant cup law, ``scene.plant_seal``; the law named in its metadata,
+``meta["scenario"]["cup"]["law"]``, analytic when absent): the true margins of
 the kept and slipped records, whether the identified ring lies inside the true one, and the
 true margin at the 64 corners of the identified box (negative: a corner the true seal does not
 hold).  ``--write`` stores both identifications in the collection's folder
@@ -39,7 +40,8 @@ def main(argv=None) -> int:
     from cupjax.io.datasets import load_dataset
     from cupjax.io.seals import identified
     from cupjax.paths import shipped_seal_dataset
-    from cupjax.sim.scene import Scenario
+    from cupjax.sim.cup_law import plant_cup_params
+    from cupjax.sim.scene import plant_seal
 
     path = a.data or shipped_seal_dataset()
     try:
@@ -48,9 +50,10 @@ def main(argv=None) -> int:
     except (FileNotFoundError, ValueError) as e:
         print(f"identify_seal: --data {path}: {e}", file=sys.stderr)
         return 2
-    true = Scenario().seal
+    law = ((ds.meta or {}).get("scenario") or {}).get("cup", {}).get("law", "analytic")
+    true = plant_seal(plant_cup_params(law))
     mt = lambda s, lam: np.asarray(margin(s, jnp.asarray(lam)))  # noqa: E731
-    out = dict(data=str(path), kept=len(lk), slipped=len(ls),
+    out = dict(data=str(path), plant_cup=law, kept=len(lk), slipped=len(ls),
                true_margin_kept_min_N=float(mt(true, lk).min()),
                true_margin_slipped_N=np.percentile(mt(true, ls), [0, 50, 100]).round(4).tolist())
     for model in ("ring", "box"):

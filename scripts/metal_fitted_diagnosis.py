@@ -21,7 +21,8 @@ Three parts, each a diagnostic that may read the plant's truth (never the contro
   octagon (μ = 1) and above ``f_min``, inside the controller's identified ring less its control
   margin, and inside the plant's true ring; the largest net moment each allows.
 * ``real``: the same test on the paper's 1357 real calibration wrenches (``cup_calibration.json``,
-  at 24 orientations of the cup about its axis), the fitted law at the same X, and the sign of
+  at 24 orientations of the cup about its axis; as recorded and with the recording's constant
+  torque bias removed, ``recording_torque_bias_Nm`` of ``data/plant_cup``), the fitted law at the same X, and the sign of
   the shear–bending coupling in both; and the real heavy runs' wrench at the first steps of
   their tilt (``runs/heavy_*.bag``, the wrench on the cup in tool axes, ``λ_c ≈ −W`` at small X).
   Skipped when ``../shared/data/paper-hardware`` is absent.
@@ -231,11 +232,20 @@ def part_real(cfg: TiltConfig) -> None:
     sc, params = _region_task(cfg)
     test = tip_test(params.task, float(params.ctl_weights.f_min))
     P = sc.true_cup()
+    from cupjax.sim import cup_fitted
+
     ds = read_paper_json(cal)
     X = jnp.asarray(ds.X)
     real = np.asarray(contact_wrenches(ds.X, ds.W))
+    # the recording's constant torque offset, fitted with the law (docs/plant.md §3b) and kept
+    # in the shipped checkpoint's metadata; it is the sensor's, not the cup's
+    bias = np.concatenate([np.zeros(3), cup_fitted.load(with_meta=True)[1]["recording_torque_bias_Nm"]])
+    unbiased = np.asarray(contact_wrenches(ds.X, jnp.asarray(np.asarray(ds.W) - bias)))
     law = np.asarray(jax.vmap(lambda x: cup_law.object_wrench(P, x))(X))
-    for name, lam in (("real calibration", real), ("fitted law at the same X", law)):
+    print(f"the recording's torque bias (removed in the second set): {np.round(bias[3:], 4)} N·m")
+    for name, lam in (("real calibration, as recorded", real),
+                      ("real calibration, the recording's torque bias removed", unbiased),
+                      ("fitted law at the same X", law)):
         best = (-np.inf, 0, 0.0)
         for a in np.radians(np.arange(0, 360, 15)):
             c, s_ = np.cos(a), np.sin(a)

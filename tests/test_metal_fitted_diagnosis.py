@@ -36,3 +36,32 @@ def test_tip_test_gravity_moment_and_linearity(load_script):
     lam = jnp.array([[0.0, 0.0, 0.0, 0.0, 0.01, 0.0], [0.0, 0.0, 0.0, 0.0, 0.02, 0.0]])
     d = np.asarray(test(lam)[0]) - mom0  # a pure couple adds its component along the pivot axis, linearly
     assert abs(d[0]) == pytest.approx(0.01, rel=1e-6) and d[1] == pytest.approx(2 * d[0], rel=1e-9)
+
+
+def test_the_real_cups_coupling_about_x_is_the_laws_once_the_recordings_offset_is_gone(hardware_dir):
+    """docs/plant.md §3c: among the real calibration's samples of large shear in y, the bending
+    that 'tips together' with the shear (f_y τ_x > 0) is the recording's constant τ_x offset
+    (fitted with the plant law, ``recording_torque_bias_Nm``); without it the real cup, like the
+    fitted law at the same X, bends against its shear."""
+    import jax
+    import jax.numpy as jnp
+
+    from cupjax.core.seal_id import contact_wrenches
+    from cupjax.io.datasets import read_paper_json
+    from cupjax.sim import cup_fitted, cup_law
+
+    ds = read_paper_json(hardware_dir / "calibration" / "cup_calibration.json")
+    _, meta = cup_fitted.load(with_meta=True)
+    bias = np.concatenate([np.zeros(3), meta["recording_torque_bias_Nm"]])
+    assert -0.02 < bias[3] < -0.01  # a sensor offset as large as a 2 mm shear's coupled torque
+    W = np.asarray(ds.W)
+
+    def tipping_share(lam):
+        sy = np.abs(lam[:, 1]) >= 1.5
+        return float(np.mean(lam[sy, 1] * lam[sy, 3] > 0))
+
+    raw = tipping_share(np.asarray(contact_wrenches(ds.X, ds.W)))
+    real = tipping_share(np.asarray(contact_wrenches(ds.X, jnp.asarray(W - bias))))
+    law_params = cup_law.plant_cup_params("fitted")
+    law = tipping_share(np.asarray(jax.vmap(lambda x: cup_law.object_wrench(law_params, x))(jnp.asarray(ds.X))))
+    assert raw > 0.3 and real < 0.05 and law < 0.05, (raw, real, law)
