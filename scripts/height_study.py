@@ -7,6 +7,7 @@ method), and prints a markdown table: final angle per seed (truth), max |estimat
 seal loss.  ``--json PATH`` keeps every run.  About 5–10 s per run on one core.
 
     python scripts/height_study.py --seeds 0 1 2 --json /tmp/height_study.json
+    python scripts/height_study.py --plant-cup fitted --stiffness-from deformation   # the fitted plant
 """
 
 from __future__ import annotations
@@ -36,7 +37,12 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="sensor-noise seeds")
     ap.add_argument("--modes", nargs="+", default=["off", "observe"], help="init_height modes to compare")
     ap.add_argument("--json", default=None, help="write every run's numbers here (JSON)")
+    ap.add_argument("--plant-cup", choices=("analytic", "fitted"), default=None,
+                    help="the plant's cup law (TiltConfig.plant_cup; default the library's, cup_law.DEFAULT_PLANT_CUP)")
+    ap.add_argument("--stiffness-from", choices=("wrench", "deformation"), default=None,
+                    help="where the controller's stiffness K comes from (TiltConfig.stiffness_from; default the main job's)")
     a = ap.parse_args(argv)
+    chosen = {k: v for k, v in (("plant_cup", a.plant_cup), ("stiffness_from", a.stiffness_from)) if v is not None}
     from tqdm import tqdm
 
     from cupjax.experiments.config import TiltConfig
@@ -49,7 +55,7 @@ def main(argv=None) -> int:
         for mode in a.modes:
             for seed in a.seeds:
                 bar.set_postfix_str(f"{name} {mode} seed {seed}")
-                r = run_tilt(TiltConfig(init_height=mode, seed=seed, **kw), cup=cup)
+                r = run_tilt(TiltConfig(init_height=mode, seed=seed, **chosen, **kw), cup=cup)
                 t, e = np.degrees(r.true_tilt), np.degrees(r.est_tilt)
                 rows.append(dict(condition=name, mode=mode, seed=seed, final_deg=float(t[-1]),
                                  max_est_err_deg=float(np.nanmax(np.abs(e - t))), seal_lost=bool(not r.sealed.all()),

@@ -7,6 +7,7 @@ no seal loss).  About 5–10 s per run on one core — the MJX sweep (`cupjax sw
 batched version of the same experiment.
 
     python scripts/random_tilts.py --n 40 --seed 0
+    python scripts/random_tilts.py --n 40 --seed 0 --plant-cup fitted --stiffness-from deformation
 """
 
 from __future__ import annotations
@@ -25,7 +26,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=40, help="number of random scenarios")
     ap.add_argument("--seed", type=int, default=0, help="scenario sampling seed")
+    ap.add_argument("--plant-cup", choices=("analytic", "fitted"), default=None,
+                    help="the plant's cup law (TiltConfig.plant_cup; default the library's, cup_law.DEFAULT_PLANT_CUP)")
+    ap.add_argument("--stiffness-from", choices=("wrench", "deformation"), default=None,
+                    help="where the controller's stiffness K comes from (TiltConfig.stiffness_from; default the main job's)")
     a = ap.parse_args(argv)
+    chosen = {k: v for k, v in (("plant_cup", a.plant_cup), ("stiffness_from", a.stiffness_from)) if v is not None}
     from cupjax.experiments.config import TiltConfig
     from cupjax.experiments.tilt import run_tilt
 
@@ -34,7 +40,7 @@ def main(argv=None) -> int:
     for i in range(a.n):
         kw = dict(table_offset_mm=float(rng.uniform(-3, 3)), pad_mm=float(rng.uniform(0, 10)),
                   mass_scale=float(rng.uniform(0.8, 1.2)), stiffness_scale=float(rng.uniform(0.7, 1.3)), seed=i)
-        r = run_tilt(TiltConfig(**kw))
+        r = run_tilt(TiltConfig(**chosen, **kw))
         t, e = np.degrees(r.true_tilt), np.degrees(r.est_tilt)
         success = bool(abs(t[-1] - 60.0) <= 1.0 and r.sealed.all())
         ok += success
