@@ -52,7 +52,7 @@ from cupjax.core import system as S  # noqa: E402
 from cupjax.core.estimate import env_velocity_rows  # noqa: E402
 from cupjax.core.spatial import Pose  # noqa: E402
 from cupjax.experiments.config import TiltConfig, make_controller, make_scenario  # noqa: E402
-from cupjax.sim import cup_law  # noqa: E402
+from cupjax.sim import cup_fitted, cup_law  # noqa: E402
 
 HW = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "paper-hardware"
 
@@ -232,8 +232,6 @@ def part_real(cfg: TiltConfig) -> None:
     sc, params = _region_task(cfg)
     test = tip_test(params.task, float(params.ctl_weights.f_min))
     P = sc.true_cup()
-    from cupjax.sim import cup_fitted
-
     ds = read_paper_json(cal)
     X = jnp.asarray(ds.X)
     real = np.asarray(contact_wrenches(ds.X, ds.W))

@@ -47,13 +47,6 @@ REPO = Path(__file__).resolve().parents[1]
 HW = REPO.parent / "shared" / "data" / "paper-hardware"
 BEGIN, END = "<!-- reproduce_paper:begin -->", "<!-- reproduce_paper:end -->"
 
-
-def markers(plant_cup: str = "analytic") -> tuple[str, str]:
-    """The generated section's (begin, end) markers: one section per plant cup, so the runs on
-    the analytic and on the fitted plant (``--plant-cup``) stand side by side in one file."""
-    if plant_cup == "analytic":
-        return BEGIN, END
-    return f"<!-- reproduce_paper {plant_cup}:begin -->", f"<!-- reproduce_paper {plant_cup}:end -->"
 ORDER = (1, 3, 4, 6, 5, 7, 2)  # priority order (the metal block last)
 TITLES = {
     1: "Wooden cube, 60° goal, several seeds (paper Fig. 3)",
@@ -68,6 +61,14 @@ TITLES = {
 PAPER_METAL = (62.19, 2.11)
 PAPER_CALIB = (63.36, 0.86)
 PAPER_OPEN = {"closed": 63.0, "open": 40.0}
+
+
+def markers(plant_cup: str = "analytic") -> tuple[str, str]:
+    """The generated section's (begin, end) markers: one section per plant cup, so the runs on
+    the analytic and on the fitted plant (``--plant-cup``) stand side by side in one file."""
+    if plant_cup == "analytic":
+        return BEGIN, END
+    return f"<!-- reproduce_paper {plant_cup}:begin -->", f"<!-- reproduce_paper {plant_cup}:end -->"
 
 
 def _block_begin(n: int) -> str:
