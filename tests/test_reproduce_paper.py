@@ -64,7 +64,7 @@ def test_the_fitted_plants_section_stands_beside_the_analytic_one(rp):
     i, j = new.index(fb), new.index(fe)
     assert rp.parse_blocks(new[i:j]) == {1: "### 1. fitted one\n\n"}
     assert rp.parse_blocks(new[:i])[1].strip() == "### 1. analytic one"
-    assert "--stiffness-from\ndeformation" in new[i:j] or "--stiffness-from deformation" in new[i:j]
+    assert "deformation-space neighbours" in new[i:j] and "fitted" in new[i:j]  # the header names the configuration
     again = rp.update_results(new, {2: "### 2. fitted two"}, rp.header("fitted", "deformation"), "fitted")
     assert sorted(rp.parse_blocks(again[again.index(fb):again.index(fe)])) == [1, 2]
     assert again[:i] == new[:i]  # the analytic section is untouched
