@@ -261,6 +261,18 @@ def test_cli_bad_input_one_line_exit_2(tmp_path, capsys, case, verb, needle):
     assert not out.exists()
 
 
+@pytest.mark.parametrize("opt, value", [("--hidden", "0"), ("--lr", "0"), ("--lr", "2")])
+def test_cli_fit_bad_network_options_exit_2(tmp_path, capsys, opt, value):
+    from cupjax.cli import main
+
+    f = _paper_json(tmp_path / "cal.json")
+    out = tmp_path / "model"
+    assert main(["plant-cup", "fit", "--dataset", str(f), "--out", str(out), opt, value]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and opt in err and value in err, err
+    assert not out.exists()
+
+
 def test_cli_fit_refuses_to_overwrite_and_eval_rejects_a_bad_model(tmp_path, capsys):
     from cupjax.cli import main
 

@@ -119,20 +119,23 @@ def law_summary(params) -> dict:
             "fz_pure_compression_N_by_pz_mm": curve}
 
 
-def do_fit(data: Path, out: Path, seed: int, holdout: float, steps: int, overwrite: bool, json: bool) -> int:
+def do_fit(data: Path, out: Path, seed: int, holdout: float, steps: int, overwrite: bool, json: bool,
+           hidden: int = 64, lr: float = 1e-2) -> int:
     from tqdm import tqdm
 
     from cupjax.sim import cup_fitted as cf
 
     O.check_range("--holdout", holdout, 0.0, 0.9, "(fraction of the pairs)", lo_open=True, hi_open=True)
     O.check_count("--steps", steps, lo=100, unit="(optimiser steps)")
+    O.check_count("--hidden", hidden, lo=1, unit="(units per layer of the input-convex network)")
+    O.check_range("--lr", lr, 0.0, 1.0, "(peak learning rate of AdamW, –)", lo_open=True)
     out = Path(out)
     if out.exists() and not overwrite:
         raise BadInput(f"--out {out}: exists; pass --overwrite to replace it")
     O.check_parent("--out", out, "a parameter checkpoint directory to write")
     X, W = read_pairs(data, MIN_PAIRS_FIT)
     bar = tqdm(total=steps, desc="plant-cup fit", unit="step", file=sys.stderr, disable=json)
-    res = cf.fit(X, W, seed=seed, holdout=holdout, steps=steps,
+    res = cf.fit(X, W, seed=seed, holdout=holdout, steps=steps, hidden=hidden, lr=lr,
                  progress=lambda i, n, loss: (bar.update(100), bar.set_postfix(loss=f"{loss:.4f}")))
     bar.close()
     P = res.params
@@ -143,11 +146,13 @@ def do_fit(data: Path, out: Path, seed: int, holdout: float, steps: int, overwri
     report = {
         "dataset": str(data), "data_sha256": _sha256(data), "n": len(X), "n_train": len(tr),
         "n_held_out": len(te), "seed": int(seed), "holdout": float(holdout), "steps": int(steps),
+        "hidden": int(hidden), "lr": float(lr),
         "final_loss": float(res.loss[-1]), "recording_torque_bias_Nm": [float(x) for x in res.bias[3:]],
         "working_box_lo": [float(x) for x in res.box[0]], "working_box_hi": [float(x) for x in res.box[1]],
         "held_out": {"law_plus_recording_bias": law, "law_alone": law_nobias, "knn_local_linear_k20": knn},
         "law": law_summary(P),
-        "command": f"cupjax plant-cup fit --dataset {data} --out {out} --seed {seed} --holdout {holdout} --steps {steps}",
+        "command": f"cupjax plant-cup fit --dataset {data} --out {out} --seed {seed} --holdout {holdout} --steps {steps}"
+                   + (f" --hidden {hidden}" if hidden != 64 else "") + (f" --lr {lr:g}" if lr != 1e-2 else ""),
     }
     cf.save(out, P, meta=report, overwrite=overwrite)
     if json:
@@ -206,6 +211,8 @@ def main(
     seed: Annotated[int, O.arg("seed", "fit: of the held-out split and the initialisation")] = 0,
     holdout: Annotated[float, tyro.conf.arg(help="fit: fraction of the pairs held out (–)")] = 0.2,
     steps: Annotated[int, tyro.conf.arg(help="fit: optimiser steps (count)")] = 3000,
+    hidden: Annotated[int, tyro.conf.arg(help="fit: units per layer of the law's input-convex network (count)")] = 64,
+    lr: Annotated[float, tyro.conf.arg(help="fit: peak learning rate of AdamW's warm-up cosine schedule (–)")] = 1e-2,
     overwrite: Annotated[bool, tyro.conf.arg(help="fit: replace an existing --out")] = False,
     json_out: O.JsonFlag = False,
 ) -> int:
@@ -216,7 +223,7 @@ def main(
     O.check_path("--dataset", dataset, "a calibration file in the paper's JSON format (mm, N·mm) or a CupDataset")
     if command == "fit":
         return do_fit(Path(dataset), cf.default_path() if out is None else Path(out), seed, holdout, steps, overwrite,
-                      json_out)
+                      json_out, hidden=hidden, lr=lr)
     if out is not None or overwrite:
         raise BadInput("--out/--overwrite belong to 'fit'")
     return do_eval(Path(dataset), model, json_out)
