@@ -1,24 +1,33 @@
-"""The fitted cup law against the kNN forward reference on a random and on a blocked held-out split.
+"""The fitted cup law against the kNN forward reference on a random and on blocked held-out splits.
 
-``cup_calibration.json`` stores its 1357 pairs in collection order: runs one after another
-(small, large and no bending; within a run the compression p_z stepped), with a torque bias
+``cup_calibration.json`` stores its 1357 pairs in collection order: the calibration runs one
+after another (small, large and no bending; torsion only in the first ~180 pairs; within a
+run p_z stepped, lag-1 autocorrelation of p_z 0.84 along the file), with a torque reading
 that drifts from run to run.  A random held-out split then leaves, for almost every held-out
-pair, training pairs from the same run and often the same few seconds: a local regression
-such as the kNN reference (``cupjax.sim.cup_fitted.knn_forward``, k = 20) is then partly
-judged on temporal neighbours.  A *blocked* split (``--folds`` contiguous blocks of the
-file, each held out in turn) removes that.  This script prints, per axis fx fy fz tx ty tz,
-the held-out relative RMS ``RMS(pred − real)/std(real)`` and the Pearson correlation of
+pair, training pairs from the same run and the same few seconds: a local regression such as
+the kNN reference (``cupjax.sim.cup_fitted.knn_forward``, k = 20) is then partly judged on
+temporal neighbours.  Blocked splits remove that: ``--blocks 0`` holds out ``--folds``
+contiguous fifths of the file in turn (whole runs: also a test of extrapolation to an
+unseen run); ``--blocks L`` cuts the file into blocks of L pairs and fold f holds out the
+blocks ≡ f (mod folds) (every run stays in training, the held-out pairs' temporal
+neighbours do not).  A fold whose training part has a constant X axis (torsion, when the
+first fifth is held out) is skipped and named.
 
-* the kNN reference and the fitted law on the random split (``cup_fitted.holdout_split``,
-  the split the shipped ``data/plant_cup`` was fitted on; the law: ``--model``, default the
-  shipped checkpoint, or refitted with ``--law-steps``);
-* both on the blocked split, pooled over the folds (out-of-fold predictions of every pair);
-  the law refitted on each fold's training part (``cup_fitted.fit``, ``--law-steps`` steps,
-  the same seed; 0 skips the law), predictions with the training part's torque bias.
+Printed per axis fx fy fz tx ty tz: the held-out relative RMS ``RMS(pred − real)/std(real)``
+and the Pearson correlation, pooled over each split's folds (out-of-fold predictions), of
 
-It also prints the lag-1 autocorrelation of X and W along the file (order evidence).
+* the kNN reference on every split;
+* on the random split (``cup_fitted.holdout_split``, the split ``plant-cup fit`` uses): the
+  law checkpoints ``--models`` (default the shipped ``data/plant_cup``), each fitted on it;
+* on each blocked split: the law refitted on each fold's training part (``cup_fitted.fit``,
+  ``--law-steps`` steps, the same seed, no inner hold-out), predicted with that part's
+  fitted torque bias; 0 skips it.  One 3000-step refit takes 2 to 4 min on the shared
+  2-core VM, so the default (two blocked splits, 9 refits) takes about half an hour.
 
-    python scripts/law_vs_knn_split.py [--data FILE] [--folds 5] [--law-steps 1000] [--json]
+It also prints the lag-1 autocorrelation of X and W along the file (≈ 0 for a shuffled file).
+
+    python scripts/law_vs_knn_split.py [--data FILE] [--folds 5] [--blocks 0 68] [--law-steps 3000]
+                                       [--models DIR ...] [--json]
 
 Forces N, torques N·m; X in m, rad (``cupjax.io.datasets.read_paper_json``).
 """
@@ -118,7 +127,7 @@ def main(argv=None) -> int:
                     help="block lengths of the blocked splits (pairs); 0: one contiguous block per fold")
     ap.add_argument("--holdout", type=float, default=0.2, help="held-out fraction of the random split (–)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the random split and of the law's refits")
-    ap.add_argument("--law-steps", type=int, default=1000,
+    ap.add_argument("--law-steps", type=int, default=3000,
                     help="optimiser steps of each refit of the law on a blocked fold (count); 0: kNN only")
     ap.add_argument("--models", nargs="*", default=None,
                     help="law checkpoints judged on the random split, each fitted on it (default: data/plant_cup)")
