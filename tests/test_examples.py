@@ -88,6 +88,16 @@ def check_07(out, tmp):
     assert abs(true - goal) <= 1.0 and abs(est - true) <= 1.0
 
 
+def check_08(out, tmp):
+    knee, plateau = figure(out, rf"stiffness: {NUM} N/mm at the knee \(8–10 mm\), {NUM} N/mm on the plateau")
+    assert knee > 5 * plateau > 0  # the real cup's shape: a stiff zone, then a soft plateau
+    mu, V, kappa = figure(out, rf"identified ring: mu {NUM}, V {NUM} N, kappa {NUM} N")
+    assert 0 < mu < 1 and V > 0 and kappa > 0
+    true, est = figure(out, rf"final angle \(plant truth\): {NUM} deg; estimated {NUM} deg")
+    assert abs(true - 30.0) <= 1.0 and abs(est - true) <= 1.0
+    assert "seal lost: False" in out
+
+
 CHECKS = {
     "01_fit_cup.py": check_01,
     "02_jitted_step.py": check_02,
@@ -96,9 +106,10 @@ CHECKS = {
     "05_sensitivity.py": check_05,
     "06_calibrate.py": check_06,
     "07_hardware_loop.py": check_07,
+    "08_fitted_plant.py": check_08,
 }
 SLOW = {"02_jitted_step.py", "03_closed_loop_tilt.py", "04_vmap_sweep.py", "05_sensitivity.py", "06_calibrate.py",
-        "07_hardware_loop.py"}  # each compiles the whole controller or an MJX closed loop in a fresh interpreter
+        "07_hardware_loop.py", "08_fitted_plant.py"}  # each compiles the whole controller or an MJX closed loop in a fresh interpreter
 
 
 def test_every_example_is_checked_and_listed():
