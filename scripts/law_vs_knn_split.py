@@ -68,8 +68,9 @@ def blocked_folds(n: int, folds: int, block: int = 0) -> list[tuple[np.ndarray, 
 
 def degenerate_axes(X: np.ndarray) -> list[int]:
     """Columns of X (m, rad) without spread (std ≤ 1e-9 m or rad, far below the robot's resolution;
-    float64 round-off leaves ~1e-17 on an axis the recorder held at 0): neither the kNN
-    reference's scale nor the law's σ_X exists there, so a fold training on such data is skipped."""
+    float64 round-off leaves ~1e-17 on an axis the recorder held at 0): the law's σ_X does not
+    exist there and the kNN reference (``knn_forward``, unit scale on such an axis) never saw the
+    axis move, so a fold training on such data is skipped."""
     return [int(i) for i in np.where(np.asarray(X, float).std(0) <= 1e-9)[0]]
 
 

@@ -380,3 +380,15 @@ def test_engines_agree_with_the_fitted_cup():
     c, m = np.degrees(np.array(c)), np.degrees(np.asarray(traj.tilt))
     assert np.max(np.abs(c - m)) < 1e-10
     assert c[-1] > 20.0  # the block does tilt
+
+
+def test_knn_forward_reference_with_an_axis_constant_in_training():
+    """A training part with one X axis at round-off (no torsion): the kNN reference stays finite
+    and predicts, for queries at that constant, what it predicts with the axis dropped."""
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(200, 6)) * np.r_[1e-3, 1e-3, 1e-3, 0.1, 0.1, 1e-17]  # torsion: round-off only
+    W = X @ rng.normal(size=(6, 6)) + 0.01 * rng.normal(size=(200, 6))
+    Q = rng.normal(size=(20, 6)) * np.r_[1e-3, 1e-3, 1e-3, 0.1, 0.1, 0.0]
+    got = cf.knn_forward(X, W, Q, k=20)
+    assert np.all(np.isfinite(got))
+    np.testing.assert_allclose(got, cf.knn_forward(X[:, :5], W, Q[:, :5], k=20), rtol=1e-9, atol=1e-12)

@@ -482,9 +482,15 @@ def evaluate(W_pred, W_real) -> dict:
 def knn_forward(X_train, W_train, X_query, k: int = 20, ridge: float = 1e-3) -> np.ndarray:
     """Reference: kNN local-linear forward regression X → W (numpy).  Neighbours by the
     Euclidean distance in X / std(X_train); an affine least-squares fit of W on the k
-    neighbours' centred scaled X (ridge ``ridge`` on the normal matrix); predicted at the query."""
+    neighbours' centred scaled X (ridge ``ridge`` on the normal matrix); predicted at the query.
+    An axis without spread in ``X_train`` (std ≤ 1e-9 m or rad, far below any robot's
+    resolution: e.g. no torsion in a training part, where float round-off leaves ~1e-17) keeps
+    its own units (scale 1) and gets no coefficient to speak of (its centred column is at
+    round-off; the ridge keeps the solve regular), so it changes nothing for queries at that
+    constant."""
     A = np.asarray(X_train, float)
     s = A.std(0)
+    s = np.where(s > 1e-9, s, 1.0)
     A = A / s
     Wt = np.asarray(W_train, float)
     Q = np.asarray(X_query, float) / s
