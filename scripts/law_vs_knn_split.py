@@ -94,15 +94,25 @@ def out_of_fold(X, W, folds, predict) -> tuple[np.ndarray, np.ndarray]:
     return te, Wp
 
 
+def law_wrench(P, X, bias) -> np.ndarray:
+    """The recorded wrench the law predicts at deformations X (N, 6): its tip wrench
+    (``cup_fitted.predict_tip_wrench``) plus the recording's torque bias (6,) (N, N·m)."""
+    import jax
+    import jax.numpy as jnp
+
+    from cupjax.sim import cup_fitted as cf
+
+    return np.asarray(jax.jit(cf.predict_tip_wrench)(P, jnp.asarray(X))) + np.asarray(bias)
+
+
 def law_predictor(X, W, steps: int, seed: int, progress=None):
     """``predict(train, test)``: the law refitted on the training pairs only (no inner
     hold-out), then evaluated at the test X with the training part's torque bias."""
-    from cupjax.cli.plant_cup import _predict
     from cupjax.sim import cup_fitted as cf
 
     def predict(tr, te):
         res = cf.fit(X[tr], W[tr], seed=seed, holdout=0.0, steps=steps, progress=progress)
-        return _predict(res.params, X[te], res.bias)
+        return law_wrench(res.params, X[te], res.bias)
 
     return predict
 
@@ -150,7 +160,6 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from cupjax.cli.plant_cup import _predict
     from cupjax.io.datasets import read_paper_json
     from cupjax.sim import cup_fitted as cf
 
@@ -192,7 +201,7 @@ def main(argv=None) -> int:
         if name == "random":
             for m, P, meta in loaded:
                 bias = np.r_[0.0, 0.0, 0.0, meta.get("recording_torque_bias_Nm", [0.0] * 3)]
-                res[f"law {m} ({meta.get('steps')} steps)"] = cf.evaluate(_predict(P, X[te], bias), W[te])
+                res[f"law {m} ({meta.get('steps')} steps)"] = cf.evaluate(law_wrench(P, X[te], bias), W[te])
         elif a.law_steps > 0:
             if not a.json:
                 print(f"{name}: refitting the law on {len(kept)} folds", file=sys.stderr)
