@@ -67,11 +67,12 @@ def blocked_folds(n: int, folds: int, block: int = 0) -> list[tuple[np.ndarray, 
 
 
 def degenerate_axes(X: np.ndarray) -> list[int]:
-    """Columns of X (m, rad) without spread (std ≤ 1e-9 m or rad, far below the robot's resolution;
-    float64 round-off leaves ~1e-17 on an axis the recorder held at 0): the law's σ_X does not
-    exist there and the kNN reference (``knn_forward``, unit scale on such an axis) never saw the
-    axis move, so a fold training on such data is skipped."""
-    return [int(i) for i in np.where(np.asarray(X, float).std(0) <= 1e-9)[0]]
+    """Columns of X (m, rad) without spread (std ≤ ``cup_fitted.NO_SPREAD``): the law's σ_X does
+    not exist there and the kNN reference (``knn_forward``, unit scale on such an axis) never saw
+    the axis move, so a fold training on such data is skipped."""
+    from cupjax.sim.cup_fitted import NO_SPREAD
+
+    return [int(i) for i in np.where(np.asarray(X, float).std(0) <= NO_SPREAD)[0]]
 
 
 def random_folds(n: int, holdout: float, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -47,6 +47,7 @@ import numpy as np
 from cupjax.core import spatial
 
 __all__ = [
+    "NO_SPREAD",
     "PAD_ITERS",
     "VACUUM_FORCE",
     "FitResult",
@@ -72,6 +73,9 @@ __all__ = [
 
 #: suction of the paper's cup (N): ``paper-hardware/README.md`` ("about 12 N of suction")
 VACUUM_FORCE = 12.0
+#: a deformation axis whose std is at most this (m or rad) has no spread: far below any robot's
+#: resolution; float round-off leaves ~1e-17 on an axis a recorder held at 0 (``knn_forward``)
+NO_SPREAD = 1e-9
 #: Newton steps of the series pad's inner minimisation that a plant with a pad runs
 #: (``Scenario.true_cup``, the MJX episodes' ``plant_arrays``); a static count
 PAD_ITERS = 12
@@ -483,14 +487,13 @@ def knn_forward(X_train, W_train, X_query, k: int = 20, ridge: float = 1e-3) -> 
     """Reference: kNN local-linear forward regression X → W (numpy).  Neighbours by the
     Euclidean distance in X / std(X_train); an affine least-squares fit of W on the k
     neighbours' centred scaled X (ridge ``ridge`` on the normal matrix); predicted at the query.
-    An axis without spread in ``X_train`` (std ≤ 1e-9 m or rad, far below any robot's
-    resolution: e.g. no torsion in a training part, where float round-off leaves ~1e-17) keeps
-    its own units (scale 1) and gets no coefficient to speak of (its centred column is at
-    round-off; the ridge keeps the solve regular), so it changes nothing for queries at that
-    constant."""
+    An axis without spread in ``X_train`` (std ≤ :data:`NO_SPREAD`: e.g. no torsion in a
+    training part) keeps its own units (scale 1) and gets no coefficient to speak of (its
+    centred column is at round-off; the ridge keeps the solve regular), so it changes nothing
+    for queries at that constant."""
     A = np.asarray(X_train, float)
     s = A.std(0)
-    s = np.where(s > 1e-9, s, 1.0)
+    s = np.where(s > NO_SPREAD, s, 1.0)
     A = A / s
     Wt = np.asarray(W_train, float)
     Q = np.asarray(X_query, float) / s
