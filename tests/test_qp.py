@@ -265,6 +265,8 @@ def test_parse_backend_names():
     assert Q.parse_backend("boxosqp:1e-6") == Q.BoxOSQPBackend(tol=1e-6)
     assert Q.parse_backend("boxosqp-admm") == Q.BoxOSQPBackend(polish="never")
     assert Q.parse_backend("boxosqp-admm:1e-4") == Q.BoxOSQPBackend(tol=1e-4, polish="never")
+    assert Q.parse_backend("boxosqp-jaxopt") == Q.BoxOSQPBackend(iteration="jaxopt")
+    assert Q.parse_backend("boxosqp-jaxopt:1e-6") == Q.BoxOSQPBackend(tol=1e-6, iteration="jaxopt")
     assert Q.parse_backend("interior") == Q.InteriorPointBackend()
     assert Q.parse_backend("interior:12") == Q.InteriorPointBackend(iters=12)
     assert Q.parse_backend("interior-fast") == Q.InteriorPointBackend(early_exit=True)
@@ -378,3 +380,76 @@ def test_polished_gradient_matches_finite_differences():
     eps = 1e-6
     fd = (f(eps)[0] - f(-eps)[0]) / (2 * eps)
     np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-10)
+
+
+def _boxosqp_problems():
+    """Equilibrated reduced problems (H, g, G, l, u) as BoxOSQP gets them: random badly scaled
+    QPs, the metal block's control QP, the fitted plant's stalled control QP, an infeasible one."""
+    from cupjax.core import qp_backends as QB
+
+    out = {f"random{s}": QB.equilibrate(Q.reduce_qp(random_qp(s)[0]))[:5] for s in range(3)}
+    d = np.load(Path(__file__).parent / "data" / "metal_control_qp.npz")
+    qp = Q.QP.make(*(d[k] for k in ("P", "q", "A_eq", "b_eq", "C", "l", "u")), x_scale=d["x_scale"],
+                   eq_rank=int(d["eq_rank"]), sides=str(d["sides"]))
+    out["metal"] = QB.equilibrate(Q.reduce_qp(qp))[:5]
+    d = np.load(Path(__file__).parent / "data" / "fitted_control_qp.npz")
+    out["fitted_stalled"] = tuple(jnp.asarray(d[k]) for k in ("H", "g", "G", "lr", "ur"))
+    qp = Q.QP.make(np.eye(2), np.zeros(2), None, None, [[1.0, 1.0], [1.0, 0.0], [0.0, 1.0]], [1.0, 0.0, 0.0],
+                   [np.inf, 0.3, 0.3])  # x1 + x2 ≥ 1 with 0 ≤ x ≤ 0.3
+    out["infeasible"] = QB.equilibrate(Q.reduce_qp(qp))[:5]
+    return out
+
+
+@pytest.mark.parametrize("maxiter", [6, 1001])
+def test_fused_boxosqp_iteration_is_jaxopts(maxiter):
+    """The fused BoxOSQP iteration (five ADMM steps per pass, one stacked product per step) makes
+    jaxopt's own iterates: at every check of jaxopt's schedule the primal and dual iterates,
+    ρ, the iteration count, the error and the status agree with ``iteration="jaxopt"``, on every
+    problem kind (converging, stalled at the cap, primal infeasible), cold and warm started, and
+    under vmap."""
+    from jaxopt.base import KKTSolution
+
+    from cupjax.core import qp_backends as QB
+
+    def run(it, prob, init):
+        H, g, G, l, u = prob
+        solver = Q.BoxOSQPBackend(iteration=it, maxiter=maxiter, tol=1e-8).solver()
+        sol = solver.run(init, params_obj=(H, g), params_eq=G, params_ineq=(l, u))
+        return sol.params.primal[0], sol.params.primal[1], sol.params.dual_eq, sol.state
+
+    seen = set()
+    for name, prob in _boxosqp_problems().items():
+        H, g, G, l, u = prob
+        z0 = 0.1 * jnp.ones(H.shape[0])
+        y0 = 0.05 * jnp.linspace(-1, 1, G.shape[0])
+        warm = KKTSolution((z0, jnp.clip(G @ z0, l, u)), y0, (jnp.minimum(y0, 0), jnp.maximum(y0, 0)))
+        for init in (None, warm):
+            a, b = (jax.jit(lambda p, i, it=it: run(it, p, i))(prob, init) for it in ("jaxopt", "fused"))
+            sa, sb = a[3], b[3]
+            assert int(sa.iter_num) == int(sb.iter_num), name
+            assert int(sa.status) == int(sb.status), name
+            seen.add(int(sa.status))
+            if name == "fitted_stalled" and maxiter > 100:
+                continue  # 1000 steps that do not converge amplify the Cholesky-vs-LU round-off to 1e-5
+            for va, vb in zip(a[:3], b[:3]):
+                np.testing.assert_allclose(vb, va, atol=1e-9, rtol=1e-9, err_msg=name)
+            # ρ is a ratio of residuals: near convergence their round-off moves it by ~1e-6
+            np.testing.assert_allclose(float(sb.rho_bar), float(sa.rho_bar), rtol=1e-4, err_msg=name)
+            np.testing.assert_allclose(float(sb.error), float(sa.error), rtol=1e-5, atol=1e-14, err_msg=name)
+    if maxiter == 1001:
+        assert seen == {Q.UNSOLVED, Q.SOLVED, Q.PRIMAL_INFEASIBLE}  # every ending is covered
+    # under vmap: the same problems as one batch give the unbatched iterates
+    probs = [QB.equilibrate(Q.reduce_qp(random_qp(s, redundant=False)[0]))[:5] for s in range(3)]
+    batch = jax.tree.map(lambda *a: jnp.stack(a), *probs)
+    zb = jax.jit(jax.vmap(lambda p: run("fused", p, None)[0]))(batch)
+    for i, p in enumerate(probs):
+        np.testing.assert_allclose(zb[i], jax.jit(lambda p: run("jaxopt", p, None)[0])(p), atol=1e-9)
+
+
+def test_fused_boxosqp_rejects_a_schedule_it_cannot_fuse():
+    from cupjax.core import qp_backends as QB
+
+    with pytest.raises(ValueError, match="termination_check_frequency"):
+        QB._fused_boxosqp_class()(termination_check_frequency=3)
+    with pytest.raises(ValueError, match="iteration"):
+        Q.BoxOSQPBackend(iteration="unrolled")

@@ -99,8 +99,8 @@ def test_cvxopt_qp_against_closed_form():
 @pytest.mark.slow
 def test_run_bench_tiny(inputs):
     # no vmap here (the CLI test below runs one): compiling it is the slow part
-    res = B.run_bench(inputs, n_steps=5, backends=("boxosqp",), batches=(), components=True, ref_steps=3,
-                      progress=False)
+    res = B.run_bench(inputs, n_steps=5, backends=("boxosqp", "boxosqp-jaxopt"), batches=(), components=True,
+                      ref_steps=3, progress=False, batch_backends=("boxosqp",))
     for key in ("step_ms_median", "step_ms_p99", "reference_ms_median", "speedup", "compile_s", "max_command_diff",
                 "machine", "backends", "batched", "components", "loadavg_start", "loadavg_end"):
         assert key in res
@@ -114,6 +114,10 @@ def test_run_bench_tiny(inputs):
     assert res["specialized_ms_median"] > 0 and res["specialized_speedup"] > 0
     assert res["batched"] == {"boxosqp": {}}
     assert res["machine"]["x64"] is True
+    # the two BoxOSQP iterations make the same commands; their steps were also timed round-robin
+    assert res["backends"]["boxosqp-jaxopt"]["max_command_diff_vs_reference"] <= 1e-4
+    assert res["interleaved_vs_first"]["boxosqp"] == 1.0 and res["interleaved_vs_first"]["boxosqp-jaxopt"] > 0
+    assert res["backends"]["boxosqp-jaxopt"]["specialized"]["interleaved"]["n"] == 5
     assert set(res["components"]) >= {"knn", "spd_fit", "est_qp", "ctl_qp", "assembly_and_fault_logic"}
     json.dumps(res)  # JSON-able
 
@@ -136,6 +140,18 @@ def test_cli_inputs_file_without_the_reference_extra(inputs, tmp_path):
     assert res["backends"]["boxosqp"]["n"] == 3 and res["backends"]["boxosqp"]["all_good"]
     b1 = res["batched"]["boxosqp"]["1"]
     assert b1["steps_per_s"] > 0 and b1["temp_bytes_per_step"] > 0
+
+
+def test_time_interleaved_times_every_call_round_robin():
+    """Call i of every name runs before call i + 1 of any (the ratios then see the same load)."""
+    order = []
+
+    def fn(name):
+        return lambda x: order.append((name, x)) or np.zeros(1)
+
+    ms = B.time_interleaved({"a": (fn("a"), [(0,), (1,)]), "b": (fn("b"), [(0,), (1,)])}, n=3, warmup=1)
+    assert order == [("a", 0), ("b", 0)] + [(nm, i % 2) for i in range(3) for nm in ("a", "b")]
+    assert set(ms) == {"a", "b"} and all(v.shape == (3,) and np.all(v >= 0) for v in ms.values())
 
 
 def test_load_inputs_rejects_other_files(tmp_path):

@@ -340,6 +340,30 @@ def time_calls(fn, args_list: list, n: int, warmup: int = 20, desc: str | None =
     return out
 
 
+def time_interleaved(calls: dict, n: int, warmup: int = 20, progress: bool = False) -> dict:
+    """The calls of ``calls = {name: (fn, args_list)}`` timed round-robin: call i of every name
+    runs before call i + 1 of any, so a load that drifts during the run (another job on a shared
+    machine) weighs on every name alike and their ratios stay comparable.  Returns the per-call
+    wall times (ms) per name."""
+
+    for name, (fn, args) in calls.items():
+        for i in range(warmup):
+            jax.block_until_ready(fn(*args[i % len(args)]))
+    out = {name: np.empty(n) for name in calls}
+    it = range(n)
+    if progress:
+
+        it = tqdm(it, desc="interleaved", unit="round", leave=False, mininterval=0.5)
+    tick = time.perf_counter
+    for i in it:
+        for name, (fn, args) in calls.items():
+            a = args[i % len(args)]
+            t0 = tick()
+            jax.block_until_ready(fn(*a))
+            out[name][i] = (tick() - t0) * 1e3
+    return out
+
+
 def count_kernels(fn, args_list: list, reps: int = 20) -> dict:
     """XLA CPU kernels ("thunks") executed per call of the jitted ``fn``, from a profiler
     trace of ``reps`` calls (leaf thunk events; while/cond wrappers, dispatch and waits are
@@ -599,11 +623,15 @@ def _cost(compiled) -> dict:
 def run_bench(inputs: dict, *, n_steps: int = 1000, backends=None, levers=(),
               batches=(1, 64, 1024), skip_reference: bool = False, components: bool = True,
               progress: bool = True, ref_steps: int | None = None, cmd_tol: float = 1e-6,
-              batch_backends=None, kernels: bool = True, components_batch: tuple[int, ...] = ()) -> dict:
+              batch_backends=None, kernels: bool = True, components_batch: tuple[int, ...] = (),
+              interleave: bool = True) -> dict:
     """All measurements on one set of inputs; returns the JSON-able result dict.
 
     backends: ``"BACKEND[@COORDS]"`` specs (default :func:`default_backends`: the main job's first).
-    kernels: also count the XLA CPU kernels per step (:func:`count_kernels`)."""
+    kernels: also count the XLA CPU kernels per step (:func:`count_kernels`).
+    interleave: with more than one backend, also time their specialised steps round-robin
+    (:func:`time_interleaved`, ``n_steps`` rounds): ``interleaved`` in each backend's entry and
+    ``interleaved_vs_first`` (each one's median over the first's)."""
     backends = default_backends() if backends is None else tuple(backends)
 
 
@@ -615,6 +643,7 @@ def run_bench(inputs: dict, *, n_steps: int = 1000, backends=None, levers=(),
     commands: dict[str, list] = {}
     base = None
     params_by: dict[str, Any] = {}
+    specialized: dict[str, Any] = {}
     for name in list(backends) + list(levers):
         bname, coords = split_spec(name)
         params = make_params(inputs, backend=Q.parse_backend(bname), coords=coords)
@@ -651,6 +680,7 @@ def run_bench(inputs: dict, *, n_steps: int = 1000, backends=None, levers=(),
         jax.block_until_ready(sstep(states[0], obss[0]))
         s_compile = time.perf_counter() - t0
         sargs = [(s, o) for s, o in zip(states, obss)]
+        specialized[name] = (sstep, sargs)
         s_cmd = [_cmd_np(jax.device_get(sstep(*a))[1]) for a in sargs]
         s_cache0 = sstep._cache_size()
         ms_s = time_calls(sstep, sargs, n_steps, warmup=50, desc=f"specialized step [{name}]", progress=progress)
@@ -659,8 +689,14 @@ def run_bench(inputs: dict, *, n_steps: int = 1000, backends=None, levers=(),
             "recompiled": bool(sstep._cache_size() != s_cache0),
             "max_command_diff_vs_step": float(np.max([np.max(np.abs(a - b)) for a, b in zip(s_cmd, commands[name])])),
             **(count_kernels(sstep, sargs) if kernels else {})}
-    params, states, obss = base
     first = backends[0]
+    if interleave and len(specialized) > 1:
+        ms_i = time_interleaved(specialized, n_steps, warmup=20, progress=progress)
+        for name, v in ms_i.items():
+            per_backend[name]["specialized"]["interleaved"] = _stats(v)
+        m0 = float(np.median(ms_i[first]))
+        res["interleaved_vs_first"] = {name: float(np.median(v)) / m0 for name, v in ms_i.items()}
+    params, states, obss = base
     fb = per_backend[first]
     res.update(specialized_ms_median=fb["specialized"]["median_ms"], specialized_ms_p99=fb["specialized"]["p99_ms"])
     res.update(step_ms_median=fb["median_ms"], step_ms_p99=fb["p99_ms"], compile_s=fb["compile_s"],
@@ -766,6 +802,12 @@ def _table(res: dict) -> str:
             sp_ = b["specialized"]
             L.append(f"| JAX {name}, params baked in (`controller.specialize`) | {sp_['median_ms']:.3f} | "
                      f"{sp_['p99_ms']:.3f} | {sp_['compile_s']:.1f} | – | {sp_['max_command_diff_vs_step']:.2e} vs step |")
+    if "interleaved_vs_first" in res:
+        L += ["", "| specialised step, timed round-robin | median (ms) | p99 (ms) | min (ms) | median / first's |",
+              "|---|---|---|---|---|"]
+        for name, ratio in res["interleaved_vs_first"].items():
+            v = res["backends"][name]["specialized"]["interleaved"]
+            L.append(f"| JAX {name} | {v['median_ms']:.3f} | {v['p99_ms']:.3f} | {v['min_ms']:.3f} | {ratio:.3f} |")
     if "reference" in res:
         r = res["reference"]
         L.append(f"| numpy+CVXOPT | {r['median_ms']:.3f} | {r['p99_ms']:.3f} | – | – | – |")
@@ -801,7 +843,7 @@ def main(
     n_samples: Annotated[int, tyro.conf.arg(help="cup dataset size (samples)")] = 10_000,
     k: Annotated[int, tyro.conf.arg(help="neighbours of the local cup model (count)")] = 20,
     jitter: Annotated[float, tyro.conf.arg(help="synthetic dataset: Gaussian jitter (fraction of each column's std)")] = 0.02,
-    backend: Annotated[tuple[str, ...] | None, tyro.conf.arg(help="controllers timed for the full step, BACKEND[@COORDS] (first = headline; default: the main job's, i.e. `cupjax tilt`'s TiltConfig() backend and cup coordinates, then the other backend, then the interior point in the other coordinates): BACKEND interior (early exit), interior:ITERS, interior-scan:ITERS, boxosqp, boxosqp:TOL, boxosqp-admm[:TOL] (ADMM without polishing); COORDS physical | conjugate")] = None,
+    backend: Annotated[tuple[str, ...] | None, tyro.conf.arg(help="controllers timed for the full step, BACKEND[@COORDS] (first = headline; default: the main job's, i.e. `cupjax tilt`'s TiltConfig() backend and cup coordinates, then the other backend, then the interior point in the other coordinates): BACKEND interior (early exit), interior:ITERS, interior-scan:ITERS, boxosqp, boxosqp:TOL, boxosqp-admm[:TOL] (ADMM without polishing), boxosqp-jaxopt[:TOL] (jaxopt's own one-step iteration); COORDS physical | conjugate")] = None,
     lever: Annotated[tuple[str, ...], tyro.conf.arg(help="extra backend variants to time (same syntax), e.g. interior:12")] = (),
     batch: Annotated[tuple[int, ...], tyro.conf.arg(help="vmap batch sizes (independent steps per call); on a GPU add 16384")] = (1, 64, 1024),
     batch_backend: Annotated[tuple[str, ...] | None, tyro.conf.arg(help="QP backends for the vmap runs (default: --backend)")] = None,
@@ -815,6 +857,7 @@ def main(
     init_height: Annotated[Literal["observe", "off", "table", "pad"], tyro.conf.arg(help="how the controller handles table-height and pad errors: observe = estimate the table height, the contact point's offset along the face normal, the block's offset across the pivot edge and the contact's compliance online by recursive least squares (mm, mm, mm, mm/N in the JSON's height_estimate_mm); off = ignore them (the paper's method); table / pad = take the first wrench's height error once as a table height error or as a pad on the top face; default: the main job's (observe); the numpy+CVXOPT reference reads the table height (m) and contact point (m) from the replayed state, so the 1e-6 command check holds in every mode")] = MAIN.init_height,  # type: ignore[assignment]
     count_kernels_: Annotated[bool, tyro.conf.arg(name="count-kernels", help="count the XLA CPU kernels (thunks) per step from a profiler trace of 20 steps, and the step's argument / result buffers (counts, not times)")] = True,
     components_batch: Annotated[tuple[int, ...], tyro.conf.arg(help="also time each component as jit(vmap(component)) at these batch sizes (independent steps per call; ms per call): where a GPU spends its time")] = (),
+    interleave: Annotated[bool, tyro.conf.arg(help="also time the backends' specialised steps round-robin (--steps rounds; ms per call), so that their ratios are measured side by side under the same load")] = True,
     out: Annotated[Path | None, tyro.conf.arg(help=OUT_HELP)] = None,
     json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the summary as JSON on stdout (no progress bar)")] = False,
 ) -> int:
@@ -842,7 +885,8 @@ def main(
         save_inputs(inp, save_inputs_to)
     res = run_bench(inp, n_steps=steps, backends=backend, levers=lever, batches=batch, skip_reference=skip_reference,
                     components=not skip_components, progress=not json_out, ref_steps=ref_steps,
-                    batch_backends=batch_backend, kernels=count_kernels_, components_batch=components_batch)
+                    batch_backends=batch_backend, kernels=count_kernels_, components_batch=components_batch,
+                    interleave=interleave)
     res["init_height"] = init_height
     res["command"] = "cupjax bench " + " ".join(os.sys.argv[2:]) if len(os.sys.argv) > 1 else "cupjax bench"
     if results is not None:

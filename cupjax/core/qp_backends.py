@@ -1,7 +1,8 @@
 """The QP backends behind :func:`cupjax.core.qp.solve`, on the reduced problem :class:`Reduced`.
 
 * :class:`BoxOSQPBackend` — jaxopt's ``BoxOSQP`` (ADMM), infeasibility detection on, with
-  OSQP's guard on its certificates; implicit derivatives.
+  OSQP's guard on its certificates; implicit derivatives.  By default its iteration is fused
+  for these small dense problems (below, "The fused iteration").
 * :class:`InteriorPointBackend` — a dense Mehrotra primal–dual interior point that stops at
   convergence (or runs a fixed count), implicit or unrolled derivatives.
 
@@ -13,6 +14,17 @@ the projection onto the equality null space (norms down to 0.08 on the metal blo
 QP, where unscaled ADMM stalls at a dual residual of 1e-2 after 4000 iterations and the scaled
 one converges in about 100).  The scale factors carry no derivative: the solution mapped back
 does not depend on them.
+
+The fused iteration.  jaxopt's ``BoxOSQP.update`` makes one ADMM step per pass of its while
+loop, with its step-size update and termination test as conditionals on the iteration count:
+about 27 XLA CPU kernels per step on these problems.  The default backend subclasses jaxopt's
+solver and overrides ``update`` alone: a pass makes the five steps between two of jaxopt's
+termination checks, each one product with a stacked matrix (``[x̄; z̄] = S [σx − c; ρz − y]``,
+``S = [I; A](Q + σI + ρAᵀA)⁻¹[I, Aᵀ]``, rebuilt when ρ changes) and elementwise work, then
+jaxopt's own residuals, step-size update and termination and infeasibility tests.  The iterates,
+ρ, iteration count, error and status are jaxopt's to round-off (tests/test_qp.py compares them
+with ``iteration="jaxopt"`` at every check); ``run``, the state and the implicit derivatives
+are jaxopt's (kernel counts and times: docs/performance.md).
 
 Backends are hashable and static under jit; their solver objects are built once, outside jit.
 :func:`parse_backend` is the one place a backend *name* becomes a backend.
@@ -37,7 +49,7 @@ if TYPE_CHECKING:  # annotations only (qp imports this module)
 with warnings.catch_warnings():  # jaxopt 0.8.5 warns on import that it is no longer maintained
     warnings.simplefilter("ignore", DeprecationWarning)
     from jaxopt import BoxOSQP
-    from jaxopt.base import KKTSolution
+    from jaxopt.base import KKTSolution, OptStep
     from jaxopt.tree_util import tree_inf_norm
 
 __all__ = ["Reduced", "BoxOSQPBackend", "InteriorPointBackend", "parse_backend", "polish", "equilibrate", "Status", "UNSOLVED", "SOLVED",
@@ -100,8 +112,14 @@ class BoxOSQPBackend:
     """jaxopt ``BoxOSQP`` on the reduced problem, infeasibility detection on.
 
     tol: absolute/relative KKT tolerance in the normalised units of the reduced problem.
-    maxiter: iteration cap (no max-iter status: it returns UNSOLVED).
-    eq_qp_solve: 'lu' (dense, exact; default at these sizes) or 'cg'.
+    maxiter: iteration cap (no max-iter status: it returns UNSOLVED); the fused iteration
+      rounds it up to the next 1 + 5j.
+    eq_qp_solve: 'lu' (dense, exact; default at these sizes) or 'cg'; used by
+      ``iteration="jaxopt"`` (the fused iteration has its own dense solve).
+    iteration: "fused" (default: jaxopt's ``BoxOSQP`` with its iteration fused for the small
+      dense reduced problem, module doc: the same iterates, stopping tests, step-size updates
+      and status, five ADMM steps per loop pass) or "jaxopt" (jaxopt's own ``BoxOSQP.update``,
+      one step per pass: the reference the fused one is tested against).
     polish: OSQP's solution polishing (:func:`polish`) after ADMM: "unsolved" (default: only
       where ADMM did not report SOLVED — on one problem the polish then costs nothing when
       ADMM converged; under vmap both branches run), "always", or "never" (ADMM alone).
@@ -111,12 +129,17 @@ class BoxOSQPBackend:
     maxiter: int = 4000
     eq_qp_solve: str = "lu"
     polish: str = "unsolved"
+    iteration: str = "fused"
 
     def __post_init__(self):
         if self.polish not in ("unsolved", "always", "never"):
             raise ValueError(f"BoxOSQPBackend.polish must be 'unsolved', 'always' or 'never', got {self.polish!r}")
+        if self.iteration not in ("fused", "jaxopt"):
+            raise ValueError(f"BoxOSQPBackend.iteration must be 'fused' or 'jaxopt', got {self.iteration!r}")
 
     def solver(self):
+        if self.iteration == "fused":
+            return _fused_boxosqp(self.tol, self.maxiter)
         return _boxosqp(self.tol, self.maxiter, self.eq_qp_solve)
 
     def run(self, red: Reduced, init: WarmStart | None):
@@ -241,6 +264,115 @@ def _admm_scaling(H, G):
     d = jnp.where(h > 1e-12 * jnp.max(h), jax.lax.rsqrt(jnp.maximum(h, 1e-300)), 1.0)
     s = linalg.row_normalise(jax.lax.stop_gradient(G) * d[None, :])[-1]
     return d, s
+
+
+class _DenseStackedSolve:
+    """The linear solve of BoxOSQP's ADMM step for a dense ``Q`` and ``A``, as one matrix.
+
+    jaxopt's step solves ``(Q + σI + ρAᵀA) x̄ = σx − c + Aᵀ(ρz − y)`` and sets ``z̄ = A x̄``.
+    With ``P = [I; A]`` both come from one product: ``[x̄; z̄] = S [σx − c; ρz − y]``,
+    ``S = P (Q + σI + ρAᵀA)⁻¹ Pᵀ`` = ``(L⁻¹Pᵀ)ᵀ(L⁻¹Pᵀ)`` with ``L`` the Cholesky factor (the
+    matrix is SPD: ``Q`` PSD, ``σ > 0``).  ``S`` is rebuilt whenever jaxopt updates ``ρ``
+    (its ``update_stepsize``), as its LU factors are."""
+
+    @staticmethod
+    def stacked(Q, A, sigma, rho_bar):
+        n = Q.shape[0]
+        M = Q + sigma * jnp.eye(n, dtype=Q.dtype) + rho_bar * (A.T @ A)
+        return linalg.cholesky_solve_factor(M, jnp.concatenate([jnp.eye(n, dtype=Q.dtype), A.T], axis=1))
+
+    def init_state(self, init_params, params_Q, params_A, sigma, rho_bar):
+        return (params_Q, params_A, sigma), self.stacked(params_Q, params_A, sigma, rho_bar)
+
+    def update_stepsize(self, solver_state, rho_bar):
+        (params_Q, params_A, sigma), _ = solver_state
+        return (params_Q, params_A, sigma), self.stacked(params_Q, params_A, sigma, rho_bar)
+
+    def run(self, b, osqp_state):  # jaxopt's interface (the fused update does not call it)
+        (params_Q, params_A, sigma), T = osqp_state.solver_state
+        n = params_Q.shape[0]
+        return T[:, :n].T @ (T[:, :n] @ b), osqp_state.solver_state
+
+
+FUSED_STEPS = 5  #: ADMM steps per pass of the fused iteration: jaxopt's termination-check period
+
+
+@functools.cache
+def _fused_boxosqp_class():
+    """jaxopt's ``BoxOSQP`` (with the infeasibility guard) whose ``update`` runs five ADMM steps.
+
+    jaxopt's ``update`` makes one ADMM step per pass of its while loop and runs its step-size
+    update and termination test as conditionals on ``iter_num``; on this library's problems
+    (tens of variables and rows, dense) every pass costs about 27 XLA kernels, most of them
+    the operators' small products and the conditionals.  Here one pass makes the steps
+    between two of jaxopt's termination checks (``FUSED_STEPS``; the first pass the single
+    step before the first check), each step one product with :class:`_DenseStackedSolve`'s
+    ``S`` and elementwise work, then the residuals, jaxopt's own step-size update (when its
+    period falls on the pass's last step) and jaxopt's own termination and infeasibility
+    tests.  The iterates, ``ρ``, ``iter_num``, error and status are jaxopt's (to round-off:
+    the solve is by Cholesky instead of LU), checked by the tests against ``iteration="jaxopt"``;
+    ``run``, the implicit derivatives and the state are jaxopt's, unchanged."""
+
+    class FusedBoxOSQP(_boxosqp_class()):
+        def __post_init__(self):
+            super().__post_init__()
+            if self.stepsize_updates_frequency % FUSED_STEPS or self.termination_check_frequency != FUSED_STEPS:
+                raise ValueError("the fused BoxOSQP iteration needs termination_check_frequency = "
+                                 f"{FUSED_STEPS} and a step-size update period that is a multiple of it")
+            self._eq_qp_solve_impl = _DenseStackedSolve()
+
+        def update(self, params, state, params_obj, params_eq, params_ineq):
+            Q_params, c = params_obj  # dense (Q, c): the solver is built without matvec_Q or fun
+            Q, A = self.matvec_Q(Q_params), self.matvec_A(params_eq)
+            l, u = params_ineq
+            x, z = params.primal
+            y = params.dual_eq
+            rho = state.rho_bar
+            T = state.solver_state[1]
+            n = x.shape[-1]
+            sigma, alpha = self.sigma, self.momentum
+
+            def step(x, z, y):
+                v = jnp.concatenate([sigma * x - c, rho * z - y])
+                t = jnp.sum(T * v[None, :], axis=1)  # broadcast sums: they fuse with v's producers
+                w = jnp.sum(T * t[:, None], axis=0)  # [x̄; z̄] = Tᵀ T v
+                xb, zb = w[:n], w[n:]
+                x_next = x + alpha * (xb - x)
+                z_mom = z + alpha * (zb - z)
+                z_next = jnp.clip(z_mom + y / rho, l, u)
+                return x_next, z_next, y + rho * (z_mom - z_next)
+
+            first = state.iter_num == 0  # jaxopt's first check follows its first step
+            for _ in range(FUSED_STEPS - 1):
+                xs, zs, ys = step(x, z, y)
+                x, z, y = jnp.where(first, x, xs), jnp.where(first, z, zs), jnp.where(first, y, ys)
+            prev = KKTSolution((x, z), y, None)
+            x, z, y = step(x, z, y)
+            k = jnp.where(first, 0, state.iter_num + FUSED_STEPS - 1)  # jaxopt's iter_num of the last step
+            primal_residuals, dual_residuals = self._compute_residuals(Q, c, A, x, z, y)
+            rho, solver_state = jax.lax.cond(
+                k % self.stepsize_updates_frequency == 0,
+                lambda _: self._update_stepsize(rho, state.solver_state, primal_residuals, dual_residuals, Q, c, A,
+                                                x, y),
+                lambda _: (rho, state.solver_state), None)
+            sol = BoxOSQP._get_full_KKT_solution(primal=(x, z), y=y)
+            error, status = self._check_termination_conditions(primal_residuals, dual_residuals, prev, sol, Q, c, A,
+                                                               l, u)
+            return OptStep(params=sol, state=state._replace(
+                iter_num=k + 1, error=error, status=status, primal_residuals=primal_residuals,
+                dual_residuals=dual_residuals, rho_bar=rho, solver_state=solver_state))
+
+    return FusedBoxOSQP
+
+
+@functools.cache
+def _fused_boxosqp(tol: float, maxiter: int):
+    """The fused solver; ``maxiter`` ADMM steps become passes (the first one step, then
+    ``FUSED_STEPS`` each), rounded up."""
+    passes = 1 + -(-(maxiter - 1) // FUSED_STEPS)
+    return _fused_boxosqp_class()(tol=tol, maxiter=passes, check_primal_dual_infeasability=True,
+                                  primal_infeasible_tol=1e-6, dual_infeasible_tol=1e-6, jit=True,
+                                  termination_check_frequency=FUSED_STEPS)
 
 
 @functools.cache
@@ -619,6 +751,7 @@ def parse_backend(spec: Any = None) -> Any:
 
     ``None`` / ``"boxosqp"``: :class:`BoxOSQPBackend`; ``"boxosqp:TOL"``: with tolerance TOL;
     ``"boxosqp-admm"`` / ``"boxosqp-admm:TOL"``: its ADMM alone (``polish="never"``);
+    ``"boxosqp-jaxopt"`` / ``"boxosqp-jaxopt:TOL"``: jaxopt's own iteration (``iteration="jaxopt"``);
     ``"interior"`` / ``"interior-fast"``: :class:`InteriorPointBackend` (early exit);
     ``"interior:ITERS"``: early exit, at most ITERS iterations; ``"interior-scan"`` /
     ``"interior-scan:ITERS"``: a fixed iteration count (unrolled derivatives).
@@ -635,6 +768,8 @@ def parse_backend(spec: Any = None) -> Any:
             return BoxOSQPBackend(tol=float(arg)) if arg else BoxOSQPBackend()
         elif name == "boxosqp-admm":  # ADMM alone, without the polishing solve
             return BoxOSQPBackend(tol=float(arg), polish="never") if arg else BoxOSQPBackend(polish="never")
+        elif name == "boxosqp-jaxopt":  # jaxopt's own one-step iteration (the fused one's reference)
+            return BoxOSQPBackend(tol=float(arg), iteration="jaxopt") if arg else BoxOSQPBackend(iteration="jaxopt")
         elif name == "interior" and not arg:
             return InteriorPointBackend()
         elif name == "interior":
@@ -645,6 +780,7 @@ def parse_backend(spec: Any = None) -> Any:
             return InteriorPointBackend(iters=int(arg), early_exit=False) if arg else InteriorPointBackend(early_exit=False)
     except ValueError:
         pass
-    raise ValueError(f"unknown QP backend {spec!r} (boxosqp, boxosqp:TOL, boxosqp-admm, boxosqp-admm:TOL, interior, "
+    raise ValueError(f"unknown QP backend {spec!r} (boxosqp, boxosqp:TOL, boxosqp-admm, boxosqp-admm:TOL, "
+                     "boxosqp-jaxopt, boxosqp-jaxopt:TOL, interior, "
                      "interior:ITERS, interior-fast, "
                      "interior-scan, interior-scan:ITERS)")
