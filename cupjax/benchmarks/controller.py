@@ -346,7 +346,7 @@ def time_interleaved(calls: dict, n: int, warmup: int = 20, progress: bool = Fal
     machine) weighs on every name alike and their ratios stay comparable.  Returns the per-call
     wall times (ms) per name."""
 
-    for name, (fn, args) in calls.items():
+    for fn, args in calls.values():
         for i in range(warmup):
             jax.block_until_ready(fn(*args[i % len(args)]))
     out = {name: np.empty(n) for name in calls}

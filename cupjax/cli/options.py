@@ -60,7 +60,7 @@ GOAL_TOLERANCE_DEG = 1.0
 
 BLOCKS = ("wood", "metal")
 ESTIMATORS = ("energy", "paper", "fit")
-BACKENDS = ("boxosqp", "interior", "interior-scan")
+BACKENDS = ("boxosqp", "boxosqp-jaxopt", "interior", "interior-scan")
 CUP_COORDS = ("conjugate", "physical")
 PLANT_CONTACTS = ("sticky", "soft")
 PLANT_CUPS = ("analytic", "fitted")
@@ -77,9 +77,10 @@ CONCEPTS: dict[str, str] = {
     "rate-deg": "planned tilt per control step of 0.1 s (deg/step)",
     "estimator": "state-estimation QP: energy = the cup's elastic energy, paper = the paper's eq. 6 as printed, "
                  "fit = our reading of the paper's hardware code (docs/estimation_control.md)",
-    "backend": "QP backend of the estimation and control QPs: boxosqp = jaxopt BoxOSQP, interior = the dense "
-               "interior point (early exit), interior-scan = the interior point with a fixed 25 iterations "
-               "(reverse-mode differentiable)",
+    "backend": "QP backend of the estimation and control QPs: boxosqp = jaxopt BoxOSQP (its iteration fused, "
+               "five ADMM steps per loop pass), boxosqp-jaxopt = the same with jaxopt's own one-step iteration (the "
+               "same iterates, slower), interior = the dense interior point (early exit), interior-scan = the "
+               "interior point with a fixed 25 iterations (reverse-mode differentiable)",
     "cup-coords": "wrench coordinates of the cup model's SPD fit: conjugate = the strain energy's conjugate "
                   "force Γ(X)W (the simulated main job's), physical = the measured wrench W (the paper's; "
                   "docs/cup_model.md)",
@@ -131,7 +132,7 @@ Contact = Annotated[int, arg("contact")]
 GoalDeg = Annotated[float, arg("goal-deg")]
 RateDeg = Annotated[float, arg("rate-deg")]
 Estimator = Annotated[Literal["energy", "paper", "fit"], arg("estimator")]
-Backend = Annotated[Literal["boxosqp", "interior", "interior-scan"], arg("backend")]
+Backend = Annotated[Literal["boxosqp", "boxosqp-jaxopt", "interior", "interior-scan"], arg("backend")]
 CupCoords = Annotated[Literal["conjugate", "physical"], arg("cup-coords")]
 Dataset = Annotated[Path | None, arg("dataset", "default: the shipped data/cup_dataset")]
 #: a simulated experiment's --dataset: its default follows the plant's cup law

@@ -19,11 +19,11 @@ The fused iteration.  jaxopt's ``BoxOSQP.update`` makes one ADMM step per pass o
 loop, with its step-size update and termination test as conditionals on the iteration count:
 about 27 XLA CPU kernels per step on these problems.  The default backend subclasses jaxopt's
 solver and overrides ``update`` alone: a pass makes the five steps between two of jaxopt's
-termination checks, each one product with a stacked matrix (``[x̄; z̄] = S [σx − c; ρz − y]``,
-``S = [I; A](Q + σI + ρAᵀA)⁻¹[I, Aᵀ]``, rebuilt when ρ changes) and elementwise work, then
+termination checks, each two products with one stacked factor (``[x̄; z̄] = TᵀT [σx − c; ρz − y]``,
+``T = L⁻¹[I, Aᵀ]``, ``LLᵀ = Q + σI + ρAᵀA``, rebuilt when ρ changes) and elementwise work, then
 jaxopt's own residuals, step-size update and termination and infeasibility tests.  The iterates,
 ρ, iteration count, error and status are jaxopt's to round-off (tests/test_qp.py compares them
-with ``iteration="jaxopt"`` at every check); ``run``, the state and the implicit derivatives
+with ``iteration="jaxopt"`` after 6 and 1001 steps); ``run``, the state and the implicit derivatives
 are jaxopt's (kernel counts and times: docs/performance.md).
 
 Backends are hashable and static under jit; their solver objects are built once, outside jit.
@@ -267,13 +267,13 @@ def _admm_scaling(H, G):
 
 
 class _DenseStackedSolve:
-    """The linear solve of BoxOSQP's ADMM step for a dense ``Q`` and ``A``, as one matrix.
+    """The linear solve of BoxOSQP's ADMM step for a dense ``Q`` and ``A``, as one factor.
 
     jaxopt's step solves ``(Q + σI + ρAᵀA) x̄ = σx − c + Aᵀ(ρz − y)`` and sets ``z̄ = A x̄``.
-    With ``P = [I; A]`` both come from one product: ``[x̄; z̄] = S [σx − c; ρz − y]``,
-    ``S = P (Q + σI + ρAᵀA)⁻¹ Pᵀ`` = ``(L⁻¹Pᵀ)ᵀ(L⁻¹Pᵀ)`` with ``L`` the Cholesky factor (the
-    matrix is SPD: ``Q`` PSD, ``σ > 0``).  ``S`` is rebuilt whenever jaxopt updates ``ρ``
-    (its ``update_stepsize``), as its LU factors are."""
+    With ``P = [I; A]`` both come from two products: ``[x̄; z̄] = Tᵀ T [σx − c; ρz − y]``,
+    ``T = L⁻¹Pᵀ`` (n × (n + m)), ``L`` the Cholesky factor of ``Q + σI + ρAᵀA`` (SPD: ``Q``
+    PSD, ``σ > 0``), since ``P (LLᵀ)⁻¹ Pᵀ = TᵀT``.  ``T`` is rebuilt whenever jaxopt updates
+    ``ρ`` (its ``update_stepsize``), as its LU factors are."""
 
     @staticmethod
     def stacked(Q, A, sigma, rho_bar):
@@ -306,8 +306,8 @@ def _fused_boxosqp_class():
     (tens of variables and rows, dense) every pass costs about 27 XLA kernels, most of them
     the operators' small products and the conditionals.  Here one pass makes the steps
     between two of jaxopt's termination checks (``FUSED_STEPS``; the first pass the single
-    step before the first check), each step one product with :class:`_DenseStackedSolve`'s
-    ``S`` and elementwise work, then the residuals, jaxopt's own step-size update (when its
+    step before the first check), each step two products with :class:`_DenseStackedSolve`'s
+    ``T`` and elementwise work, then the residuals, jaxopt's own step-size update (when its
     period falls on the pass's last step) and jaxopt's own termination and infeasibility
     tests.  The iterates, ``ρ``, ``iter_num``, error and status are jaxopt's (to round-off:
     the solve is by Cholesky instead of LU), checked by the tests against ``iteration="jaxopt"``;
