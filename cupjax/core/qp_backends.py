@@ -288,11 +288,11 @@ class _DenseStackedSolve:
         (params_Q, params_A, sigma), _ = solver_state
         return (params_Q, params_A, sigma), self.stacked(params_Q, params_A, sigma, rho_bar)
 
-    def run(self, b, osqp_state):  # jaxopt's interface (the fused update does not call it)
-        (params_Q, params_A, sigma), T = osqp_state.solver_state
-        n = params_Q.shape[0]
-        return T[:, :n].T @ (T[:, :n] @ b), osqp_state.solver_state
 
+
+#: jaxopt ``BoxOSQP`` settings both iterations share: infeasibility certificates on, at 1e-6
+_BOXOSQP_OPTIONS = dict(check_primal_dual_infeasability=True, primal_infeasible_tol=1e-6, dual_infeasible_tol=1e-6,
+                        jit=True)
 
 FUSED_STEPS = 5  #: ADMM steps per pass of the fused iteration: jaxopt's termination-check period
 
@@ -370,9 +370,8 @@ def _fused_boxosqp(tol: float, maxiter: int):
     """The fused solver; ``maxiter`` ADMM steps become passes (the first one step, then
     ``FUSED_STEPS`` each), rounded up."""
     passes = 1 + -(-(maxiter - 1) // FUSED_STEPS)
-    return _fused_boxosqp_class()(tol=tol, maxiter=passes, check_primal_dual_infeasability=True,
-                                  primal_infeasible_tol=1e-6, dual_infeasible_tol=1e-6, jit=True,
-                                  termination_check_frequency=FUSED_STEPS)
+    return _fused_boxosqp_class()(tol=tol, maxiter=passes, termination_check_frequency=FUSED_STEPS,
+                                  **_BOXOSQP_OPTIONS)
 
 
 @functools.cache
@@ -400,9 +399,7 @@ def _boxosqp_class():
 
 @functools.cache
 def _boxosqp(tol: float, maxiter: int, eq_qp_solve: str):
-    return _boxosqp_class()(tol=tol, maxiter=maxiter, check_primal_dual_infeasability=True,
-                            eq_qp_solve=eq_qp_solve, primal_infeasible_tol=1e-6, dual_infeasible_tol=1e-6,
-                            jit=True)
+    return _boxosqp_class()(tol=tol, maxiter=maxiter, eq_qp_solve=eq_qp_solve, **_BOXOSQP_OPTIONS)
 
 
 @dataclass(frozen=True)
