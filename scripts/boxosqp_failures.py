@@ -5,7 +5,7 @@
         [--block wood] [--limit 6] [--no-polish] [--save FILE.npz]
 
 Runs ``cupjax tilt``'s closed loop with those options (the other settings the main job's; with
-``--no-polish`` its BoxOSQP runs ADMM alone), records every reduced problem
+``--no-polish`` its BoxOSQP runs ADMM alone, without the polish and the interior-point fallback), records every reduced problem
 (``cupjax.core.qp_backends.Reduced``: ``min ½zᵀHz + gᵀz``, ``lr ≤ Gz ≤ ur``, in the equilibrated
 units BoxOSQP is given them) on which ADMM alone (BoxOSQP without polishing) ends not SOLVED,
 and for up to ``--limit`` of them prints: the size, the condition number of H, what CVXOPT's
@@ -34,7 +34,7 @@ def main(argv=None) -> int:
     ap.add_argument("--block", choices=("wood", "metal"), default="wood", help="the block")
     ap.add_argument("--seed", type=int, default=0, help="sensor-noise seed (integer)")
     ap.add_argument("--limit", type=int, default=6, help="unsolved QPs examined (count)")
-    ap.add_argument("--no-polish", action="store_true", help="the loop's BoxOSQP runs ADMM alone")
+    ap.add_argument("--no-polish", action="store_true", help="the loop's BoxOSQP runs ADMM alone (no polish, no interior-point fallback)")
     ap.add_argument("--save", default=None, help="npz file for the first captured problem")
     a = ap.parse_args(argv)
     if not 1 <= a.limit <= 100:
@@ -54,8 +54,9 @@ def main(argv=None) -> int:
     run0 = QB.BoxOSQPBackend.run
 
     def run(self, red, init):
-        z, y, status, it = run0(dataclasses.replace(self, polish="never" if a.no_polish else self.polish), red, init)
-        status_admm = run0(dataclasses.replace(self, polish="never"), red, init)[2]
+        z, y, status, it = run0(dataclasses.replace(self, polish="never" if a.no_polish else self.polish,
+                                                    fallback="none" if a.no_polish else self.fallback), red, init)
+        status_admm = run0(dataclasses.replace(self, polish="never", fallback="none"), red, init)[2]
 
         def keep(H, g, G, lr, ur, st, n):
             if int(st) != 1:

@@ -263,8 +263,8 @@ def test_parse_backend_names():
     """One parser for every backend name (controller, benchmarks, command line); objects pass."""
     assert Q.parse_backend(None) == Q.BoxOSQPBackend() == Q.parse_backend("boxosqp")
     assert Q.parse_backend("boxosqp:1e-6") == Q.BoxOSQPBackend(tol=1e-6)
-    assert Q.parse_backend("boxosqp-admm") == Q.BoxOSQPBackend(polish="never")
-    assert Q.parse_backend("boxosqp-admm:1e-4") == Q.BoxOSQPBackend(tol=1e-4, polish="never")
+    assert Q.parse_backend("boxosqp-admm") == Q.BoxOSQPBackend(polish="never", fallback="none")
+    assert Q.parse_backend("boxosqp-admm:1e-4") == Q.BoxOSQPBackend(tol=1e-4, polish="never", fallback="none")
     assert Q.parse_backend("boxosqp-jaxopt") == Q.BoxOSQPBackend(iteration="jaxopt")
     assert Q.parse_backend("boxosqp-jaxopt:1e-6") == Q.BoxOSQPBackend(tol=1e-6, iteration="jaxopt")
     assert Q.parse_backend("interior") == Q.InteriorPointBackend()
@@ -354,20 +354,27 @@ def test_polish_solves_the_fitted_plants_stalled_control_qp():
     np.testing.assert_allclose(np.asarray(z), z_ref, atol=1e-7)
     # through the front end: the default BoxOSQP polishes what ADMM leaves unsolved
     qp = Q.QP.make(H, g, C=G, l=lr, u=ur)
-    assert int(Q.solve(qp, Q.BoxOSQPBackend(polish="never")).status) == Q.UNSOLVED
-    sol = Q.solve(qp, Q.BoxOSQPBackend())
+    assert int(Q.solve(qp, Q.BoxOSQPBackend(polish="never", fallback="none")).status) == Q.UNSOLVED
+    sol = Q.solve(qp, Q.BoxOSQPBackend(fallback="none"))
     assert int(sol.status) == Q.SOLVED
     np.testing.assert_allclose(np.asarray(sol.x), z_ref, atol=1e-7)
     with pytest.raises(ValueError, match="polish"):
         Q.solve(qp, Q.BoxOSQPBackend(polish="sometimes"))
 
 
-def test_polished_gradient_matches_finite_differences():
-    """The derivative through the polished solve (the KKT system on the active set) against
-    central differences, with ADMM stopped early (tol 1e-3) so that the polish carries it."""
+@pytest.mark.parametrize("carried_by", ["polish", "fallback"])
+def test_polished_and_fallback_gradients_match_finite_differences(carried_by):
+    """The derivative through the polished solve (the KKT system on the active set; ADMM stopped
+    early at tol 1e-3 so that the polish carries it) and through the interior-point fallback
+    (its implicit derivative; ADMM capped at 6 steps, unpolished, so that the fallback carries
+    every evaluation) against central differences."""
     qp, _, _ = random_qp(4, n=6, me=2, mi=6, redundant=False)
     w = jnp.linspace(0.5, 1.5, qp.n)
-    backend = Q.BoxOSQPBackend(tol=1e-3, polish="always")
+    if carried_by == "polish":
+        backend = Q.BoxOSQPBackend(tol=1e-3, polish="always")
+    else:
+        backend = Q.BoxOSQPBackend(maxiter=6, polish="never")
+        assert int(Q.solve(qp, Q.BoxOSQPBackend(maxiter=6, polish="never", fallback="none")).status) == Q.UNSOLVED
 
     def f(theta):
         p = Q.QP(qp.P, qp.q + theta * w, qp.A_eq, qp.b_eq.at[0].add(0.3 * theta), qp.C, qp.l + 0.1 * theta,
@@ -380,6 +387,40 @@ def test_polished_gradient_matches_finite_differences():
     eps = 1e-6
     fd = (f(eps)[0] - f(-eps)[0]) / (2 * eps)
     np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-10)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_interior_fallback_solves_what_admm_leaves_unsolved(seed):
+    """ADMM capped at 6 steps, unpolished, ends UNSOLVED; the default fallback (the interior point
+    on the same reduced problem) returns its solution, CVXOPT's to the interior point's accuracy
+    (as test_against_cvxopt), SOLVED, with ADMM's iteration count;
+    with ``fallback="none"`` ADMM's point and status stand.  Also under jit and vmap."""
+    qp, data, scale = random_qp(seed)
+    x_ref = cvx_solve(*data)
+    alone = Q.solve(qp, Q.BoxOSQPBackend(maxiter=6, polish="never", fallback="none"))
+    assert int(alone.status) == Q.UNSOLVED
+    assert np.max(np.abs(np.asarray(alone.x) - x_ref) / scale) > 1e-3
+    backend = Q.BoxOSQPBackend(maxiter=6, polish="never")
+    sol = jax.jit(lambda p: Q.solve(p, backend))(qp)
+    assert int(sol.status) == Q.SOLVED
+    assert int(sol.iterations) == int(alone.iterations)
+    ip = Q.solve(qp, Q.InteriorPointBackend())  # the fallback is the interior point's answer ...
+    np.testing.assert_allclose(np.asarray(sol.x), np.asarray(ip.x), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(sol.x) / scale, x_ref / scale, atol=1e-5)  # ... to its accuracy
+    batch = jax.tree.map(lambda a: jnp.stack([a, a]), qp)
+    solv = jax.vmap(lambda p: Q.solve(p, backend))(batch)
+    assert np.all(np.asarray(solv.status) == Q.SOLVED)
+    np.testing.assert_allclose(np.asarray(solv.x[1]), np.asarray(sol.x), rtol=1e-9, atol=1e-12)
+
+
+def test_interior_fallback_keeps_admms_infeasibility_and_checks_its_option():
+    """A primal-infeasible problem keeps ADMM's certificate (there is nothing to fall back to);
+    an unknown fallback is refused naming the option."""
+    qp = Q.QP.make(np.eye(2), np.zeros(2), None, None, [[1.0, 1.0], [1.0, 0.0], [0.0, 1.0]], [1.0, 0.0, 0.0],
+                   [np.inf, 0.3, 0.3])  # x1 + x2 ≥ 1 with 0 ≤ x ≤ 0.3
+    assert int(Q.solve(qp, Q.BoxOSQPBackend()).status) == Q.PRIMAL_INFEASIBLE
+    with pytest.raises(ValueError, match="fallback"):
+        Q.BoxOSQPBackend(fallback="cvxopt")
 
 
 def _boxosqp_problems():

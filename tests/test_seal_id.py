@@ -137,6 +137,37 @@ def test_real_samples_against_the_seals(hardware_dir):
     assert info["cannot_contain"] == int(np.sum(-lam[:, 2] >= 12.0))
 
 
+@pytest.mark.hardware_data
+def test_real_metal_block_runs_lie_inside_the_seals(hardware_dir):
+    """The real seal held through all 11 metal-block runs (runs/heavy_*.bag, paper §7.4): every
+    recorded wrench, carried to the lip with the cup model's reading of its deformation
+    (``LocalLinearCup`` on the real calibration), lies inside both plant seals and inside the
+    controller's seals identified from either shipped collection (box and ring, margins
+    included) — a second real data set, independent of the calibration, that the seals were not
+    chosen on."""
+    from cupjax.core.cup import LocalLinearCup
+    from cupjax.core.task import load_task_file
+    from cupjax.experiments.config import identified_seal
+    from cupjax.experiments.replay import cup_wrench, load_bag_run
+    from cupjax.paths import shipped_dataset, shipped_fitted_dataset
+    from cupjax.sim.scene import ANALYTIC_CUP_SEAL, PAPER_CUP_SEAL
+
+    tf = load_task_file(hardware_dir / "tasks" / "task_heavy.json")
+    cup = LocalLinearCup.fit(read_paper_json(hardware_dir / "calibration" / "cup_calibration.json"), k=20)
+    lam = []
+    for i in range(1, 12):
+        W = cup_wrench(tf.task, load_bag_run(hardware_dir / "runs" / f"heavy_{i}.bag", tf))
+        lam.append(S.contact_wrenches(np.asarray(cup.local_fit(jnp.asarray(W))[1]), W))
+    lam = jnp.asarray(np.concatenate(lam))
+    assert lam.shape == (660, 6) and float(jnp.max(lam[:, 0])) > 3.0  # the runs shear the lip by > 3 N
+    seals = {"plant, fitted law": PAPER_CUP_SEAL, "plant, analytic law": ANALYTIC_CUP_SEAL}
+    for name, ds in (("fitted", shipped_fitted_dataset()), ("analytic", shipped_dataset())):
+        for model in ("box", "ring"):
+            seals[f"controller, {name} collection, {model}"] = identified_seal(model, dataset=ds).seal
+    low = {k: float(jnp.min(margin(s, lam))) for k, s in seals.items()}
+    assert min(low.values()) > 0.1, low  # N
+
+
 def test_tilt_refuses_a_missing_seal_dataset(tmp_path, capsys):
     from cupjax.cli._scenario import ScenarioArgs
     from cupjax.cli.tilt import main

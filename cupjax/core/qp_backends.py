@@ -123,6 +123,13 @@ class BoxOSQPBackend:
     polish: OSQP's solution polishing (:func:`polish`) after ADMM: "unsolved" (default: only
       where ADMM did not report SOLVED — on one problem the polish then costs nothing when
       ADMM converged; under vmap both branches run), "always", or "never" (ADMM alone).
+    fallback: what solves a problem that ADMM (and the polish) leave UNSOLVED: "interior"
+      (default: the :class:`InteriorPointBackend` on the same reduced problem, taken where it
+      reports SOLVED; a stalled ADMM is the one failure a first-order method has that a
+      Newton method does not, docs/estimation_control.md §6) or "none".  It runs in a
+      ``lax.cond``: on one problem it costs nothing where ADMM converged; under vmap both
+      branches run.  An infeasibility certificate of ADMM's stands (the problem has no
+      solution to fall back to).
     """
 
     tol: float = 1e-8
@@ -130,12 +137,15 @@ class BoxOSQPBackend:
     eq_qp_solve: str = "lu"
     polish: str = "unsolved"
     iteration: str = "fused"
+    fallback: str = "interior"
 
     def __post_init__(self):
         if self.polish not in ("unsolved", "always", "never"):
             raise ValueError(f"BoxOSQPBackend.polish must be 'unsolved', 'always' or 'never', got {self.polish!r}")
         if self.iteration not in ("fused", "jaxopt"):
             raise ValueError(f"BoxOSQPBackend.iteration must be 'fused' or 'jaxopt', got {self.iteration!r}")
+        if self.fallback not in ("interior", "none"):
+            raise ValueError(f"BoxOSQPBackend.fallback must be 'interior' or 'none', got {self.fallback!r}")
 
     def solver(self):
         if self.iteration == "fused":
@@ -164,6 +174,13 @@ class BoxOSQPBackend:
                 lambda a: polish(*params_obj, Gs, *params_ineq, *a, self.tol), (zs, ys, status))
         z = d * zs
         y = ys / s  # multipliers of l ≤ Gz ≤ u (OSQP sign)
+        if self.fallback == "interior":
+            def interior(a):
+                zi, yi, si, _ = InteriorPointBackend().run(red, init)
+                ok = si == SOLVED
+                return jnp.where(ok, zi, a[0]), jnp.where(ok, yi, a[1]), jnp.where(ok, si.astype(a[2].dtype), a[2])
+
+            z, y, status = jax.lax.cond(status == UNSOLVED, interior, lambda a: a, (z, y, status))
         return z, y, status, sol.state.iter_num
 
 
@@ -747,7 +764,8 @@ def parse_backend(spec: Any = None) -> Any:
     """A QP backend from its name (a backend object is returned as it is).
 
     ``None`` / ``"boxosqp"``: :class:`BoxOSQPBackend`; ``"boxosqp:TOL"``: with tolerance TOL;
-    ``"boxosqp-admm"`` / ``"boxosqp-admm:TOL"``: its ADMM alone (``polish="never"``);
+    ``"boxosqp-admm"`` / ``"boxosqp-admm:TOL"``: its ADMM alone (``polish="never"``,
+    ``fallback="none"``);
     ``"boxosqp-jaxopt"`` / ``"boxosqp-jaxopt:TOL"``: jaxopt's own iteration (``iteration="jaxopt"``);
     ``"interior"`` / ``"interior-fast"``: :class:`InteriorPointBackend` (early exit);
     ``"interior:ITERS"``: early exit, at most ITERS iterations; ``"interior-scan"`` /
@@ -764,7 +782,8 @@ def parse_backend(spec: Any = None) -> Any:
         elif name == "boxosqp":
             return BoxOSQPBackend(tol=float(arg)) if arg else BoxOSQPBackend()
         elif name == "boxosqp-admm":  # ADMM alone, without the polishing solve
-            return BoxOSQPBackend(tol=float(arg), polish="never") if arg else BoxOSQPBackend(polish="never")
+            kw = {"polish": "never", "fallback": "none"}
+            return BoxOSQPBackend(tol=float(arg), **kw) if arg else BoxOSQPBackend(**kw)
         elif name == "boxosqp-jaxopt":  # jaxopt's own one-step iteration (the fused one's reference)
             return BoxOSQPBackend(tol=float(arg), iteration="jaxopt") if arg else BoxOSQPBackend(iteration="jaxopt")
         elif name == "interior" and not arg:
