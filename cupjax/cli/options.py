@@ -78,7 +78,8 @@ CONCEPTS: dict[str, str] = {
     "estimator": "state-estimation QP: energy = the cup's elastic energy, paper = the paper's eq. 6 as printed, "
                  "fit = our reading of the paper's hardware code (docs/estimation_control.md)",
     "backend": "QP backend of the estimation and control QPs: boxosqp = jaxopt BoxOSQP (its iteration fused, "
-               "five ADMM steps per loop pass), boxosqp-jaxopt = the same with jaxopt's own one-step iteration (the "
+               "five ADMM steps per loop pass; a QP it leaves unsolved is polished, then handed to the interior point), "
+               "boxosqp-jaxopt = the same with jaxopt's own one-step iteration (the "
                "same iterates, slower), interior = the dense interior point (early exit), interior-scan = the "
                "interior point with a fixed 25 iterations (reverse-mode differentiable)",
     "cup-coords": "wrench coordinates of the cup model's SPD fit: conjugate = the strain energy's conjugate "

@@ -2,7 +2,8 @@
 
 * :class:`BoxOSQPBackend` — jaxopt's ``BoxOSQP`` (ADMM), infeasibility detection on, with
   OSQP's guard on its certificates; implicit derivatives.  By default its iteration is fused
-  for these small dense problems (below, "The fused iteration").
+  for these small dense problems (below, "The fused iteration"), a problem it leaves unsolved
+  is polished on its active set, and one still unsolved falls back to the interior point.
 * :class:`InteriorPointBackend` — a dense Mehrotra primal–dual interior point that stops at
   convergence (or runs a fixed count), implicit or unrolled derivatives.
 
@@ -125,8 +126,8 @@ class BoxOSQPBackend:
       ADMM converged; under vmap both branches run), "always", or "never" (ADMM alone).
     fallback: what solves a problem that ADMM (and the polish) leave UNSOLVED: "interior"
       (default: the :class:`InteriorPointBackend` on the same reduced problem, taken where it
-      reports SOLVED; a stalled ADMM is the one failure a first-order method has that a
-      Newton method does not, docs/estimation_control.md §6) or "none".  It runs in a
+      reports SOLVED: Newton steps do not stall where ADMM's first-order iteration can,
+      docs/estimation_control.md §6) or "none".  It runs in a
       ``lax.cond``: on one problem it costs nothing where ADMM converged; under vmap both
       branches run.  An infeasibility certificate of ADMM's stands (the problem has no
       solution to fall back to).
