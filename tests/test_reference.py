@@ -154,6 +154,34 @@ def test_time_interleaved_times_every_call_round_robin():
     assert set(ms) == {"a", "b"} and all(v.shape == (3,) and np.all(v >= 0) for v in ms.values())
 
 
+def test_time_calls_runs_before_each_timed_call_untimed():
+    """``before`` runs once before every timed call (not the warm-up ones) and outside the timed
+    interval: a 20 ms ``before`` leaves a no-op call's times far below 20 ms."""
+    import time
+
+    order = []
+    ms = B.time_calls(lambda x: order.append(("call", x)) or np.zeros(1), [(0,), (1,)], n=3, warmup=2,
+                      before=lambda: order.append(("before",)) or time.sleep(0.02))
+    assert order == [("call", 0), ("call", 1)] + [e for i in range(3) for e in (("before",), ("call", i % 2))]
+    assert ms.shape == (3,) and np.all(ms < 10.0)
+
+
+def test_evict_caches_writes_its_buffer_and_checks_its_size(capsys):
+    """The eviction writes every 64th byte of a buffer of the given size; a size ≤ 0 is refused, and
+    the bench's option says so in one line naming it."""
+    ev = B.evict_caches(1.0)
+    buf = next(c.cell_contents for c in ev.__closure__ if isinstance(c.cell_contents, np.ndarray))
+    assert buf.nbytes == 2**20
+    ev()
+    ev()
+    assert buf[::64].min() == 2 and buf.sum() == 2 * (2**20 // 64)
+    with pytest.raises(ValueError, match="evict-cache-mb"):
+        B.evict_caches(0.0)
+    assert B.main(evict_cache_mb=-1.0, skip_reference=True) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--evict-cache-mb" in err[0] and "-1.0" in err[0]
+
+
 def test_load_inputs_rejects_other_files(tmp_path):
     p = tmp_path / "x.npz"
     np.savez(p, a=np.zeros(3))

@@ -320,9 +320,25 @@ def _stats(ms: np.ndarray) -> dict:
             "mean_ms": float(np.mean(ms)), "min_ms": float(np.min(ms)), "n": int(ms.size)}
 
 
-def time_calls(fn, args_list: list, n: int, warmup: int = 20, desc: str | None = None, progress: bool = False):
+def evict_caches(mb: float):
+    """A callable that writes one byte in every 64-byte line of a fresh ``mb`` MB buffer, which
+    evicts a CPU cache hierarchy smaller than that from the previous call's data and code (what
+    a live loop's step finds after the plant or the host has run).  ValueError unless mb > 0."""
+    if not mb > 0:
+        raise ValueError(f"--evict-cache-mb must be > 0 (MB), got {mb}")
+    buf = np.zeros(int(mb * 2**20), np.uint8)
+
+    def evict():
+        buf[::64] += 1
+
+    return evict
+
+
+def time_calls(fn, args_list: list, n: int, warmup: int = 20, desc: str | None = None, progress: bool = False,
+               before=None):
     """Call ``fn(*args_list[i % len])`` n times after ``warmup`` calls; each call blocks until
-    ready.  Returns the per-call wall times (ms)."""
+    ready.  ``before()``, if given, runs (untimed) before every timed call, e.g.
+    :func:`evict_caches`.  Returns the per-call wall times (ms)."""
 
     for i in range(warmup):
         jax.block_until_ready(fn(*args_list[i % len(args_list)]))
@@ -334,6 +350,8 @@ def time_calls(fn, args_list: list, n: int, warmup: int = 20, desc: str | None =
     tick = time.perf_counter
     for i in it:
         a = args_list[i % len(args_list)]
+        if before is not None:
+            before()
         t0 = tick()
         jax.block_until_ready(fn(*a))
         out[i] = (tick() - t0) * 1e3
@@ -624,15 +642,18 @@ def run_bench(inputs: dict, *, n_steps: int = 1000, backends=None, levers=(),
               batches=(1, 64, 1024), skip_reference: bool = False, components: bool = True,
               progress: bool = True, ref_steps: int | None = None, cmd_tol: float = 1e-6,
               batch_backends=None, kernels: bool = True, components_batch: tuple[int, ...] = (),
-              interleave: bool = True) -> dict:
+              interleave: bool = True, evict_mb: float = 0.0) -> dict:
     """All measurements on one set of inputs; returns the JSON-able result dict.
 
     backends: ``"BACKEND[@COORDS]"`` specs (default :func:`default_backends`: the main job's first).
     kernels: also count the XLA CPU kernels per step (:func:`count_kernels`).
     interleave: with more than one backend, also time their specialised steps round-robin
     (:func:`time_interleaved`, ``n_steps`` rounds): ``interleaved`` in each backend's entry and
-    ``interleaved_vs_first`` (each one's median over the first's)."""
+    ``interleaved_vs_first`` (each one's median over the first's).
+    evict_mb: if > 0, also time each specialised step with the caches evicted before every call
+    (:func:`evict_caches` of that many MB): ``cold`` in each backend's ``specialized`` entry."""
     backends = default_backends() if backends is None else tuple(backends)
+    evict = evict_caches(evict_mb) if evict_mb else None
 
 
     res: dict[str, Any] = {"machine": machine_info(), "loadavg_start": list(os.getloadavg())}
@@ -689,6 +710,10 @@ def run_bench(inputs: dict, *, n_steps: int = 1000, backends=None, levers=(),
             "recompiled": bool(sstep._cache_size() != s_cache0),
             "max_command_diff_vs_step": float(np.max([np.max(np.abs(a - b)) for a, b in zip(s_cmd, commands[name])])),
             **(count_kernels(sstep, sargs) if kernels else {})}
+        if evict is not None:
+            ms_c = time_calls(sstep, sargs, n_steps, warmup=50, desc=f"specialized step, caches evicted [{name}]",
+                              progress=progress, before=evict)
+            per_backend[name]["specialized"]["cold"] = {**_stats(ms_c), "evict_mb": float(evict_mb)}
     first = backends[0]
     if interleave and len(specialized) > 1:
         ms_i = time_interleaved(specialized, n_steps, warmup=20, progress=progress)
@@ -802,6 +827,9 @@ def _table(res: dict) -> str:
             sp_ = b["specialized"]
             L.append(f"| JAX {name}, params baked in (`controller.specialize`) | {sp_['median_ms']:.3f} | "
                      f"{sp_['p99_ms']:.3f} | {sp_['compile_s']:.1f} | – | {sp_['max_command_diff_vs_step']:.2e} vs step |")
+            if "cold" in sp_:
+                L.append(f"| JAX {name}, baked in, caches evicted ({sp_['cold']['evict_mb']:g} MB) before each call | "
+                         f"{sp_['cold']['median_ms']:.3f} | {sp_['cold']['p99_ms']:.3f} | – | – | – |")
     if "interleaved_vs_first" in res:
         L += ["", "| specialised step, timed round-robin | median (ms) | p99 (ms) | min (ms) | median / first's |",
               "|---|---|---|---|---|"]
@@ -858,12 +886,17 @@ def main(
     count_kernels_: Annotated[bool, tyro.conf.arg(name="count-kernels", help="count the XLA CPU kernels (thunks) per step from a profiler trace of 20 steps, and the step's argument / result buffers (counts, not times)")] = True,
     components_batch: Annotated[tuple[int, ...], tyro.conf.arg(help="also time each component as jit(vmap(component)) at these batch sizes (independent steps per call; ms per call): where a GPU spends its time")] = (),
     interleave: Annotated[bool, tyro.conf.arg(help="also time the backends' specialised steps round-robin (--steps rounds; ms per call), so that their ratios are measured side by side under the same load")] = True,
+    evict_cache_mb: Annotated[float, tyro.conf.arg(help="also time each specialised step with the CPU caches evicted before every call by writing this many MB (untimed; 0 = off): the step as a live loop finds it after the plant or the host has run (ms per call)")] = 0.0,
     out: Annotated[Path | None, tyro.conf.arg(help=OUT_HELP)] = None,
     json_out: Annotated[bool, tyro.conf.arg(name="json", help="print the summary as JSON on stdout (no progress bar)")] = False,
 ) -> int:
     """Benchmark the estimation–control step (times in ms, throughput in steps/s, memory in bytes).
     Exit code 1 when the jitted step's commands differ from the numpy + CVXOPT reference's."""
 
+    if not evict_cache_mb >= 0:
+        print(f"cupjax bench: --evict-cache-mb must be ≥ 0 (MB written before each call; 0 = off), got "
+              f"{evict_cache_mb}", file=sys.stderr)
+        return 2
     results = Results.of(out, "bench")
 
     if not skip_reference:  # before any timing: the comparison needs the optional CVXOPT
@@ -886,7 +919,7 @@ def main(
     res = run_bench(inp, n_steps=steps, backends=backend, levers=lever, batches=batch, skip_reference=skip_reference,
                     components=not skip_components, progress=not json_out, ref_steps=ref_steps,
                     batch_backends=batch_backend, kernels=count_kernels_, components_batch=components_batch,
-                    interleave=interleave)
+                    interleave=interleave, evict_mb=evict_cache_mb)
     res["init_height"] = init_height
     res["command"] = "cupjax bench " + " ".join(os.sys.argv[2:]) if len(os.sys.argv) > 1 else "cupjax bench"
     if results is not None:
