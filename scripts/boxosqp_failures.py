@@ -54,9 +54,9 @@ def main(argv=None) -> int:
     run0 = QB.BoxOSQPBackend.run
 
     def run(self, red, init):
-        z, y, status, it = run0(dataclasses.replace(self, polish="never" if a.no_polish else self.polish,
-                                                    fallback="none" if a.no_polish else self.fallback), red, init)
-        status_admm = run0(dataclasses.replace(self, polish="never", fallback="none"), red, init)[2]
+        admm_alone = dataclasses.replace(self, polish="never", fallback="none")
+        z, y, status, it = run0(admm_alone if a.no_polish else self, red, init)
+        status_admm = run0(admm_alone, red, init)[2]
 
         def keep(H, g, G, lr, ur, st, n):
             if int(st) != 1:

@@ -339,30 +339,16 @@ def time_calls(fn, args_list: list, n: int, warmup: int = 20, desc: str | None =
     """Call ``fn(*args_list[i % len])`` n times after ``warmup`` calls; each call blocks until
     ready.  ``before()``, if given, runs (untimed) before every timed call, e.g.
     :func:`evict_caches`.  Returns the per-call wall times (ms)."""
-
-    for i in range(warmup):
-        jax.block_until_ready(fn(*args_list[i % len(args_list)]))
-    out = np.empty(n)
-    it = range(n)
-    if progress:
-
-        it = tqdm(it, desc=desc, unit="call", leave=False, mininterval=0.5)
-    tick = time.perf_counter
-    for i in it:
-        a = args_list[i % len(args_list)]
-        if before is not None:
-            before()
-        t0 = tick()
-        jax.block_until_ready(fn(*a))
-        out[i] = (tick() - t0) * 1e3
-    return out
+    return time_interleaved({desc: (fn, args_list)}, n, warmup=warmup, progress=progress, before=before,
+                            desc=desc, unit="call")[desc]
 
 
-def time_interleaved(calls: dict, n: int, warmup: int = 20, progress: bool = False) -> dict:
+def time_interleaved(calls: dict, n: int, warmup: int = 20, progress: bool = False, before=None,
+                     desc: str | None = "interleaved", unit: str = "round") -> dict:
     """The calls of ``calls = {name: (fn, args_list)}`` timed round-robin: call i of every name
     runs before call i + 1 of any, so a load that drifts during the run (another job on a shared
-    machine) weighs on every name alike and their ratios stay comparable.  Returns the per-call
-    wall times (ms) per name."""
+    machine) weighs on every name alike and their ratios stay comparable.  ``before()``, if
+    given, runs (untimed) before every timed call.  Returns the per-call wall times (ms) per name."""
 
     for fn, args in calls.values():
         for i in range(warmup):
@@ -371,11 +357,13 @@ def time_interleaved(calls: dict, n: int, warmup: int = 20, progress: bool = Fal
     it = range(n)
     if progress:
 
-        it = tqdm(it, desc="interleaved", unit="round", leave=False, mininterval=0.5)
+        it = tqdm(it, desc=desc, unit=unit, leave=False, mininterval=0.5)
     tick = time.perf_counter
     for i in it:
         for name, (fn, args) in calls.items():
             a = args[i % len(args)]
+            if before is not None:
+                before()
             t0 = tick()
             jax.block_until_ready(fn(*a))
             out[name][i] = (tick() - t0) * 1e3

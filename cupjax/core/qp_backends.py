@@ -307,7 +307,6 @@ class _DenseStackedSolve:
         return (params_Q, params_A, sigma), self.stacked(params_Q, params_A, sigma, rho_bar)
 
 
-
 #: jaxopt ``BoxOSQP`` settings both iterations share: infeasibility certificates on, at 1e-6
 _BOXOSQP_OPTIONS = dict(check_primal_dual_infeasability=True, primal_infeasible_tol=1e-6, dual_infeasible_tol=1e-6,
                         jit=True)
@@ -761,6 +760,12 @@ def _scale_duals_in(red: Reduced, y):
     return jnp.where(jnp.isfinite(y), y, 0.0)
 
 
+#: BoxOSQP variants by name: the default; ADMM alone (no polish, no fallback); jaxopt's own
+#: one-step iteration (the fused one's reference)
+_BOXOSQP_NAMES = {"boxosqp": {}, "boxosqp-admm": {"polish": "never", "fallback": "none"},
+                  "boxosqp-jaxopt": {"iteration": "jaxopt"}}
+
+
 def parse_backend(spec: Any = None) -> Any:
     """A QP backend from its name (a backend object is returned as it is).
 
@@ -780,13 +785,8 @@ def parse_backend(spec: Any = None) -> Any:
     try:
         if sep and not arg:
             pass
-        elif name == "boxosqp":
-            return BoxOSQPBackend(tol=float(arg)) if arg else BoxOSQPBackend()
-        elif name == "boxosqp-admm":  # ADMM alone, without the polishing solve
-            kw = {"polish": "never", "fallback": "none"}
-            return BoxOSQPBackend(tol=float(arg), **kw) if arg else BoxOSQPBackend(**kw)
-        elif name == "boxosqp-jaxopt":  # jaxopt's own one-step iteration (the fused one's reference)
-            return BoxOSQPBackend(tol=float(arg), iteration="jaxopt") if arg else BoxOSQPBackend(iteration="jaxopt")
+        elif name in _BOXOSQP_NAMES:
+            return BoxOSQPBackend(**_BOXOSQP_NAMES[name], **({"tol": float(arg)} if arg else {}))
         elif name == "interior" and not arg:
             return InteriorPointBackend()
         elif name == "interior":
