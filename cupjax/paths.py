@@ -4,11 +4,13 @@
   repository's top-level ``data/``; a built wheel carries the same files as package data in
   ``cupjax/_data/`` (``pyproject.toml`` maps ``data/`` onto the package ``cupjax._data``), and
   that copy, when present, is the one used.
-* :func:`shipped_dataset` — the shipped cup dataset (``<data>/cup_dataset``); :func:`shipped`
-  — any other shipped entry by name (e.g. ``"plant_cup"``).
+* :func:`shipped_dataset` — the shipped cup dataset (``<data>/cup_dataset``, collected from the
+  default plant, whose cup is fitted to the paper's real cup); :func:`shipped` — any other
+  shipped entry by name (e.g. ``"plant_cup"``).
 * :func:`repo_root` — the directory holding the ``cupjax`` package (the checkout's root; in an
   installed wheel, ``site-packages``).
-* :func:`shipped_seal_dataset` — the shipped collection with its slips (``<data>/seal_dataset``).
+* :func:`shipped_analytic_dataset`, :func:`shipped_analytic_seal_dataset` — the analytic plant's
+  collections (``<data>/analytic_cup_dataset``; ``<data>/analytic_seal_dataset``, with its slips).
 * :func:`shipped_plant_cup` — the plant's cup law fitted to the paper's real cup (``<data>/plant_cup``).
 * :func:`paper_hardware` — the paper's hardware recordings, *beside* the checkout
   (``../shared/data/paper-hardware``): only ever a default of a command-line option that names
@@ -19,7 +21,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["repo_root", "data_dir", "shipped", "shipped_dataset", "shipped_seal_dataset", "shipped_plant_cup",
+__all__ = ["repo_root", "data_dir", "shipped", "shipped_dataset", "shipped_analytic_dataset", "shipped_analytic_seal_dataset", "shipped_plant_cup",
            "paper_hardware"]
 
 _PACKAGE_DIR = Path(__file__).resolve().parent
@@ -42,22 +44,25 @@ def shipped(name: str) -> Path:
 
 
 def shipped_dataset() -> Path:
-    """The cup dataset shipped with cupjax: ``<data>/cup_dataset`` (an orbax ``CupDataset``
-    checkpoint collected from the simulated plant; see ``data/README.md``)."""
+    """The cup dataset shipped with cupjax: ``<data>/cup_dataset``, an orbax ``CupDataset``
+    checkpoint collected from the default simulated plant (its cup fitted to the paper's real
+    cup), with its slips recorded: the controller's default cup model and seal data
+    (``data/README.md``)."""
     return shipped("cup_dataset")
 
 
-def shipped_fitted_dataset() -> Path:
-    """The shipped collection from the plant whose cup is fitted to the paper's real cup,
-    ``<data>/fitted_cup_dataset`` (it records its slips; data/README.md): the controller's
-    default cup model and seal data when the plant cup is the fitted one."""
-    return shipped("fitted_cup_dataset")
+def shipped_analytic_dataset() -> Path:
+    """The collection from the plant with the analytic cup law (``cupjax.sim.cup_truth``),
+    ``<data>/analytic_cup_dataset`` (no slip record; ``data/README.md``): the controller's cup
+    model when the plant cup is the analytic one."""
+    return shipped("analytic_cup_dataset")
 
 
-def shipped_seal_dataset() -> Path:
-    """The shipped collection that records its slips, ``<data>/seal_dataset``: where the
-    controller identifies its seal while ``data/cup_dataset`` records none (data/README.md)."""
-    return shipped("seal_dataset")
+def shipped_analytic_seal_dataset() -> Path:
+    """A collection of the analytic plant that records its slips, ``<data>/analytic_seal_dataset``:
+    where the controller identifies its seal on that plant, whose ``analytic_cup_dataset``
+    records none (``data/README.md``)."""
+    return shipped("analytic_seal_dataset")
 
 
 def shipped_plant_cup() -> Path:

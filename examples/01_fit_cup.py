@@ -3,8 +3,10 @@
 What: the suction cup is modelled *locally linearly*: for a wrench query W (N, N·m) the
 k nearest samples of a dataset of (deformation X, wrench W) pairs give an SPD stiffness K
 (Chen–McInroy fit) and the deformation X (m, rad) the cup takes under W.  Here the model is
-fitted on 80 % of the shipped dataset (10 000 samples collected on the simulated plant,
-``data/cup_dataset``) and asked for the other 20 %, which it has never seen.
+fitted on 80 % of the analytic plant's shipped collection (10 000 samples collected on the
+simulated plant with the analytic cup law, ``data/analytic_cup_dataset``) and asked for the other
+20 %, which it has never seen.  (The default plant's collection, ``data/cup_dataset``, from the
+cup fitted to the real one, is harder: ``docs/results.md`` §Cup model.)
 
 Why: the state estimator and the controller rest on this model; how well it predicts held-out
 deformations is the first number to know.  Two wrench coordinates are compared: "physical"
@@ -28,7 +30,7 @@ import cupjax
 
 cupjax.configure()  # float64 and the compile cache: before the first computation
 
-ds = cupjax.load_dataset(cupjax.paths.shipped_dataset())  # SI: ds.X (N, 6) m|rad, ds.W (N, 6) N|N·m
+ds = cupjax.load_dataset(cupjax.paths.shipped_analytic_dataset())  # SI: ds.X (N, 6) m|rad, ds.W (N, 6) N|N·m
 rng = np.random.default_rng(0)
 idx = rng.permutation(ds.n)
 n_train = int(0.8 * ds.n)

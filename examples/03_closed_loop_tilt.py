@@ -4,16 +4,17 @@ What: the paper's main experiment on the simulated plant.  The suction cup, pres
 of a wooden cube (76.8 mm, 108 g), tilts it about its bottom edge to the goal angle while the
 block stays on the table: every control period (100 ms) the jitted step estimates the block's
 pose from the cup's deformation and the wrist wrench, then chooses the next hand pose by the
-robust control QP.  The plant (MuJoCo, with a nonlinear ground-truth cup, a breakable seal and
-a noisy wrist sensor) is reached only through the hardware protocols, by the same host loop
+robust control QP.  The plant (MuJoCo, with a ground-truth cup fitted to the paper's real cup, a
+breakable seal and a noisy wrist sensor) is reached only through the hardware protocols, by the same host loop
 that drives the robot (``cupjax.hw.loop.run_loop``, on a simulated clock).
 
 Why: this is ``cupjax tilt`` as a library call, :func:`cupjax.run_tilt`, with a plant error the
 controller is not told (the table 2 mm higher than nominal).  The estimator's geometry is then
 wrong; the online height observer estimates the table height (and the contact offset) from the
-wrenches while the block tilts — the rotation is what makes them observable, so at 30° its
-estimate has moved only part of the way — and the feedback keeps the final angle within 1°
-regardless.
+wrenches while the block tilts, and the feedback keeps the final angle within 1°.  On this
+plant the observer's table estimate is not the table's error: it also absorbs the cup model's
+own error, which on the fitted cup is of the same size (docs/plant.md §3c); on the analytic
+plant (``TiltConfig(plant_cup="analytic", stiffness_from="wrench")``) it moves toward the 2 mm.
 
 What to look at: the final angle (plant truth) beside the estimate, the largest estimation
 error, the seal, the observer's table height, and the PNG — tilt true / estimated / planned per step, the estimation and

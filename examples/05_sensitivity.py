@@ -12,7 +12,10 @@ design use.  ``cupjax sensitivity`` computes the full 3 × 5 Jacobian (final til
 force, peak table force × table offset, pad, mass, stiffness, friction).
 
 What to look at: d(final tilt)/d(table offset) in deg/mm and d(final tilt)/d(stiffness scale)
-in deg per unit scale, jacfwd beside the finite difference; they agree to a few percent.
+in deg per unit scale, jacfwd beside the finite difference; they agree to a few percent.  The
+plant here has the analytic cup law (``plant_cup="analytic"``, its controller learning from that
+plant's collection), on which the 2 ms physics of this example keeps the MJX episode smooth;
+``cupjax sensitivity`` takes ``--plant-cup`` for the default (fitted) plant.
 
 Run: ``python examples/05_sensitivity.py``.
 """
@@ -27,9 +30,10 @@ from cupjax.experiments.sensitivity import outcomes
 
 cupjax.configure()
 
-base = cupjax.main_job_scenario("wood", physics_dt=0.002, sensor_dt=0.002, robot_dt=0.004)
+base = cupjax.main_job_scenario("wood", physics_dt=0.002, sensor_dt=0.002, robot_dt=0.004, plant_cup="analytic")
 plan = cupjax.TiltPlan.make(goal_deg=5.0, rate_deg=1.0)
-params = cupjax.ControllerParams.make(cupjax.make_task(base), default_cup_model(), plan, backend="interior")
+cup = default_cup_model(plant_cup="analytic", stiffness_from="wrench")
+params = cupjax.ControllerParams.make(cupjax.make_task(base), cup, plan, backend="interior")
 # compiled for a short life (cupjax.config.QUICKEST_COMPILE_CPU: XLA's classic CPU emitters, no LLVM
 # optimisation): about a third of XLA's default compile time; the programs run slower, which costs little here
 episode = cupjax.make_episode(base, params=params, settle_steps=2,

@@ -5,7 +5,7 @@ to the paper's 1357 real deformation–wrench pairs (``data/plant_cup``, docs/pl
 its own seal.  Its force curve has the real cup's shape: a stiff zone around its rest
 compression (≈ 9 mm) and a soft plateau beyond ≈ 11 mm.  The controller knows none of it: it
 learns its cup model and its seal from its own self-supervised collection on that plant
-(``data/fitted_cup_dataset``: 10⁴ kept samples and the 4339 attempts whose seal slipped), as
+(``data/cup_dataset``: 10⁴ kept samples and the 4339 attempts whose seal slipped), as
 a controller on hardware would.
 
 Why: across the fitted cup's knee the paper's stiffness (the SPD fit of the query's neighbours

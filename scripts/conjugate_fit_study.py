@@ -14,7 +14,7 @@ beats the global linear fit.  This script measures, on a held-out split:
 
 and the relative asymmetry of the global Jacobian in both coordinates.
 
-    python scripts/conjugate_fit_study.py [--dataset data/cup_dataset] [--k 20] [--test 600]
+    python scripts/conjugate_fit_study.py [--dataset data/analytic_cup_dataset] [--k 20] [--test 600]
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from cupjax.io.datasets import load_dataset
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--dataset", default="data/cup_dataset", help="CupDataset checkpoint (SI)")
+    ap.add_argument("--dataset", default="data/analytic_cup_dataset", help="CupDataset checkpoint (SI)")
     ap.add_argument("--k", type=int, default=20, help="neighbours (count)")
     ap.add_argument("--test", type=int, default=600, help="held-out samples (count)")
     ap.add_argument("--seed", type=int, default=0)

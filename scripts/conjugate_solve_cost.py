@@ -1,6 +1,6 @@
 """Cost of the cup model per query: ``jax.jit(model.local_fit)`` on one wrench at a time.
 
-The shipped ``data/cup_dataset`` (10⁴ samples, k = 20), conjugate coordinates (and physical
+The shipped ``data/analytic_cup_dataset`` (10⁴ samples, k = 20), conjugate coordinates (and physical
 with ``--coords physical``; K from the deformation-space neighbours with ``--stiffness-from
 deformation``, docs/cup_model.md "Where K comes from"); 64 query wrenches drawn from the dataset and perturbed by 5 %
 (seed 5), cycled.  Prints one JSON line: XLA CPU kernels per call (profiler trace,
@@ -30,7 +30,7 @@ import cupjax
 from cupjax.benchmarks.controller import count_kernels
 from cupjax.core.cup import CupDataset, LocalLinearCup
 from cupjax.io.datasets import read_dataset
-from cupjax.paths import shipped_dataset
+from cupjax.paths import shipped_analytic_dataset
 
 
 def main() -> None:
@@ -42,7 +42,7 @@ def main() -> None:
     ap.add_argument("--against", default=None, help="another cup.py to time beside this one")
     a = ap.parse_args()
     cupjax.configure()
-    ds = read_dataset(shipped_dataset())
+    ds = read_dataset(shipped_analytic_dataset())
     classes = {os.path.dirname(os.path.dirname(cupjax.__file__)): (LocalLinearCup, CupDataset)}
     if a.against:
         spec = importlib.util.spec_from_file_location("cup_against", a.against)

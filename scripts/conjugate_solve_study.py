@@ -10,7 +10,7 @@ no root where ``det ∂G/∂u`` changes sign along the path before its end (a fo
 does not settle (residual above 1e-10).  Its inputs (K̂⁻¹, X̄, mean ΓW, limit) are rebuilt
 from the model's public outputs (``LocalFit.K``, ``Xbar``, ``index``).
 
-Queries: the 10⁴ wrenches of ``data/cup_dataset`` and the same wrenches perturbed by 5 %
+Queries: the 10⁴ wrenches of ``data/analytic_cup_dataset`` and the same wrenches perturbed by 5 %
 (Gaussian, seed 0).  For each ``conj_steps`` the table gives the worst |ΔX| (m, rad) from the
 reference and how many queries are further than 1e-6, over the queries both solve; how many
 the model flags ``unsolved`` though the reference has a root; and how many the model solves
@@ -32,7 +32,7 @@ import cupjax
 from cupjax.core.cup import LocalLinearCup
 from cupjax.core.spatial import deformation_conjugate_map
 from cupjax.io.datasets import read_dataset
-from cupjax.paths import shipped_dataset
+from cupjax.paths import shipped_analytic_dataset
 
 
 def reference_solve(Kinvh, Wq, Wfbar, Xbar, sx, limit, stages: int, final: int = 20):
@@ -71,7 +71,7 @@ def main() -> None:
     ap.add_argument("--perturb", type=float, default=0.05)
     a = ap.parse_args()
     cupjax.configure()
-    ds = read_dataset(shipped_dataset())
+    ds = read_dataset(shipped_analytic_dataset())
     model = LocalLinearCup.fit(ds, k=20, coords="conjugate")
     W = np.asarray(ds.W)
     Wp = W * (1.0 + a.perturb * np.random.default_rng(0).standard_normal(W.shape))

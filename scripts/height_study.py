@@ -6,8 +6,8 @@ sensor seeds, with ``init_height="observe"`` (the default) and ``"off"`` (the pa
 method), and prints a markdown table: final angle per seed (truth), max |estimation error|,
 seal loss.  ``--json PATH`` keeps every run.  About 5–10 s per run on one core.
 
-    python scripts/height_study.py --seeds 0 1 2 --json /tmp/height_study.json
-    python scripts/height_study.py --plant-cup fitted --stiffness-from deformation   # the fitted plant
+    python scripts/height_study.py --seeds 0 1 2 --json /tmp/height_study.json       # the default (fitted) plant
+    python scripts/height_study.py --plant-cup analytic --stiffness-from wrench      # the analytic plant
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
     python scripts/identify_seal.py [--data DIR] [--json] [--write]
 
 Identifies the ring and the box (``cupjax.core.seal_id.identify``) from the kept and slipped
-samples of ``--data`` (default: the shipped ``data/seal_dataset``), then — evaluation only,
+samples of ``--data`` (default: the shipped ``data/analytic_seal_dataset``), then — evaluation only,
 the controller never sees it — measures them against the plant's true seal (the one that goes
 with the collection's plant cup law, ``scene.plant_seal``; the law named in its metadata,
 ``meta["scenario"]["cup"]["law"]``, analytic when absent): the true margins of
@@ -11,7 +11,7 @@ the kept and slipped records, whether the identified ring lies inside the true o
 true margin at the 64 corners of the identified box (negative: a corner the true seal does not
 hold).  ``--write`` stores both identifications in the collection's folder
 (``identified_seals.json``, :mod:`cupjax.io.seals`), where the controller's set-up reads them
-instead of identifying again (the shipped ``data/seal_dataset`` carries them).
+instead of identifying again (the shipped ``data/analytic_seal_dataset`` carries them).
 """
 
 from __future__ import annotations
@@ -39,11 +39,11 @@ def main(argv=None) -> int:
     from cupjax.core.seal import margin
     from cupjax.io.datasets import load_dataset
     from cupjax.io.seals import identified
-    from cupjax.paths import shipped_seal_dataset
+    from cupjax.paths import shipped_analytic_seal_dataset
     from cupjax.sim.cup_law import plant_cup_params
     from cupjax.sim.scene import plant_seal
 
-    path = a.data or shipped_seal_dataset()
+    path = a.data or shipped_analytic_seal_dataset()
     try:
         ds = load_dataset(path)
         lk, ls = seal_id.seal_samples(ds)

@@ -2,7 +2,7 @@
 where K comes from (``LocalLinearCup(stiffness_from=...)``; docs/cup_model.md, "Where K comes
 from").
 
-    python scripts/local_stiffness_study.py [--dataset data/fitted_cup_dataset] [--plant-cup fitted]
+    python scripts/local_stiffness_study.py [--dataset data/cup_dataset] [--plant-cup fitted]
         [--k 20] [--queries 300] [--holdout 0.1] [--seed 0]
 
 The plant's law is the reference (evaluation only: the controller never sees it).
@@ -48,10 +48,10 @@ def main(argv=None) -> int:
 
     from cupjax.core.cup import STIFFNESS_FROM, LocalLinearCup
     from cupjax.io.datasets import read_dataset
-    from cupjax.paths import shipped_dataset, shipped_fitted_dataset
+    from cupjax.paths import shipped_analytic_dataset, shipped_dataset
     from cupjax.sim.cup_law import plant_cup_params, rest_deformation, tip_wrench
 
-    path = a.dataset or (shipped_fitted_dataset() if a.plant_cup == "fitted" else shipped_dataset())
+    path = a.dataset or (shipped_dataset() if a.plant_cup == "fitted" else shipped_analytic_dataset())
     if not path.is_dir():
         print(f"--dataset: {path} is not a directory (a CupDataset checkpoint)", file=sys.stderr)
         return 2

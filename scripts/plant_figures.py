@@ -2,7 +2,10 @@
 
     python scripts/plant_figures.py [--json]
 
-1. the ground-truth cup law against the paper's real cup data (``cup_calibration.json``,
+Both on the analytic cup law (``cup_truth``; the fitted law's own figures: ``cupjax plant-cup
+eval`` and docs/plant.md §3b).
+
+1. the analytic ground-truth cup law against the paper's real cup data (``cup_calibration.json``,
    read through ``read_paper_json`` in the project's convention): the true law
    is evaluated at the real deformations and compared with the real wrenches
    → ``docs/figures/plant_cup_vs_real.png``;
@@ -49,7 +52,7 @@ def cup_vs_real(out: dict) -> None:
         return
     ds = read_paper_json(PAPER)
     X, W = np.asarray(ds.X), np.asarray(ds.W)
-    P = Scenario.wood().true_cup()
+    P = Scenario.wood(cup=ct.CupTruthParams()).true_cup()
     Wt = np.asarray(jax.jit(jax.vmap(lambda x: ct.tip_wrench(P, x)))(jnp.asarray(X)))
     phi = np.degrees(np.linalg.norm(X[:, 3:5], axis=1))
     tq, tqt = np.linalg.norm(W[:, 3:5], axis=1), np.linalg.norm(Wt[:, 3:5], axis=1)
@@ -86,7 +89,7 @@ def cup_vs_real(out: dict) -> None:
 
 
 def engines(out: dict) -> None:
-    sc = Scenario.wood()
+    sc = Scenario.wood(cup=ct.CupTruthParams())
     Pc, Qc = pivot_tilt_commands(sc, np.radians(60), 60)
     t0 = time.perf_counter()
     plant = MujocoPlant(sc)

@@ -6,8 +6,8 @@ all defaults.  Prints one JSON line per run and the success fraction (|final −
 no seal loss).  About 5–10 s per run on one core — the MJX sweep (`cupjax sweep`) is the
 batched version of the same experiment.
 
-    python scripts/random_tilts.py --n 40 --seed 0
-    python scripts/random_tilts.py --n 40 --seed 0 --plant-cup fitted --stiffness-from deformation
+    python scripts/random_tilts.py --n 40 --seed 0                                         # the default (fitted) plant
+    python scripts/random_tilts.py --n 40 --seed 0 --plant-cup analytic --stiffness-from wrench   # the analytic plant
 """
 
 from __future__ import annotations

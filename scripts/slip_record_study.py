@@ -1,7 +1,7 @@
 """Where a collection's slip records sit against the plant's true seal, and why (docs/seal.md,
 "How conservative the identified seal is").
 
-    python scripts/slip_record_study.py [--dataset data/fitted_cup_dataset] [--plant-cup fitted]
+    python scripts/slip_record_study.py [--dataset data/cup_dataset] [--plant-cup fitted]
         [--bend-deg 25] [--rate 2.0]
 
 1. **Records.** The plant's true seal margin (N, :func:`cupjax.core.seal.margin` of the plant's own
@@ -28,7 +28,7 @@ import cupjax
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--dataset", type=Path, default=None,
-                    help="collection with its slip record (default: the shipped data/fitted_cup_dataset)")
+                    help="collection with its slip record (default: the shipped data/cup_dataset)")
     ap.add_argument("--plant-cup", choices=("analytic", "fitted"), default="fitted",
                     help="the plant cup law the collection came from (its true seal is the reference)")
     ap.add_argument("--bend-deg", type=float, default=25.0, help="bend of the ripple run (deg)")
@@ -45,13 +45,13 @@ def main(argv=None) -> int:
     from cupjax.core import seal as S
     from cupjax.core import seal_id, spatial
     from cupjax.io.datasets import read_dataset
-    from cupjax.paths import shipped_fitted_dataset
+    from cupjax.paths import shipped_dataset
     from cupjax.sim.collect import CollectConfig
     from cupjax.sim.cup_law import plant_cup_params
     from cupjax.sim.plant import MujocoPlant
     from cupjax.sim.scene import Scenario, plant_seal
 
-    path = a.dataset or shipped_fitted_dataset()
+    path = a.dataset or shipped_dataset()
     if not path.is_dir():
         print(f"--dataset: {path} is not a directory (a CupDataset checkpoint)", file=sys.stderr)
         return 2

@@ -13,7 +13,9 @@ from cupjax.sim.scene import pivot_tilt_commands
 from cupjax.sim.sensor import NOISE_STD
 
 # the main job's plant (sticky contact, 10 Hz F/T filter), short: 2 ms physics, 20 ms control
-SC = R.main_job_scenario(physics_dt=0.002, control_dt=0.02, sensor_dt=0.002, robot_dt=0.002)
+# the analytic cup law: at 2 ms physics its MJX and C engines agree to rounding, the fitted law's
+# drift apart by 3e-4 rad over a tilt (tests/test_rollout.py::test_fitted_episode_plant_equals_the_c_engine)
+SC = R.main_job_scenario(physics_dt=0.002, control_dt=0.02, sensor_dt=0.002, robot_dt=0.002, plant_cup="analytic")
 SETTLE = 0.05  # s
 
 

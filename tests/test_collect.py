@@ -11,7 +11,8 @@ import pytest
 from cupjax.core.cup import CupDataset
 from cupjax.core.seal import RingSeal
 from cupjax.io.datasets import load_dataset, save_dataset
-from cupjax.paths import shipped_dataset
+from cupjax.paths import shipped_analytic_dataset, shipped_dataset
+from cupjax.sim import cup_law as cl
 from cupjax.sim import cup_truth as ct
 from cupjax.sim.collect import (
     SLIP_THRESHOLDS,
@@ -33,7 +34,7 @@ def test_collected_pairs_match_the_true_cup_within_sensor_noise():
     # evaluation: the stored (commanded X, sensed W in C) agree with the plant's true law,
     # up to averaged sensor noise (20 samples) and hand-tracking residue
     P = cfg.scenario.true_cup()
-    W_true = np.asarray(jax.vmap(lambda x: ct.tip_wrench(P, x))(jnp.asarray(X)))
+    W_true = np.asarray(jax.vmap(lambda x: cl.tip_wrench(P, x))(jnp.asarray(X)))
     err = np.abs(np.asarray(ds.W) - W_true)
     L = cfg.scenario.gripper_length
     tol = np.concatenate([4 * NOISE_STD[:3], 4 * (NOISE_STD[3:] + L * NOISE_STD[[1, 0, 2]])]) / np.sqrt(20) + 5e-3
@@ -43,7 +44,8 @@ def test_collected_pairs_match_the_true_cup_within_sensor_noise():
 
 @pytest.mark.slow
 def test_slips_are_detected_and_discarded():
-    weak = Scenario.wood(seal=RingSeal(mu=0.4, vacuum_force=12.0, radius=0.01245, kappa=2.5, length_scale=0.01245))
+    weak = Scenario.wood(cup=ct.CupTruthParams(),  # the analytic law under a seal weaker than its own
+                         seal=RingSeal(mu=0.4, vacuum_force=12.0, radius=0.01245, kappa=2.5, length_scale=0.01245))
     cfg = CollectConfig(samples=4, seed=1, scenario=weak)
     ds, rep = collect_dataset(cfg, progress=False)
     assert rep["slipped"] > 0  # the weak seal lets go often …
@@ -62,7 +64,8 @@ def test_slipped_attempts_are_recorded_just_inside_the_true_seal(tmp_path):
     from cupjax.core.seal import margin
     from cupjax.core.seal_id import contact_wrenches
 
-    weak = Scenario.wood(seal=RingSeal(mu=0.4, vacuum_force=12.0, radius=0.01245, kappa=2.5, length_scale=0.01245))
+    weak = Scenario.wood(cup=ct.CupTruthParams(),  # the analytic law under a seal weaker than its own
+                         seal=RingSeal(mu=0.4, vacuum_force=12.0, radius=0.01245, kappa=2.5, length_scale=0.01245))
     ds, rep = collect_dataset(CollectConfig(samples=3, seed=1, scenario=weak), progress=False)
     assert rep["slipped"] > 0 and ds.slipped_X.shape == ds.slipped_W.shape == (rep["slipped"], 6)
     assert rep["slipped_seen_by_vacuum"] == rep["slipped"]
@@ -165,8 +168,9 @@ def test_parallel_collection_is_the_serial_runs_concatenated():
     np.testing.assert_array_equal(np.asarray(ds.W)[:2], np.asarray(first.W))
 
 
-def test_shipped_dataset():
-    path = shipped_dataset()
+@pytest.mark.parametrize("which", ["default", "analytic"])
+def test_shipped_dataset(which):
+    path = shipped_dataset() if which == "default" else shipped_analytic_dataset()
     if not path.exists():
         pytest.skip(f"{path} not collected yet")
     ds = load_dataset(path)
@@ -176,8 +180,6 @@ def test_shipped_dataset():
     meta = ds.meta
     assert meta["report"]["accepted"] == ds.n and "scenario" in meta
     # evaluation against the plant's truth: the dataset really comes from the cup law it names
-    from cupjax.sim import cup_law as cl
-
     P = Scenario.wood(cup=cl.plant_cup_params(meta["scenario"]["cup"].get("law", "analytic"))).true_cup()
     idx = np.arange(0, ds.n, max(1, ds.n // 200))
     W_true = np.asarray(jax.vmap(lambda x: cl.tip_wrench(P, x))(jnp.asarray(X[idx])))
@@ -211,7 +213,6 @@ def test_cli_collect_on_the_fitted_plant(tmp_path, capsys):
     truth, evaluated apart by ``cup_law.tip_wrench``) within the sensor noise, the checkpoint
     names the law and the real-cup seal; a bad law name exits 2."""
     from cupjax.cli import main
-    from cupjax.sim import cup_law as cl
     from cupjax.sim.scene import PAPER_CUP_SEAL
 
     out = tmp_path / "fitted_ds"

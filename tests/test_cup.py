@@ -377,17 +377,17 @@ def test_stiffness_from_deformation_recovers_linear_data_and_keeps_the_predictio
 
 
 def test_stiffness_from_deformation_is_the_tangent_of_a_bent_force_curve():
-    """On the fitted plant's own collection (data/fitted_cup_dataset) against the plant law's
+    """On the fitted plant's own collection (data/cup_dataset) against the plant law's
     exact tangent ∂W/∂X (an independent reference): along the pure-compression line through the
     knee (1–5 mm past the rest, 3–7.6 N) the wrench-space fit's axial stiffness is 0.5–0.7 of
     the tangent, so a force step planned with it moves the cup 1.4–1.9 times as far as planned
     (the loop gain K_true/K_model); the deformation-space fit keeps that gain below 1.3."""
     from cupjax.io.datasets import read_dataset
-    from cupjax.paths import shipped_fitted_dataset
+    from cupjax.paths import shipped_dataset
     from cupjax.sim.cup_law import plant_cup_params, rest_deformation, tip_wrench
 
     P = plant_cup_params("fitted")
-    ds = read_dataset(shipped_fitted_dataset())
+    ds = read_dataset(shipped_dataset())
     X0 = np.asarray(rest_deformation(P))
     Xq = X0 + np.outer(-np.arange(1.0, 5.5, 1.0) * 1e-3, np.eye(6)[2])
     Wq = jax.vmap(lambda x: tip_wrench(P, x))(jnp.asarray(Xq))

@@ -14,7 +14,7 @@ from cupjax.core.cup_accuracy import force_error_prior, heldout_errors, model_er
 from cupjax.core.plan import TiltPlan
 from cupjax.core.task import box_task
 from cupjax.io.datasets import read_dataset
-from cupjax.paths import shipped_dataset, shipped_fitted_dataset
+from cupjax.paths import shipped_analytic_dataset, shipped_dataset
 
 TASK = box_task(0.108, (0.0384,) * 3, (0.02304, 0.0, 0.0384))
 
@@ -58,7 +58,7 @@ def test_bad_input_is_refused():
     assert force_error_prior(S.LinearCup.default()).shape == (0,)  # a model without data: none
 
 
-@pytest.mark.parametrize("path", [shipped_dataset(), shipped_fitted_dataset()], ids=["analytic", "fitted"])
+@pytest.mark.parametrize("path", [shipped_analytic_dataset(), shipped_dataset()], ids=["analytic", "fitted"])
 def test_the_observers_noise_model_is_calibrated_held_out(path):
     """The per-step position uncertainty K⁻¹ diag(σ_w) (σ_w the held-out force error) predicts the
     size of the held-out deformation errors query by query: their RMS in units of the predicted

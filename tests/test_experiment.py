@@ -54,25 +54,26 @@ def test_bad_block_is_refused():
 
 
 def test_metal_preload_target_is_a_recorded_sample_that_tips_the_block():
-    """The metal block's preload target (controller.preload_target) is a sample of the shipped
-    dataset whose wrench tips the block about its pivot inside the controller's seal; the
-    paper's box admits no such sample (see docs/results.md, experiment 2)."""
+    """On the analytic plant the metal block's preload target (controller.preload_target) is a
+    sample of that plant's shipped collection whose wrench tips the block about its pivot inside
+    the controller's seal; the paper's box admits no such sample (see docs/results.md,
+    experiment 2).  The fitted plant's collection holds no such sample (docs/plant.md §3c)."""
 
     from cupjax.core import controller as C
     from cupjax.core import seal as SE
     from cupjax.core import system as S
     from cupjax.core.control import ControlWeights
-    from cupjax.experiments.config import controller_seal, load_cup_model
+    from cupjax.experiments.config import controller_dataset, controller_seal, load_cup_model
 
-    cfg = TiltConfig(block="metal")
+    cfg = TiltConfig(block="metal", plant_cup="analytic")
     assert controller_seal(cfg) == "ring" and controller_seal(TiltConfig()) == "box"
     assert controller_seal(TiltConfig(seal="paper")) == "paper"
     with pytest.raises(ValueError, match="seal"):
         controller_seal(TiltConfig(seal="square"))
     sc = make_scenario(cfg)
-    task = make_task(sc, "ring")
+    task = make_task(sc, "ring", dataset=controller_dataset(cfg))
     assert isinstance(task.seal, SE.RingSeal)
-    cup = load_cup_model()
+    cup = load_cup_model(controller_dataset(cfg))
     lam, X = C.preload_target(task, cup, ControlWeights())
     i = int(np.argmin(np.linalg.norm(np.asarray(cup.X) - np.asarray(X), axis=1)))
     np.testing.assert_array_equal(np.asarray(cup.X)[i], np.asarray(X))  # a recorded deformation
@@ -93,11 +94,11 @@ def test_metal_preload_target_is_a_recorded_sample_that_tips_the_block():
 
 @pytest.mark.slow
 def test_metal_block_tips_inside_the_seal_and_reaches_a_short_goal():
-    """The heavy block (0.978 kg) needs the cup near its limits: a preload of several steps,
-    then a tip-off.  With the default (conjugate) cup fit it reaches an 8° goal sealed
-    (measured at 0eeb74f: 7.99° true, 1.17° max estimation error); with the physical fit the
-    same run lost the seal at step 11 (docs/results.md, experiment 2)."""
-    r = run_tilt(TiltConfig(block="metal", goal_deg=8.0, settle_steps=12))
+    """On the analytic plant the heavy block (0.978 kg) needs the cup near its limits: a preload
+    of several steps, then a tip-off.  With the default (conjugate) cup fit it reaches an 8°
+    goal sealed; with the physical fit the same run lost the seal at step 11 (docs/results.md,
+    experiment 2).  On the fitted plant it is not tilted (docs/plant.md §3c)."""
+    r = run_tilt(TiltConfig(block="metal", goal_deg=8.0, settle_steps=12, plant_cup="analytic", stiffness_from="wrench"))
     assert r.config.cup_coords == "conjugate"
     s = r.summary()
     assert not s["seal_lost"] and bool(r.sealed.all()) and s["final_mode"] == "RUNNING"
@@ -136,11 +137,14 @@ def test_the_seal_margin_follows_the_identified_seals_spread():
 def test_the_controllers_collection_follows_the_plant_cup():
     """Without --dataset the controller learns from the collection of the plant's own cup law."""
     from cupjax.experiments.config import controller_dataset
-    from cupjax.paths import shipped_fitted_dataset
+    from cupjax.paths import shipped_analytic_dataset, shipped_dataset
+    from cupjax.sim.cup_law import DEFAULT_PLANT_CUP
 
-    assert controller_dataset(TiltConfig(plant_cup="fitted")) == shipped_fitted_dataset()
-    assert (shipped_fitted_dataset() / "cupjax.json").is_file()
-    assert controller_dataset(TiltConfig(plant_cup="analytic")) is None  # the shipped data/cup_dataset
+    assert DEFAULT_PLANT_CUP == "fitted" and controller_dataset(TiltConfig()) == shipped_dataset()
+    assert controller_dataset(TiltConfig(plant_cup="fitted")) == shipped_dataset()
+    assert controller_dataset(TiltConfig(plant_cup="analytic")) == shipped_analytic_dataset()
+    for path in (shipped_dataset(), shipped_analytic_dataset()):
+        assert (path / "cupjax.json").is_file()
     assert str(controller_dataset(TiltConfig(plant_cup="fitted", dataset="x/y"))) == "x/y"
 
 
@@ -150,9 +154,10 @@ def test_stiffness_from_reaches_the_controllers_cup_model():
     from cupjax.cli._scenario import ScenarioArgs
     from cupjax.experiments.config import load_cup_model
 
-    cfg = ScenarioArgs(stiffness_from="deformation").config()
-    assert cfg.stiffness_from == "deformation" and TiltConfig().stiffness_from == "wrench"
-    assert load_cup_model(None, 20, coords="physical", stiffness_from=cfg.stiffness_from).stiffness_from == "deformation"
+    assert TiltConfig().stiffness_from == ScenarioArgs().config().stiffness_from == "deformation"
+    cfg = ScenarioArgs(stiffness_from="wrench").config()
+    assert cfg.stiffness_from == "wrench"
+    assert load_cup_model(None, 20, coords="physical", stiffness_from=cfg.stiffness_from).stiffness_from == "wrench"
 
 
 @pytest.mark.slow

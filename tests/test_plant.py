@@ -204,7 +204,7 @@ def test_mjx_forward_derivative_matches_finite_differences(tilt_runs):
 
 # ----------------------------------------------------------------------------- seal
 def test_seal_breaks_when_pulled_beyond_ring_limits():
-    sc = Scenario.wood()
+    sc = Scenario.wood(cup=P)  # the analytic law and its seal (V = 12 N)
     plant = MujocoPlant(sc, fixture=True, settle=0.05)
     assert plant.truth().sealed and plant.vacuum.read().sealed
     s0 = plant.robot.read()
@@ -322,7 +322,7 @@ def test_bad_scenario_rejected_naming_the_parameter(kw, name):
 
 
 def test_presets_and_derived_geometry():
-    sc = Scenario.metal(table_offset=0.001, pad_thickness=0.008)
+    sc = Scenario.metal(table_offset=0.001, pad_thickness=0.008, cup=P)
     assert sc.true_mass == pytest.approx(0.978)
     R, p = sc.true_contact_in_object()
     assert p[2] == pytest.approx(0.025 + 0.008)  # C' on the pad

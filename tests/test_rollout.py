@@ -32,7 +32,10 @@ from cupjax.io.datasets import load_dataset, save_dataset
 # short, fast episodes on the main job's plant (sticky contact): 2 ms physics, 20 ms control
 # period, a 4° plan; the F/T low-pass scaled with the period (50 Hz: τ = 3.2 ms of 20 ms, as
 # the main job's 10 Hz is 16 ms of 100 ms — at 10 Hz this loop lags and the tilt falls back)
-SC = R.main_job_scenario(physics_dt=0.002, control_dt=0.02, sensor_dt=0.002, robot_dt=0.002, ft_lowpass_hz=50.0)
+# the analytic cup law, which the controller's linear cup model below (LinearCup.default) tilts;
+# the fitted law's episodes: test_fitted_episode_plant_equals_the_c_engine and tests/test_sweep.py
+SC = R.main_job_scenario(physics_dt=0.002, control_dt=0.02, sensor_dt=0.002, robot_dt=0.002, ft_lowpass_hz=50.0,
+                         plant_cup="analytic")
 
 
 def _same(a, b, name):

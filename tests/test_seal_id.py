@@ -126,12 +126,13 @@ def test_real_samples_against_the_seals(hardware_dir):
     """Every kept real calibration sample lies inside the chosen plant seal for the real-cup law
     (scene.PAPER_CUP_SEAL); the current analytic plant seal (V = 12 N) misses those that pull
     more than 12 N."""
-    from cupjax.sim.scene import PAPER_CUP_SEAL, Scenario
+    from cupjax.sim.scene import ANALYTIC_CUP_SEAL, PAPER_CUP_SEAL, Scenario
 
     ds = read_paper_json(hardware_dir / "calibration" / "cup_calibration.json")
     lam = S.contact_wrenches(ds.X, ds.W)
     assert float(np.min(np.asarray(margin(PAPER_CUP_SEAL, jnp.asarray(lam))))) > 0
-    m = np.asarray(margin(Scenario().seal, jnp.asarray(lam)))
+    assert Scenario().seal == PAPER_CUP_SEAL  # the default plant's cup is the fitted one
+    m = np.asarray(margin(ANALYTIC_CUP_SEAL, jnp.asarray(lam)))
     assert np.sum(m < 0) >= np.sum(-lam[:, 2] > 12.0) > 0
     _, info = S.tightest_ring(lam, vacuum_force=12.0)
     assert info["cannot_contain"] == int(np.sum(-lam[:, 2] >= 12.0))
@@ -149,7 +150,7 @@ def test_real_metal_block_runs_lie_inside_the_seals(hardware_dir):
     from cupjax.core.task import load_task_file
     from cupjax.experiments.config import identified_seal
     from cupjax.experiments.replay import cup_wrench, load_bag_run
-    from cupjax.paths import shipped_dataset, shipped_fitted_dataset
+    from cupjax.paths import shipped_analytic_dataset, shipped_dataset
     from cupjax.sim.scene import ANALYTIC_CUP_SEAL, PAPER_CUP_SEAL
 
     tf = load_task_file(hardware_dir / "tasks" / "task_heavy.json")
@@ -161,7 +162,7 @@ def test_real_metal_block_runs_lie_inside_the_seals(hardware_dir):
     lam = jnp.asarray(np.concatenate(lam))
     assert lam.shape == (660, 6) and float(jnp.max(lam[:, 0])) > 3.0  # the runs shear the lip by > 3 N
     seals = {"plant, fitted law": PAPER_CUP_SEAL, "plant, analytic law": ANALYTIC_CUP_SEAL}
-    for name, ds in (("fitted", shipped_fitted_dataset()), ("analytic", shipped_dataset())):
+    for name, ds in (("fitted", shipped_dataset()), ("analytic", shipped_analytic_dataset())):
         for model in ("box", "ring"):
             seals[f"controller, {name} collection, {model}"] = identified_seal(model, dataset=ds).seal
     low = {k: float(jnp.min(margin(s, lam))) for k, s in seals.items()}

@@ -8,7 +8,7 @@ from cupjax.core.cup import CupDataset
 from cupjax.core.seal import BoxSeal, RingSeal
 from cupjax.io import seals
 from cupjax.io.datasets import load_dataset
-from cupjax.paths import shipped_fitted_dataset, shipped_seal_dataset
+from cupjax.paths import shipped_analytic_seal_dataset, shipped_dataset
 
 
 def _dataset(shift=0.0):
@@ -49,11 +49,11 @@ def test_unreadable_store_is_ignored(tmp_path):
 
 @pytest.mark.parametrize("which", ["seal", "fitted"])
 @pytest.mark.parametrize("model", ["ring", "box"])
-def test_shipped_seal_dataset_carries_current_identifications(model, which):
-    """The shipped collections the controller identifies its seal from (``data/seal_dataset`` for
-    the analytic plant, ``data/fitted_cup_dataset`` for the fitted one) store identifications
+def test_shipped_analytic_seal_dataset_carries_current_identifications(model, which):
+    """The shipped collections the controller identifies its seal from (``data/analytic_seal_dataset`` for
+    the analytic plant, ``data/cup_dataset`` for the fitted one) store identifications
     that match their arrays and today's procedure (else `python scripts/identify_seal.py --data
     DIR --write` must be re-run)."""
-    path = shipped_seal_dataset() if which == "seal" else shipped_fitted_dataset()
+    path = shipped_analytic_seal_dataset() if which == "seal" else shipped_dataset()
     ds = load_dataset(path)
     assert seals.load_identified(path, seals.identification_key(ds, model)) is not None

@@ -82,7 +82,6 @@ def test_sweep_verb_plant_cup(plant_cup, monkeypatch, capsys):
     from cupjax.cli import sweep as CS
     from cupjax.experiments.config import TiltConfig, controller_dataset
     from cupjax.io.datasets import read_dataset
-    from cupjax.paths import shipped_dataset
     from cupjax.sim.cup_law import DEFAULT_PLANT_CUP, plant_cup_name
     from cupjax.sim.scene import plant_seal
 
@@ -106,7 +105,7 @@ def test_sweep_verb_plant_cup(plant_cup, monkeypatch, capsys):
         assert ep.base.seal is plant_seal(ep.base.cup)
         np.testing.assert_array_equal(np.asarray(ep.arrays.kernel.seal.mu), plant_seal(ep.base.cup).mu)
         assert ep.pad == (pad != "0")
-    data = controller_dataset(TiltConfig(plant_cup=law)) or shipped_dataset()
+    data = controller_dataset(TiltConfig(plant_cup=law))
     np.testing.assert_array_equal(np.asarray(params.cup.X), np.asarray(read_dataset(data).X))
     # a law that is not one: one line naming the option and the value, exit 2
     assert cli.main(["sweep", "--plant-cup", "glued"]) == 2

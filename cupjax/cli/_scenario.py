@@ -33,12 +33,12 @@ class ScenarioArgs:
     plant_cup: O.PlantCup = None
     dataset: O.PlantDataset = None
     k: O.K = 20
-    stiffness_from: O.StiffnessFrom = "wrench"
+    stiffness_from: O.StiffnessFrom = TiltConfig().stiffness_from
     ft_lowpass_hz: O.FtLowpassHz = 10.0
     init_height: O.InitHeight = "observe"
     height_prior_mm: O.HeightPriorMm = (2.0, 4.0, 0.5, 0.5)
     seal: Annotated[Literal["auto", "box", "ring", "paper"], tyro.conf.arg(help="controller's seal limits, identified from the kept and slipped samples of --seal-data (docs/seal.md): box = per-axis bounds (N, N·m), ring = Dex-Net ring μ, V (N), κ (N) at the catalogue lip radius; paper = the paper's published box; auto = box for wood, ring for metal")] = "auto"
-    seal_data: Annotated[Path | None, tyro.conf.arg(help="collection (CupDataset checkpoint with its slips) the seal is identified from; default: --dataset if it records its slips, else the shipped data/seal_dataset")] = None
+    seal_data: Annotated[Path | None, tyro.conf.arg(help="collection (CupDataset checkpoint with its slips) the seal is identified from; default: --dataset if it records its slips, else the shipped data/analytic_seal_dataset")] = None
 
     def validate(self) -> None:
         """Physical ranges of the options (``OptionError``: one line, option, value, unit):

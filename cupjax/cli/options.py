@@ -138,7 +138,7 @@ CupCoords = Annotated[Literal["conjugate", "physical"], arg("cup-coords")]
 Dataset = Annotated[Path | None, arg("dataset", "default: the shipped data/cup_dataset")]
 #: a simulated experiment's --dataset: its default follows the plant's cup law
 PlantDataset = Annotated[Path | None, arg("dataset", "default: the shipped collection of the plant's cup law, "
-                                                     "data/cup_dataset (analytic) or data/fitted_cup_dataset (fitted)")]
+                                                     "data/analytic_cup_dataset (analytic) or data/cup_dataset (fitted)")]
 K = Annotated[int, arg("k")]
 StiffnessFrom = Annotated[Literal["wrench", "deformation"], arg("stiffness-from")]
 FtLowpassHz = Annotated[float, arg("ft-lowpass-hz")]

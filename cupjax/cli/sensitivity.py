@@ -35,7 +35,7 @@ def main(
     rate_deg: O.RateDeg = 1.0,
     settle_steps: O.SettleSteps = 3,
     plant_contact: O.PlantContact = "sticky",
-    plant_cup: Annotated[Literal["analytic", "fitted"] | None, O.arg("plant-cup", "the controller learns from that law's shipped collection, data/cup_dataset (analytic) or data/fitted_cup_dataset (fitted), as cupjax tilt")] = None,
+    plant_cup: Annotated[Literal["analytic", "fitted"] | None, O.arg("plant-cup", "the controller learns from that law's shipped collection, data/analytic_cup_dataset (analytic) or data/cup_dataset (fitted), as cupjax tilt")] = None,
     ft_lowpass_hz: O.FtLowpassHz = 10.0,
     cup_coords: O.CupCoords = _MAIN_JOB.cup_coords,
     stiffness_from: O.StiffnessFrom = _MAIN_JOB.stiffness_from,

@@ -47,12 +47,12 @@ def main(
     init_height: O.InitHeight = _MAIN_JOB.init_height,
     height_prior_mm: O.HeightPriorMm = _MAIN_JOB.height_prior_mm,
     dataset: Annotated[Path | None, O.arg("dataset", "default: the shipped collection of the plant's cup law, "
-                                                     "data/cup_dataset (analytic; else a synthetic one from the nominal "
-                                                     "analytic law) or data/fitted_cup_dataset (fitted)")] = None,
+                                                     "data/analytic_cup_dataset (analytic; else a synthetic one from the nominal "
+                                                     "analytic law) or data/cup_dataset (fitted)")] = None,
     cup_coords: O.CupCoords = _MAIN_JOB.cup_coords,
     stiffness_from: O.StiffnessFrom = _MAIN_JOB.stiffness_from,
     plant_contact: O.PlantContact = "sticky",
-    plant_cup: Annotated[Literal["analytic", "fitted"] | None, O.arg("plant-cup", "the controller learns from that law's shipped collection, data/cup_dataset (analytic) or data/fitted_cup_dataset (fitted), as cupjax tilt, unless --dataset")] = None,
+    plant_cup: Annotated[Literal["analytic", "fitted"] | None, O.arg("plant-cup", "the controller learns from that law's shipped collection, data/analytic_cup_dataset (analytic) or data/cup_dataset (fitted), as cupjax tilt, unless --dataset")] = None,
     ft_lowpass_hz: O.FtLowpassHz = 10.0,
     mjx_iterations: Annotated[int | None, tyro.conf.arg(help="MJX Newton iterations cap (count; default: the scene's 50, as the C plant)")] = None,
     mjx_ls_iterations: Annotated[int | None, tyro.conf.arg(help="MJX line-search iterations cap (count; default: the scene's 20; 8 diverges on this contact)")] = None,

@@ -41,16 +41,22 @@ from cupjax.core.task import box_task
 from cupjax.io.checkpoint import is_checkpoint
 from cupjax.io.datasets import load_dataset, read_dataset
 from cupjax.io.seals import identified
-from cupjax.paths import shipped_dataset, shipped_fitted_dataset, shipped_seal_dataset
+from cupjax.paths import shipped_analytic_dataset, shipped_analytic_seal_dataset, shipped_dataset
 from cupjax.sim.scene import Scenario
 from cupjax.types import PolicyOutput
 
 __all__ = ["TiltConfig", "ControllerPolicy", "make_scenario", "make_task", "make_controller", "controller_weights", "controller_dataset",
            "SEAL_MARGIN_SIGMAS", "height_prior_si",
-           "controller_seal", "identified_seal", "load_cup_model", "CUP_COORDS_SIMULATED", "CUP_COORDS_HARDWARE"]
+           "controller_seal", "identified_seal", "load_cup_model", "CUP_COORDS_SIMULATED", "CUP_COORDS_HARDWARE",
+           "STIFFNESS_FROM_SIMULATED"]
 
 CUP_COORDS_SIMULATED = "conjugate"
 CUP_COORDS_HARDWARE = "physical"
+#: where the simulated controller's local stiffness K comes from: the samples nearest to the
+#: predicted deformation.  On the fitted plant cup the wrench-space neighbours' fit is 0.5–0.7 of
+#: the cup's axial tangent at the preload (a loop gain of 1.4–1.9), the deformation-space one
+#: 0.72–1.03 (docs/plant.md §3c, "Where the stiffness comes from"); on the analytic law both agree.
+STIFFNESS_FROM_SIMULATED = "deformation"
 
 
 @dataclass(frozen=True)
@@ -66,8 +72,9 @@ class TiltConfig:
     finger: "cup" or "point". dataset: cup dataset checkpoint (default: the shipped collection
         of the plant's cup law, :func:`controller_dataset`).
     k: neighbours of the local cup model. stiffness_from: where its stiffness K comes from,
-        "wrench" (the paper's: the fit of the wrench-space neighbours) or "deformation" (the
-        fit of the samples nearest to the predicted deformation; ``LocalLinearCup``). settle_steps: extra control steps after the plan.
+        "deformation" (default, :data:`STIFFNESS_FROM_SIMULATED`: the fit of the samples nearest
+        to the predicted deformation; ``LocalLinearCup``) or "wrench" (the paper's: the fit of
+        the wrench-space neighbours). settle_steps: extra control steps after the plan.
     ft_lowpass_hz: the wrist sensor's on-board low-pass filter (Hz; 0 = raw samples).
     cup_coords: wrench coordinates of the cup model's SPD fit: "conjugate" (default: each
         sample's W mapped to the force conjugate to X, whose Jacobian is the symmetric strain-
@@ -83,7 +90,7 @@ class TiltConfig:
         docs/results.md, experiment 2).
     seal_data: the collection (CupDataset checkpoint with a slip record) the seal is identified
         from; default: the cup dataset if it records its slips, else the shipped
-        ``data/seal_dataset`` (a collection of the same plant with its slips).
+        ``data/analytic_seal_dataset`` (a collection of the same plant with its slips).
     init_height: what the controller does with height errors: "observe" (default: the
         online height observer, ``controller.height_update``: table height, contact offset and
         compliance along the face normal, block offset across the pivot edge), "off" (the paper's method),
@@ -114,7 +121,7 @@ class TiltConfig:
     finger: str = "cup"
     dataset: str | None = None
     k: int = 20
-    stiffness_from: str = "wrench"
+    stiffness_from: str = STIFFNESS_FROM_SIMULATED
     settle_steps: int = 10
     ft_lowpass_hz: float = 10.0
     cup_coords: str = CUP_COORDS_SIMULATED
@@ -210,7 +217,7 @@ def identified_seal(model: str, seal_data: str | Path | None = None,
     """The controller's seal of family ``model`` ("box" / "ring") identified by
     :func:`cupjax.core.seal_id.identify` from a collection's kept and slipped samples:
     ``seal_data`` if given, else the cup ``dataset`` (default: the shipped one) if it records its
-    slips, else the shipped ``data/seal_dataset`` (:func:`cupjax.paths.shipped_seal_dataset`).
+    slips, else the shipped ``data/analytic_seal_dataset`` (:func:`cupjax.paths.shipped_analytic_seal_dataset`).
     Read from the collection's stored identifications (:mod:`cupjax.io.seals`, keyed by its
     arrays and the procedure's settings) when present, and cached per (checkpoint, model) in
     this process.  FileNotFoundError naming a missing path."""
@@ -219,7 +226,7 @@ def identified_seal(model: str, seal_data: str | Path | None = None,
     else:
         path = Path(dataset) if dataset else shipped_dataset()
         if not (is_checkpoint(path) and load_dataset(path).slips_recorded):  # a JSON / .bag list records no slips
-            path = shipped_seal_dataset()
+            path = shipped_analytic_seal_dataset()
     if not path.exists():
         raise FileNotFoundError(f"seal dataset {path} not found; collect one with `cupjax collect --out {path}` "
                                 f"or pass --seal-data")
@@ -247,17 +254,17 @@ def height_prior_si(prior_mm) -> tuple[float, ...]:
 SEAL_MARGIN_SIGMAS = 1.0
 
 
-def controller_dataset(cfg: TiltConfig) -> Path | None:
+def controller_dataset(cfg: TiltConfig) -> Path:
     """The collection the controller learns its cup model (and, unless ``seal_data``, its seal)
     from: ``cfg.dataset`` when given; else the one collected from the plant's cup law — the
-    shipped ``data/fitted_cup_dataset`` for the fitted plant cup
-    (:func:`cupjax.paths.shipped_fitted_dataset`), None (the shipped ``data/cup_dataset``) for
-    the analytic one."""
+    shipped ``data/cup_dataset`` for the fitted plant cup (the default;
+    :func:`cupjax.paths.shipped_dataset`), ``data/analytic_cup_dataset`` for the analytic one
+    (:func:`cupjax.paths.shipped_analytic_dataset`)."""
     if cfg.dataset:
         return Path(cfg.dataset)
     from cupjax.sim.cup_law import DEFAULT_PLANT_CUP
 
-    return shipped_fitted_dataset() if (cfg.plant_cup or DEFAULT_PLANT_CUP) == "fitted" else None
+    return shipped_dataset() if (cfg.plant_cup or DEFAULT_PLANT_CUP) == "fitted" else shipped_analytic_dataset()
 
 
 def controller_weights(cfg: TiltConfig) -> ControlWeights:

@@ -71,16 +71,17 @@ from cupjax.core import spatial
 from cupjax.core.cup import CupDataset, LocalLinearCup
 from cupjax.experiments.config import (
     CUP_COORDS_SIMULATED,
+    STIFFNESS_FROM_SIMULATED,
     TiltConfig,
     controller_dataset,
     load_cup_model,
     make_scenario,
 )
-from cupjax.paths import shipped_dataset
 from cupjax.sim import kernel, mjx_plant
 from cupjax.sim import sensor as _sensor
 from cupjax.sim.collect import CollectConfig, sample_deformations
 from cupjax.sim.cup_fitted import PAD_ITERS, FittedCupParams
+from cupjax.sim.cup_law import DEFAULT_PLANT_CUP
 from cupjax.sim.cup_truth import CupTruthParams, tip_wrench
 from cupjax.sim.scene import Scenario
 
@@ -649,10 +650,10 @@ def synthetic_cup_dataset(n: int = 3000, seed: int = 0, noise: bool = True, cup=
 
 
 def default_cup_model(dataset=None, k: int = 20, coords: str | None = None, plant_cup: str | None = None,
-                      stiffness_from: str = "wrench"):
+                      stiffness_from: str = STIFFNESS_FROM_SIMULATED):
     """The controller's cup model: the given dataset, else the shipped collection of the
     plant's cup law ``plant_cup`` (as ``cupjax tilt``, :func:`~cupjax.experiments.config.controller_dataset`:
-    ``data/fitted_cup_dataset`` for "fitted"; ``data/cup_dataset`` for "analytic"), else — analytic
+    ``data/cup_dataset`` for "fitted"; ``data/analytic_cup_dataset`` for "analytic"), else — analytic
     law, nothing shipped — a :class:`LocalLinearCup` on :func:`synthetic_cup_dataset` (3000
     samples).  ``plant_cup`` None: ``cup_law.DEFAULT_PLANT_CUP``.  ``coords``: the SPD fit's
     wrench coordinates ("conjugate" or "physical"; default: the main job's,
@@ -660,7 +661,7 @@ def default_cup_model(dataset=None, k: int = 20, coords: str | None = None, plan
     ``stiffness_from``: where the local stiffness K comes from (``LocalLinearCup.fit``: the
     "wrench"- or "deformation"-space neighbours)."""
     coords = CUP_COORDS_SIMULATED if coords is None else coords
-    dataset = controller_dataset(TiltConfig(dataset=None if dataset is None else str(dataset), plant_cup=plant_cup))
-    if dataset is not None or shipped_dataset().exists():
-        return load_cup_model(dataset, k=int(k), coords=coords, stiffness_from=stiffness_from)
-    return LocalLinearCup.fit(synthetic_cup_dataset(), k=int(k), coords=coords, stiffness_from=stiffness_from)
+    path = controller_dataset(TiltConfig(dataset=None if dataset is None else str(dataset), plant_cup=plant_cup))
+    if dataset is None and not path.exists() and (plant_cup or DEFAULT_PLANT_CUP) == "analytic":
+        return LocalLinearCup.fit(synthetic_cup_dataset(), k=int(k), coords=coords, stiffness_from=stiffness_from)
+    return load_cup_model(path, k=int(k), coords=coords, stiffness_from=stiffness_from)

@@ -58,7 +58,7 @@ CupParams = CupTruthParams | FittedCupParams
 #: the plant cup laws by name
 PLANT_CUPS = ("analytic", "fitted")
 #: the law a :class:`~cupjax.sim.scene.Scenario` gets when none is given
-DEFAULT_PLANT_CUP = "analytic"
+DEFAULT_PLANT_CUP = "fitted"
 
 
 def plant_cup_params(name: str = DEFAULT_PLANT_CUP, path=None) -> CupParams:
