@@ -52,6 +52,29 @@ def test_reference_matches_jax_step(inputs, estimator, backend):
     assert n_run == len(states)  # every step really solved both QPs (no hold fallback compared)
 
 
+@pytest.mark.parametrize("coords", ["physical", "conjugate"])
+@pytest.mark.parametrize("stiffness_from", ["wrench", "deformation"])
+def test_reference_cup_fit_matches_the_local_linear_cup(inputs, coords, stiffness_from):
+    """The reference's kNN + SPD fit (numpy) against ``LocalLinearCup.local_fit`` for both
+    stiffness sources (the wrench-space neighbours' fit; the fit of the samples nearest to X')."""
+    from cupjax.core.cup import CupDataset, LocalLinearCup
+
+    base = B.make_params(inputs, backend="interior")
+    ds = CupDataset(np.asarray(base.cup.X), np.asarray(base.cup.W))
+    cup = LocalLinearCup.fit(ds, k=20, coords=coords, stiffness_from=stiffness_from)
+    rc = R.ReferenceController(C.ControllerParams.make(base.task, cup, base.plan, backend="interior")).cup
+    rng = np.random.default_rng(0)
+    W = np.asarray(cup.W)[::37][:8] * (1 + 0.05 * rng.standard_normal((8, 6)))
+    K, X = jax.jit(cup.local_fit)(W)
+    for i, w in enumerate(W):
+        K_ref, X_ref = rc.fit(w, rc.knn(w))
+        np.testing.assert_allclose(X_ref, np.asarray(X[i]), atol=1e-9)
+        np.testing.assert_allclose(K_ref, np.asarray(K[i]), rtol=1e-7, atol=1e-7 * np.abs(K_ref).max())
+    if stiffness_from == "deformation":  # a different K from the wrench-space one: the test can tell them apart
+        other = LocalLinearCup.fit(ds, k=20, coords=coords, stiffness_from="wrench")
+        assert not np.allclose(np.asarray(other.local_fit(W)[0]), np.asarray(K), rtol=1e-3)
+
+
 def test_closed_form_maps_match_autodiff():
     rng = np.random.default_rng(3)
     task = B._task_from({"task_mass": 0.5, "task_half_sizes": [0.03, 0.04, 0.02],
@@ -180,6 +203,23 @@ def test_evict_caches_writes_its_buffer_and_checks_its_size(capsys):
     assert B.main(evict_cache_mb=-1.0, skip_reference=True) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--evict-cache-mb" in err[0] and "-1.0" in err[0]
+
+
+def test_recorded_stiffness_source_reaches_the_benchs_controller(inputs, tmp_path, capsys):
+    """A recording carries its controller's stiffness source (``record_inputs`` stores the main
+    job's, ``TiltConfig().stiffness_from``); one without it was made with the wrench-space fit.
+    ``--plant-cup`` / ``--stiffness-from`` choose a recording, so they are refused with ``--inputs``."""
+    from cupjax.experiments.config import TiltConfig
+
+    assert "stiffness_from" not in inputs and B.make_params(inputs).cup.stiffness_from == "wrench"
+    for sf in ("wrench", "deformation"):
+        assert B.make_params(dict(inputs, stiffness_from=np.asarray(sf))).cup.stiffness_from == sf
+    assert B.MAIN.stiffness_from == TiltConfig().stiffness_from
+    path = tmp_path / "in.npz"
+    B.save_inputs(inputs, path)
+    assert B.main(inputs=path, plant_cup="analytic", skip_reference=True) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--plant-cup" in err[0] and "--inputs" in err[0]
 
 
 def test_load_inputs_rejects_other_files(tmp_path):

@@ -47,7 +47,14 @@ from cupjax.core.controller import ControllerParams
 from cupjax.core.cup import CupDataset, LocalLinearCup, smallest_k
 from cupjax.core.plan import TiltPlan, tilt_goal
 from cupjax.core.task import box_task
-from cupjax.experiments.config import TiltConfig, controller_seal, height_prior_si, make_scenario, make_task
+from cupjax.experiments.config import (
+    TiltConfig,
+    controller_dataset,
+    controller_seal,
+    height_prior_si,
+    make_scenario,
+    make_task,
+)
 from cupjax.experiments.reference import ReferenceController
 from cupjax.extras import MissingExtra, require
 from cupjax.io.datasets import load_dataset, read_dataset
@@ -95,10 +102,11 @@ def synth_dataset(n: int, jitter: float = 0.02, seed: int = 0, source: Path | No
     return Xs, Ws, meta
 
 
-def choose_dataset(n: int, jitter: float):
-    """``data/cup_dataset`` if it exists with ≥ n samples, else :func:`synth_dataset`."""
+def choose_dataset(n: int, jitter: float, path: Path | None = None):
+    """The collection ``path`` (default ``data/cup_dataset``) if it exists with ≥ n samples,
+    else :func:`synth_dataset`."""
 
-    shipped = shipped_dataset()
+    shipped = shipped_dataset() if path is None else Path(path)
     if shipped.exists():
         try:
             ds = load_dataset(shipped)
@@ -139,16 +147,18 @@ def default_backends() -> tuple[str, ...]:
 
 def make_params(inputs: dict, backend: Any = MAIN.backend, coords: str | None = None):
     """ControllerParams of the main job's configuration (``TiltConfig()``: estimator, cup
-    coordinates, height observer and its prior) from an inputs dict (task numbers, plan,
-    dataset, k), with QP ``backend`` and cup ``coords`` (default: ``inputs["cup_coords"]``, else
-    the main job's).
+    coordinates, stiffness source, height observer and its prior) from an inputs dict (task
+    numbers, plan, dataset, k), with QP ``backend`` and cup ``coords`` (default:
+    ``inputs["cup_coords"]``, else the main job's).  The stiffness source is
+    ``inputs["stiffness_from"]``; a recording without it was made with the wrench-space fit.
 
     The controller's height correction is ``inputs["init_height"]`` (default the main job's,
     ``"observe"``: the height observer only updates the *next* state, and the numpy +
     CVXOPT reference reads the table height and C' it has set from the replayed state, so the
     commands compare like with like in every mode)."""
     coords = str(inputs.get("cup_coords", MAIN.cup_coords)) if coords is None else coords
-    cup = LocalLinearCup.fit(CupDataset(inputs["ds_X"], inputs["ds_W"]), k=int(inputs["k"]), coords=coords)
+    cup = LocalLinearCup.fit(CupDataset(inputs["ds_X"], inputs["ds_W"]), k=int(inputs["k"]), coords=coords,
+                             stiffness_from=str(inputs.get("stiffness_from", "wrench")))
     plan = TiltPlan.make(goal_deg=float(inputs["goal_deg"]), rate_deg=float(inputs["rate_deg"]))
     kw = {"height_prior": height_prior_si(MAIN.height_prior_mm)}
     names = np.asarray(inputs.get("state_names", [])).tolist()
@@ -159,21 +169,26 @@ def make_params(inputs: dict, backend: Any = MAIN.backend, coords: str | None = 
                                  init_height=str(inputs.get("init_height", MAIN.init_height)), **kw)
 
 
-def record_inputs(n_steps: int, n_samples: int, k: int, jitter: float = 0.02, progress: bool = True) -> dict:
+def record_inputs(n_steps: int, n_samples: int, k: int, jitter: float = 0.02, progress: bool = True,
+                  plant_cup: str | None = None, stiffness_from: str | None = None) -> dict:
     """Drive the main job's plant (``TiltConfig()``: the wooden cube) in closed loop with the main
     job's jitted step (its backend, cup coordinates and height observer) for ``n_steps`` cycles;
-    record every (state, observation) pair the step saw.  Deterministic (the plant's sensor
-    noise is seeded).  Needs MuJoCo."""
+    record every (state, observation) pair the step saw.  ``plant_cup`` / ``stiffness_from``
+    (None: the main job's) choose another plant cup law (and the collection the controller
+    learns from, :func:`~cupjax.experiments.config.controller_dataset`) and stiffness source.
+    Deterministic (the plant's sensor noise is seeded).  Needs MuJoCo."""
 
-
-    X, W, meta = choose_dataset(n_samples, jitter)
-    sc = make_scenario(MAIN)
-    task = make_task(sc, controller_seal(MAIN))
+    cfg = dataclasses.replace(MAIN, **{k_: v for k_, v in (("plant_cup", plant_cup), ("stiffness_from", stiffness_from))
+                                       if v is not None})
+    X, W, meta = choose_dataset(n_samples, jitter, controller_dataset(cfg))
+    sc = make_scenario(cfg)
+    task = make_task(sc, controller_seal(cfg), dataset=controller_dataset(cfg))
     inputs = {
         "task_mass": float(task.mass), "task_half_sizes": np.asarray(task.half_sizes),
         "task_cup_position": np.asarray(task.oc_p), "task_gripper_length": float(task.gripper_length),
         "task_mu": float(task.mu), "goal_deg": float(MAIN.goal_deg), "rate_deg": float(MAIN.rate_deg), "k": int(k),
-        "ds_X": X, "ds_W": W, "dataset_meta": json.dumps(meta), "cup_coords": MAIN.cup_coords,
+        "ds_X": X, "ds_W": W, "dataset_meta": json.dumps(meta), "cup_coords": cfg.cup_coords,
+        "stiffness_from": cfg.stiffness_from,
     }
     params = make_params(inputs)
     plant = MujocoPlant(sc)
@@ -868,6 +883,8 @@ def main(
     ref_steps: Annotated[int | None, tyro.conf.arg(help="timed reference steps (default: --steps)")] = None,
     inputs: Annotated[Path | None, tyro.conf.arg(help="replay recorded inputs (npz from --save-inputs); no MuJoCo needed")] = None,
     save_inputs_to: Annotated[Path | None, tyro.conf.arg(name="save-inputs", help="write the recorded inputs (npz) here")] = None,
+    plant_cup: Annotated[Literal["analytic", "fitted"] | None, tyro.conf.arg(help="the plant cup law the inputs are recorded on, and the collection the controller learns from (as cupjax tilt --plant-cup); default the main job's (fitted); not with --inputs")] = None,
+    stiffness_from: Annotated[Literal["wrench", "deformation"] | None, tyro.conf.arg(help="where the recorded controller's local stiffness K comes from (wrench- or deformation-space neighbours; as cupjax tilt); default the main job's; not with --inputs, whose file carries it")] = None,
     pin_core: Annotated[int, tyro.conf.arg(help="pin the process (every thread) to this CPU core (default 0: the targets are for one core, and on these VMs cross-core wake-ups cost more than the second core gives; −1: no pinning)")] = 0,
     cold_compile: Annotated[bool, tyro.conf.arg(help="disable the persistent compilation cache so compile times are cold")] = True,
     init_height: Annotated[Literal["observe", "off", "table", "pad"], tyro.conf.arg(help="how the controller handles table-height and pad errors: observe = estimate the table height, the contact point's offset along the face normal, the block's offset across the pivot edge and the contact's compliance online by recursive least squares (mm, mm, mm, mm/N in the JSON's height_estimate_mm); off = ignore them (the paper's method); table / pad = take the first wrench's height error once as a table height error or as a pad on the top face; default: the main job's (observe); the numpy+CVXOPT reference reads the table height (m) and contact point (m) from the replayed state, so the 1e-6 command check holds in every mode")] = MAIN.init_height,  # type: ignore[assignment]
@@ -885,6 +902,10 @@ def main(
         print(f"cupjax bench: --evict-cache-mb must be ≥ 0 (MB written before each call; 0 = off), got "
               f"{evict_cache_mb}", file=sys.stderr)
         return 2
+    if inputs is not None and (plant_cup is not None or stiffness_from is not None):
+        print("cupjax bench: --plant-cup / --stiffness-from choose the recording; --inputs replays a recorded file, "
+              "which carries its own", file=sys.stderr)
+        return 2
     results = Results.of(out, "bench")
 
     if not skip_reference:  # before any timing: the comparison needs the optional CVXOPT
@@ -900,7 +921,8 @@ def main(
     if inputs is not None:
         inp = load_inputs(inputs)
     else:
-        inp = record_inputs(tilt_steps, n_samples, k, jitter, progress=not json_out)
+        inp = record_inputs(tilt_steps, n_samples, k, jitter, progress=not json_out, plant_cup=plant_cup,
+                            stiffness_from=stiffness_from)
     inp["init_height"] = init_height
     if save_inputs_to is not None:
         save_inputs(inp, save_inputs_to)

@@ -417,6 +417,7 @@ class _Cup:
         self.excite_tol, self.eig_floor = float(cup.excite_tol), float(cup.eig_floor)
         self.guard, self.clip = float(cup.guard), float(cup.clip)
         self.conjugate = str(cup.coords) == "conjugate"
+        self.deformation = str(cup.stiffness_from) == "deformation"
         # coords="conjugate": the fit's wrenches are each sample's conjugate force Γ(X)W (recomputed here)
         self.Wfit = (np.einsum("nij,nj->ni", np.stack([_conjugate_force_map(x) for x in self.X]), self.W)
                      if self.conjugate else self.W)
@@ -426,7 +427,8 @@ class _Cup:
         d2 = np.einsum("ij,ij->i", d, d)
         return np.argpartition(d2, self.k - 1)[: self.k]
 
-    def fit(self, W, idx):
+    def spd(self, idx):
+        """The SPD fit of the samples ``idx`` (scaled): ``(K̂, K̂⁻¹, X̃, X̄, mean fitted wrench)``."""
         Xk, Wk = self.X[idx], self.Wfit[idx]
         Xbar, Wbar = Xk.mean(0), Wk.mean(0)
         sx = self.sx
@@ -452,6 +454,13 @@ class _Cup:
         Kh = UP @ ((A * sQ[None, :]) @ A.T) @ UP.T
         Kinvh = UP @ ((B / sQ[None, :]) @ B.T) @ UP.T
         Kh, Kinvh = 0.5 * (Kh + Kh.T), 0.5 * (Kinvh + Kinvh.T)
+        return Kh, Kinvh, Xt, Xbar, Wbar
+
+    def fit(self, W, idx):
+        """``(K, X')`` at the wrench ``W`` from its neighbours ``idx``; with ``stiffness_from =
+        "deformation"`` K is the fit of the k samples nearest to X' in X (scaled by 1/x_scale)."""
+        Kh, Kinvh, Xt, Xbar, Wbar = self.spd(idx)
+        sx = self.sx
         if self.conjugate:
             dxh = _conjugate_solve(Kinvh, W, Wbar, Xbar, sx)
         else:
@@ -459,7 +468,11 @@ class _Cup:
         limit = self.clip * math.sqrt(float(np.mean(np.sum(Xt * Xt, 1))))
         nrm = float(np.linalg.norm(dxh))
         scale = limit / nrm if nrm > limit else 1.0
-        return Kh / (sx[:, None] * sx[None, :]), Xbar + dxh * scale * sx
+        Xq = Xbar + dxh * scale * sx
+        if self.deformation:
+            d = (self.X - Xq) / sx
+            Kh = self.spd(np.argpartition(np.einsum("ij,ij->i", d, d), self.k - 1)[: self.k])[0]
+        return Kh / (sx[:, None] * sx[None, :]), Xq
 
 
 # ---------------------------------------------------------------------------------------------
