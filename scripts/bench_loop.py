@@ -13,8 +13,8 @@
     python scripts/bench_loop.py --cycles 2000 --json out.json
 
 With ``--policy tilt`` the timing runs use the **real jitted tilt controller**
-(``cupjax run --policy tilt``: the nominal wooden-cube task, the shipped cup dataset,
-BoxOSQP) instead of the circle, and the fakes are driven by the MuJoCo plant in their
+(``cupjax run --policy tilt``: the nominal wooden-cube task, the shipped collection of the
+plant's cup law (``--plant-cup``, default the library's), BoxOSQP) instead of the circle, and the fakes are driven by the MuJoCo plant in their
 child process (``FakeProcess(scenario=...)``: the plant's hand is the fake arm, its wrist
 wrench what the fake Net F/T streams), with the task origin offset by ``--task-origin-mm``
 in the fake robot's base frame so the frame mapping is on the path.  The plan tilts to
@@ -65,14 +65,16 @@ def timing_run(rate_hz: float, cycles: int, faults: LinkFaults | None = None, th
 
 def timing_run_tilt(rate_hz: float, cycles: int, *, goal_deg: float = 60.0, tilt_rate_deg_s: float = 4.0,
                     origin_m=(0.3, 0.2, 0.1), rt_priority: int | None = None, cup=None,
-                    all_threads: bool = True, limits: SafetyLimits | None = None) -> dict:
+                    all_threads: bool = True, limits: SafetyLimits | None = None, plant_cup: str | None = None,
+                    stiffness_from: str | None = None) -> dict:
     """One real-time run of the jitted tilt controller through the plant-driven fakes."""
     from cupjax.experiments.config import make_scenario
     from cupjax.experiments.live import flush_links, make_tilt_policy, tilt_config
     from cupjax.hw.frames import TaskFrameRobot
     from cupjax.hw.loop import JaxCompileCounter
 
-    cfg = tilt_config(rate_hz=rate_hz, goal_deg=goal_deg, tilt_rate_deg_s=tilt_rate_deg_s)
+    cfg = tilt_config(rate_hz=rate_hz, goal_deg=goal_deg, tilt_rate_deg_s=tilt_rate_deg_s, plant_cup=plant_cup,
+                      stiffness_from=stiffness_from)
     rig = FakeProcess(robot_rate_hz=250.0, sensor_rate_hz=1000.0, scenario=make_scenario(cfg), base_origin=origin_m,
                       rt_priority=rt_priority)
     counter = JaxCompileCounter()
@@ -235,6 +237,10 @@ def main(argv=None) -> int:
     ap.add_argument("--tilt-rate-deg-s", type=float, default=4.0, help="tilt policy: planned tilt rate (deg/s)")
     ap.add_argument("--task-origin-mm", default="300,200,100",
                     help="tilt policy: task origin in the fake robot's base frame 'X,Y,Z' (mm)")
+    ap.add_argument("--plant-cup", choices=("analytic", "fitted"), default=None,
+                    help="tilt policy: the plant's cup law (and the collection the controller learns from); default the library's")
+    ap.add_argument("--stiffness-from", choices=("wrench", "deformation"), default=None,
+                    help="tilt policy: where the controller's local stiffness K comes from; default cupjax tilt's")
     ap.add_argument("--skip-faults", action="store_true", help="skip the fault-injection runs (and the lossy-link run)")
     ap.add_argument("--hold-max-cycles", type=int, default=None,
                     help="tilt timing runs: SafetyLimits.hold_max_cycles (cycles; default 25), larger to keep a run "
@@ -251,11 +257,13 @@ def main(argv=None) -> int:
            "timing": [], "faults": []}
     cup = None
     if args.policy == "tilt":
-        from cupjax.experiments.config import load_cup_model
+        from cupjax.experiments.config import controller_dataset, load_cup_model
+        from cupjax.experiments.live import tilt_config
         from cupjax.hw.frames import parse_origin_mm
 
         origin = parse_origin_mm(args.task_origin_mm)
-        cup = load_cup_model()
+        c0 = tilt_config(rate_hz=250.0, plant_cup=args.plant_cup, stiffness_from=args.stiffness_from)
+        cup = load_cup_model(controller_dataset(c0), c0.k, coords=c0.cup_coords, stiffness_from=c0.stiffness_from)
     for prio in (None, args.rt_priority) if args.rt_priority else (None,):
         for rate in args.rates:
             print(f"timing run at {rate:g} Hz, {args.cycles} cycles, SCHED_FIFO {prio}, policy {args.policy} ...",
@@ -264,7 +272,8 @@ def main(argv=None) -> int:
                 lim = SafetyLimits(**{k: v for k, v in (("hold_max_cycles", args.hold_max_cycles),
                                                          ("robot_gap_cycles", args.robot_gap_cycles)) if v is not None})
                 r = timing_run_tilt(rate, args.cycles, goal_deg=args.goal_deg, tilt_rate_deg_s=args.tilt_rate_deg_s,
-                                    origin_m=origin, rt_priority=prio, cup=cup, limits=lim)
+                                    origin_m=origin, rt_priority=prio, cup=cup, limits=lim, plant_cup=args.plant_cup,
+                                    stiffness_from=args.stiffness_from)
                 print(json.dumps({k: r[k] for k in ("final_state", "stop_reason", "fault_counts")} | {
                     "tilt": {k: r["tilt"][k] for k in ("estimated_final_deg", "true_final_deg", "controller_modes")}},
                     default=str), file=sys.stderr)

@@ -60,6 +60,8 @@ def main(argv=None) -> int:
                          "--seal-margin; default: experiments.config.SEAL_MARGIN_SIGMAS)")
     ap.add_argument("--init-height", choices=("observe", "off", "table", "pad"), default=None,
                     help="the controller's height handling (default: cupjax tilt's)")
+    ap.add_argument("--stiffness-from", choices=("wrench", "deformation"), default=None,
+                    help="where the controller's stiffness K comes from (TiltConfig.stiffness_from; default cupjax tilt's)")
     ap.add_argument("--only-fitted", action="store_true", help="run the fitted-plant rows only")
     ap.add_argument("--out", type=Path, default=None, help="write the rows as JSON here")
     a = ap.parse_args(argv)
@@ -83,7 +85,7 @@ def main(argv=None) -> int:
     from cupjax.experiments.config import SEAL_MARGIN_SIGMAS, TiltConfig, controller_weights
     from cupjax.experiments.tilt import run_tilt
 
-    extra = {} if a.init_height is None else dict(init_height=a.init_height)
+    extra = {k: v for k, v in (("init_height", a.init_height), ("stiffness_from", a.stiffness_from)) if v is not None}
     jobs = [(name, dict(kw, **extra), q) for name, kw in scenarios(a.fitted_dataset, a.only_fitted) for q in a.weights]
     rows = []
     for name, kw, q in tqdm(jobs, desc="tilts", unit="tilt"):

@@ -72,6 +72,8 @@ def main(
     backend: O.Backend = "boxosqp",
     dataset: O.Dataset = None,
     k: O.K = 20,
+    plant_cup: Annotated[Literal["analytic", "fitted"] | None, O.arg("plant-cup", "tilt policy with --robot sim or fake-egm: the simulated plant's cup law; the controller learns from that law's shipped collection unless --dataset; default: the library's (fitted)")] = None,
+    stiffness_from: Annotated[Literal["wrench", "deformation"] | None, O.arg("stiffness-from", "tilt policy: where the controller's local stiffness K comes from (the wrench- or the deformation-space neighbours); default: cupjax tilt's")] = None,
     task: Annotated[Path | None, O.arg("task", "its 'origin' (the block's position in the robot base frame, mm) is the default of --task-origin-mm; the controller's geometry is --block / --contact")] = None,
     task_origin_mm: Annotated[str | None, _arg("task origin in the robot base frame 'X,Y,Z' (mm; frames axis-aligned, p_base = origin + p_task; see docs/hardware.md); default: --task's origin, else 0,0,0. Required with --robot egm --policy tilt; with fake-egm it is also the fakes' base offset; not allowed with --robot sim (the plant's world is the task frame)")] = None,
     fake_clock: Annotated[Literal["real", "sim"], _arg("fakes only: 'real' = the fakes run in real time (threads; with --policy tilt a child process running the MuJoCo plant behind them), 'sim' = lock-step with a simulated clock, deterministic and faster than real time, no tare (no unit)")] = "real",
@@ -179,7 +181,8 @@ def main(
                                  "pass --task-origin-mm X,Y,Z (mm) or --task PATH")
             tcfg = tilt_config(rate_hz=rate_hz, goal_deg=goal_deg, tilt_rate_deg_s=tilt_rate_deg_s, block=block,
                                contact=contact, estimator=estimator, backend=backend,
-                               dataset=None if dataset is None else str(dataset), k=k)
+                               dataset=None if dataset is None else str(dataset), k=k, plant_cup=plant_cup,
+                               stiffness_from=stiffness_from)
         scenario = None
         if tcfg is not None and robot != "egm":
             scenario = make_scenario(tcfg)

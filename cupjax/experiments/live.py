@@ -38,9 +38,12 @@ __all__ = ["tilt_config", "make_tilt_policy", "first_samples", "flush_links"]
 
 def tilt_config(*, rate_hz: float, goal_deg: float = 60.0, tilt_rate_deg_s: float = 5.0, block: str = "wood",
                 contact: int = 0, estimator: str = "energy", backend: str = "boxosqp", finger: str = "cup",
-                dataset: str | None = None, k: int = 20, cup_coords: str = "physical", seed: int = 0):
+                dataset: str | None = None, k: int = 20, cup_coords: str = "physical", seed: int = 0,
+                plant_cup: str | None = None, stiffness_from: str | None = None):
     """A :class:`~cupjax.experiments.config.TiltConfig` for a loop at ``rate_hz`` (Hz) tilting at
-    ``tilt_rate_deg_s`` (deg/s) to ``goal_deg`` (deg).  ValueError for bad values."""
+    ``tilt_rate_deg_s`` (deg/s) to ``goal_deg`` (deg); ``plant_cup`` (the simulated plant's cup
+    law and the collection the controller learns from) and ``stiffness_from`` None: TiltConfig's
+    defaults.  ValueError for bad values."""
 
     if not (np.isfinite(rate_hz) and rate_hz > 0):
         raise ValueError(f"rate_hz must be positive (Hz), got {rate_hz}")
@@ -50,7 +53,8 @@ def tilt_config(*, rate_hz: float, goal_deg: float = 60.0, tilt_rate_deg_s: floa
         raise ValueError(f"--goal-deg = {goal_deg} is outside (0, 90) deg")
     return TiltConfig(block=block, contact=int(contact), goal_deg=float(goal_deg),
                       rate_deg=float(tilt_rate_deg_s) / float(rate_hz), estimator=estimator, backend=backend,
-                      finger=finger, dataset=dataset, k=int(k), cup_coords=cup_coords, seed=int(seed))
+                      finger=finger, dataset=dataset, k=int(k), cup_coords=cup_coords, seed=int(seed), plant_cup=plant_cup,
+                      **({} if stiffness_from is None else {"stiffness_from": stiffness_from}))
 
 
 def first_samples(robot, sensor, vacuum=None, *, plant=None, period: float = 0.004, timeout_s: float = 5.0):
