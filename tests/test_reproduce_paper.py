@@ -81,8 +81,9 @@ def test_only_is_parsed_in_priority_order_and_bad_numbers_are_refused(rp):
 
 
 def test_quick_experiment_one_end_to_end(rp, tmp_path):
-    """Experiment 1 in quick mode (4° goal, 2 seeds): the block tilts to the goal in every run,
-    the table's mean ± std is that of the runs' final angles, the Fig. 3 PNG is written."""
+    """Experiment 1 in quick mode (4° goal, 2 seeds) on the default (fitted) plant: the block
+    tilts to the goal in every run, the table's mean ± std is that of the runs' final angles,
+    the Fig. 3 PNG is written; the block names the plant and the stiffness source it ran with."""
     res, figs, raw = tmp_path / "results.md", tmp_path / "figs", tmp_path / "raw.json"
     res.write_text("# Results\n\nkept by hand\n")
     assert rp.main(["--quick", "--only", "1", "--results", str(res), "--figures", str(figs), "--json", str(raw),
@@ -91,15 +92,16 @@ def test_quick_experiment_one_end_to_end(rp, tmp_path):
     assert text.startswith("# Results\n\nkept by hand\n")
     block = rp.parse_blocks(text)[1]
     assert "quick mode" in block and "seed 0" in block and "seed 1" in block
-    assert "_Command: `python scripts/reproduce_paper.py --only 1 --quick`" in block and "commit" not in block
+    cmd = "python scripts/reproduce_paper.py --plant-cup fitted --stiffness-from deformation --only 1 --quick"
+    assert f"_Command: `{cmd}`" in block and "commit" not in block
     runs = json.loads(raw.read_text())["1"]
     finals = np.array([runs[k]["final_angle_deg"] for k in ("seed 0", "seed 1")])
     assert np.all(np.abs(finals - 4.0) < 1.0), finals
     assert all(not r["seal_lost"] and r["qp_failures"] == 0 for r in runs.values())
     assert f"{finals.mean():.2f}° ± {finals.std(ddof=1):.2f}°" in block
-    png = figs / "paper_fig3_wood.png"
+    png = figs / "paper_fitted_fig3_wood.png"
     assert png.stat().st_size > 10_000
-    assert "](figs/paper_fig3_wood.png)" in block  # linked relative to the results file
+    assert "](figs/paper_fitted_fig3_wood.png)" in block  # linked relative to the results file
 
 
 def test_wrench_figure_takes_runs_of_unequal_length(tmp_path):
