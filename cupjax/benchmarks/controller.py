@@ -48,6 +48,8 @@ from cupjax.core.cup import CupDataset, LocalLinearCup, smallest_k
 from cupjax.core.plan import TiltPlan, tilt_goal
 from cupjax.core.task import box_task
 from cupjax.experiments.config import (
+    PLANT_CUP_HELP,
+    STIFFNESS_FROM_HELP,
     TiltConfig,
     controller_dataset,
     controller_seal,
@@ -883,8 +885,8 @@ def main(
     ref_steps: Annotated[int | None, tyro.conf.arg(help="timed reference steps (default: --steps)")] = None,
     inputs: Annotated[Path | None, tyro.conf.arg(help="replay recorded inputs (npz from --save-inputs); no MuJoCo needed")] = None,
     save_inputs_to: Annotated[Path | None, tyro.conf.arg(name="save-inputs", help="write the recorded inputs (npz) here")] = None,
-    plant_cup: Annotated[Literal["analytic", "fitted"] | None, tyro.conf.arg(help="the plant cup law the inputs are recorded on, and the collection the controller learns from (as cupjax tilt --plant-cup); default the main job's (fitted); not with --inputs")] = None,
-    stiffness_from: Annotated[Literal["wrench", "deformation"] | None, tyro.conf.arg(help="where the recorded controller's local stiffness K comes from (wrench- or deformation-space neighbours; as cupjax tilt); default the main job's; not with --inputs, whose file carries it")] = None,
+    plant_cup: Annotated[Literal["analytic", "fitted"] | None, tyro.conf.arg(help=PLANT_CUP_HELP + "; the plant the inputs are recorded on, and the controller learns from its collection (as cupjax tilt); not with --inputs")] = None,
+    stiffness_from: Annotated[Literal["wrench", "deformation"] | None, tyro.conf.arg(help=STIFFNESS_FROM_HELP + "; of the recorded controller, default the main job's; not with --inputs, whose file carries it")] = None,
     pin_core: Annotated[int, tyro.conf.arg(help="pin the process (every thread) to this CPU core (default 0: the targets are for one core, and on these VMs cross-core wake-ups cost more than the second core gives; −1: no pinning)")] = 0,
     cold_compile: Annotated[bool, tyro.conf.arg(help="disable the persistent compilation cache so compile times are cold")] = True,
     init_height: Annotated[Literal["observe", "off", "table", "pad"], tyro.conf.arg(help="how the controller handles table-height and pad errors: observe = estimate the table height, the contact point's offset along the face normal, the block's offset across the pivot edge and the contact's compliance online by recursive least squares (mm, mm, mm, mm/N in the JSON's height_estimate_mm); off = ignore them (the paper's method); table / pad = take the first wrench's height error once as a table height error or as a pad on the top face; default: the main job's (observe); the numpy+CVXOPT reference reads the table height (m) and contact point (m) from the replayed state, so the 1e-6 command check holds in every mode")] = MAIN.init_height,  # type: ignore[assignment]

@@ -31,6 +31,7 @@ from typing import Annotated, Any, Literal
 
 import tyro
 
+from cupjax.experiments.config import PLANT_CUP_HELP, STIFFNESS_FROM_HELP
 from cupjax.io.results import OUT_HELP, Results
 
 __all__ = ["CONCEPTS", "EXIT_OK", "EXIT_FAILED", "EXIT_USAGE", "EXIT_INTERRUPTED", "EXIT_CODES", "UsageError",
@@ -88,10 +89,7 @@ CONCEPTS: dict[str, str] = {
     "dataset": "cup data of the local cup model: a CupDataset checkpoint directory (SI) or the paper's "
                "cup_calibration.json (mm, N·mm)",
     "k": "neighbours of the local cup model (count)",
-    "stiffness-from": "where the local cup model's stiffness K comes from: wrench = the SPD fit of the query's "
-                      "k neighbours in wrench space (the paper's), deformation = the SPD fit of the k samples "
-                      "nearest to the predicted deformation X' (the tangent there; docs/cup_model.md, "
-                      "\"Where K comes from\")",
+    "stiffness-from": STIFFNESS_FROM_HELP,
     "table-offset-mm": "true table height minus nominal, unknown to the controller (mm; + = higher)",
     "pad-mm": "compliant foam pad on the block's top face, unknown to the controller (mm thick)",
     "mass-scale": "true block mass / nominal, unknown to the controller (ratio)",
@@ -110,10 +108,7 @@ CONCEPTS: dict[str, str] = {
                        "normal (mm/N); fewer values drop the last unknowns (two = δ, ε only)",
     "settle-steps": "control steps of 0.1 s after the plan, holding the goal (count)",
     "noise": "sensor noise on the simulated wrist wrench (--no-noise: exact readings)",
-    "plant-cup": "plant's cup law: analytic = the cup_truth law, fitted = fitted to the paper's real cup "
-                 "(data/plant_cup, docs/plant.md §3b), each with its own true seal (cupjax.sim.scene.plant_seal: "
-                 "fitted = the ring holding every real calibration sample, PAPER_CUP_SEAL); default: the plant's "
-                 "(cupjax.sim.cup_law.DEFAULT_PLANT_CUP)",
+    "plant-cup": PLANT_CUP_HELP,
     "seed": "random seed (integer)",
     "out": OUT_HELP,
     "plot": "also write the PNG plot to this file (.png)",

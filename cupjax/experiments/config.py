@@ -48,7 +48,7 @@ from cupjax.types import PolicyOutput
 __all__ = ["TiltConfig", "ControllerPolicy", "make_scenario", "make_task", "make_controller", "controller_weights", "controller_dataset",
            "SEAL_MARGIN_SIGMAS", "height_prior_si",
            "controller_seal", "identified_seal", "load_cup_model", "CUP_COORDS_SIMULATED", "CUP_COORDS_HARDWARE",
-           "STIFFNESS_FROM_SIMULATED"]
+           "STIFFNESS_FROM_SIMULATED", "PLANT_CUP_HELP", "STIFFNESS_FROM_HELP"]
 
 CUP_COORDS_SIMULATED = "conjugate"
 CUP_COORDS_HARDWARE = "physical"
@@ -57,6 +57,16 @@ CUP_COORDS_HARDWARE = "physical"
 #: the cup's axial tangent at the preload (a loop gain of 1.4–1.9), the deformation-space one
 #: 0.72–1.03 (docs/plant.md §3c, "Where the stiffness comes from"); on the analytic law both agree.
 STIFFNESS_FROM_SIMULATED = "deformation"
+#: the command lines' help for the plant cup law and the stiffness source (``cupjax.cli.options``
+#: and ``cupjax bench`` share them)
+PLANT_CUP_HELP = ("plant's cup law: analytic = the cup_truth law, fitted = fitted to the paper's real cup "
+                  "(data/plant_cup, docs/plant.md §3b), each with its own true seal (cupjax.sim.scene.plant_seal: "
+                  "fitted = the ring holding every real calibration sample, PAPER_CUP_SEAL); default: the plant's "
+                  "(cupjax.sim.cup_law.DEFAULT_PLANT_CUP, fitted)")
+STIFFNESS_FROM_HELP = ("where the local cup model's stiffness K comes from: wrench = the SPD fit of the query's "
+                       "k neighbours in wrench space (the paper's), deformation = the SPD fit of the k samples "
+                       "nearest to the predicted deformation X' (the tangent there; docs/cup_model.md, "
+                       "\"Where K comes from\")")
 
 
 @dataclass(frozen=True)
