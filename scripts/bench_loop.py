@@ -257,13 +257,13 @@ def main(argv=None) -> int:
            "timing": [], "faults": []}
     cup = None
     if args.policy == "tilt":
-        from cupjax.experiments.config import controller_dataset, load_cup_model
+        from cupjax.experiments.config import controller_cup
         from cupjax.experiments.live import tilt_config
         from cupjax.hw.frames import parse_origin_mm
 
         origin = parse_origin_mm(args.task_origin_mm)
         c0 = tilt_config(rate_hz=250.0, plant_cup=args.plant_cup, stiffness_from=args.stiffness_from)
-        cup = load_cup_model(controller_dataset(c0), c0.k, coords=c0.cup_coords, stiffness_from=c0.stiffness_from)
+        cup = controller_cup(c0)
     for prio in (None, args.rt_priority) if args.rt_priority else (None,):
         for rate in args.rates:
             print(f"timing run at {rate:g} Hz, {args.cycles} cycles, SCHED_FIFO {prio}, policy {args.policy} ...",

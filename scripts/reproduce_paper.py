@@ -157,7 +157,7 @@ class Context:
 
     def __init__(self, quick: bool, figures: Path, results: Path, bar=None, plant_cup: str = "analytic",
                  stiffness_from: str = "wrench"):
-        from cupjax.experiments.config import TiltConfig, controller_dataset, load_cup_model
+        from cupjax.experiments.config import TiltConfig, controller_cup
 
         self.quick = quick
         self.figures = figures
@@ -166,8 +166,7 @@ class Context:
         self.plant_cup = plant_cup
         base = TiltConfig(goal_deg=4.0, settle_steps=2) if quick else TiltConfig()
         self.base = dataclasses.replace(base, plant_cup=plant_cup, stiffness_from=stiffness_from)
-        self.cup = load_cup_model(controller_dataset(self.base), self.base.k, coords=self.base.cup_coords,
-                                  stiffness_from=stiffness_from)
+        self.cup = controller_cup(self.base)
         self.memo: dict = {}
 
     def cfg(self, **kw):

@@ -182,9 +182,10 @@ def record_inputs(n_steps: int, n_samples: int, k: int, jitter: float = 0.02, pr
 
     cfg = dataclasses.replace(MAIN, **{k_: v for k_, v in (("plant_cup", plant_cup), ("stiffness_from", stiffness_from))
                                        if v is not None})
-    X, W, meta = choose_dataset(n_samples, jitter, controller_dataset(cfg))
+    dataset = controller_dataset(cfg)
+    X, W, meta = choose_dataset(n_samples, jitter, dataset)
     sc = make_scenario(cfg)
-    task = make_task(sc, controller_seal(cfg), dataset=controller_dataset(cfg))
+    task = make_task(sc, controller_seal(cfg), dataset=dataset)
     inputs = {
         "task_mass": float(task.mass), "task_half_sizes": np.asarray(task.half_sizes),
         "task_cup_position": np.asarray(task.oc_p), "task_gripper_length": float(task.gripper_length),

@@ -57,9 +57,9 @@ from cupjax.core.plan import TiltPlan
 from cupjax.core.spatial import Pose
 from cupjax.core.task import SLIDING, Task
 from cupjax.experiments.config import (
+    controller_cup,
     controller_dataset,
     controller_seal,
-    load_cup_model,
     make_scenario,
     make_task,
 )
@@ -346,7 +346,7 @@ def run_open_loop(cfg, progress: bool = False, cup=None, weights: BaselineWeight
     sc = make_scenario(cfg)
     dataset = controller_dataset(cfg)
     task = make_task(sc, controller_seal(cfg), seal_data=cfg.seal_data, dataset=dataset)
-    cup = load_cup_model(dataset, cfg.k, coords=cfg.cup_coords, stiffness_from=cfg.stiffness_from) if cup is None else cup
+    cup = controller_cup(cfg) if cup is None else cup
     plan = TiltPlan.make(goal_deg=float(cfg.goal_deg), rate_deg=float(cfg.rate_deg))
     fn, compile_s = _compiled_planner(task, cup, plan, weights)
     t0 = time.perf_counter()

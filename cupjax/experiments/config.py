@@ -45,7 +45,7 @@ from cupjax.paths import shipped_analytic_dataset, shipped_analytic_seal_dataset
 from cupjax.sim.scene import Scenario
 from cupjax.types import PolicyOutput
 
-__all__ = ["TiltConfig", "ControllerPolicy", "make_scenario", "make_task", "make_controller", "controller_weights", "controller_dataset",
+__all__ = ["TiltConfig", "ControllerPolicy", "make_scenario", "make_task", "make_controller", "controller_weights", "controller_dataset", "controller_cup",
            "SEAL_MARGIN_SIGMAS", "height_prior_si",
            "controller_seal", "identified_seal", "load_cup_model", "CUP_COORDS_SIMULATED", "CUP_COORDS_HARDWARE",
            "STIFFNESS_FROM_SIMULATED", "PLANT_CUP_HELP", "STIFFNESS_FROM_HELP"]
@@ -289,6 +289,12 @@ def controller_weights(cfg: TiltConfig) -> ControlWeights:
     return w
 
 
+def controller_cup(cfg: TiltConfig) -> LocalLinearCup:
+    """The local cup model the controller for ``cfg`` learns: :func:`load_cup_model` on
+    :func:`controller_dataset` with ``cfg``'s k, cup coordinates and stiffness source."""
+    return load_cup_model(controller_dataset(cfg), cfg.k, coords=cfg.cup_coords, stiffness_from=cfg.stiffness_from)
+
+
 def make_controller(cfg: TiltConfig, scenario, cup=None, ctl_weights=None):
     """ControllerParams for the scenario's nominal task and the configured plan
     (``ctl_weights``: the control QP's :class:`~cupjax.core.control.ControlWeights`; None:
@@ -296,7 +302,7 @@ def make_controller(cfg: TiltConfig, scenario, cup=None, ctl_weights=None):
     ctl_weights = controller_weights(cfg) if ctl_weights is None else ctl_weights
     dataset = controller_dataset(cfg)
     task = make_task(scenario, controller_seal(cfg), seal_data=cfg.seal_data, dataset=dataset)
-    cup = load_cup_model(dataset, cfg.k, coords=cfg.cup_coords, stiffness_from=cfg.stiffness_from) if cup is None else cup
+    cup = controller_cup(cfg) if cup is None else cup
     plan = TiltPlan.make(goal_deg=float(cfg.goal_deg), rate_deg=float(cfg.rate_deg))
     return ControllerParams.make(task, cup, plan, estimator=cfg.estimator, finger=cfg.finger, backend=cfg.backend,
                                  init_height=cfg.init_height, ctl_weights=ctl_weights,
