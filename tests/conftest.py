@@ -43,3 +43,24 @@ def load_script():
         return mod
 
     return load
+
+
+@pytest.fixture(scope="session")
+def solve_inputs():
+    """``solve_inputs(seed=5, moment=10.0)``: arguments ``(K̂⁻¹, W′, mean ΓW, X̄, sx)`` of
+    ``cup.conjugate_solve`` with a scaled compliance whose rotations are soft, so that Γ(X)'s
+    dependence on X matters (moment: the query's torque scale, N·m)."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    def make(seed: int = 5, moment: float = 10.0):
+        rng = np.random.default_rng(seed)
+        A = rng.standard_normal((6, 6))
+        Kinvh = jnp.asarray(A @ A.T / 6 + np.eye(6))
+        sx = jnp.asarray([2e-3, 2e-3, 3e-3, 0.2, 0.2, 0.05])
+        Xbar = jnp.asarray(rng.standard_normal(6) * np.asarray(sx) * 0.5)
+        Wq = jnp.asarray(np.r_[rng.standard_normal(3) * 5.0, rng.standard_normal(3) * moment])
+        Wfbar = jnp.asarray(np.r_[rng.standard_normal(3) * 5.0, rng.standard_normal(3) * 0.05])
+        return Kinvh, Wq, Wfbar, Xbar, sx
+
+    return make

@@ -70,26 +70,14 @@ def test_gradient_matches_finite_differences(model, mode):
         assert abs(float(g - fd)) <= 1e-5 * max(1.0, abs(float(fd)))
 
 
-def _solve_inputs(seed=5, moment=10.0):
-    # a scaled compliance with soft rotations, so that Γ(X)'s dependence on X matters
-    rng = np.random.default_rng(seed)
-    A = rng.standard_normal((6, 6))
-    Kinvh = jnp.asarray(A @ A.T / 6 + np.eye(6))
-    sx = jnp.asarray([2e-3, 2e-3, 3e-3, 0.2, 0.2, 0.05])
-    Xbar = jnp.asarray(rng.standard_normal(6) * np.asarray(sx) * 0.5)
-    Wq = jnp.asarray(np.r_[rng.standard_normal(3) * 5.0, rng.standard_normal(3) * moment])
-    Wfbar = jnp.asarray(np.r_[rng.standard_normal(3) * 5.0, rng.standard_normal(3) * 0.05])
-    return Kinvh, Wq, Wfbar, Xbar, sx
-
-
 def _G(Kinvh, Wq, Wfbar, Xbar, sx, u):  # an independent evaluation of the solve's equation
     return np.asarray(u - Kinvh @ ((deformation_conjugate_map(Xbar + sx * u) @ Wq - Wfbar) * sx))
 
 
-def test_affine_equation_gives_the_root_or_its_radial_clip():
+def test_affine_equation_gives_the_root_or_its_radial_clip(solve_inputs):
     """With W' = 0, Γ(X)W' = 0 and G is affine: the path is the segment from 0 to the root
     u* = −K̂⁻¹(mean ΓW·sx), so the solve returns u* inside the ball and its radial clip outside."""
-    Kinvh, _, Wfbar, Xbar, sx = _solve_inputs()
+    Kinvh, _, Wfbar, Xbar, sx = solve_inputs()
     ustar = -np.asarray(Kinvh) @ (np.asarray(Wfbar) * np.asarray(sx))
     n = np.linalg.norm(ustar)
     inside = conjugate_solve(Kinvh, jnp.zeros(6), Wfbar, Xbar, sx, 2.0 * n)
@@ -100,10 +88,10 @@ def test_affine_equation_gives_the_root_or_its_radial_clip():
     assert np.allclose(np.asarray(out.u), 0.4 * ustar, rtol=1e-10, atol=1e-10 * n)
 
 
-def test_root_and_exit_point_lie_on_the_homotopy_path():
+def test_root_and_exit_point_lie_on_the_homotopy_path(solve_inputs):
     """Nonlinear G: inside the ball the result is a root; with a smaller ball it is a point of
     the sphere where G(u) = λ G(0) with 0 < λ < 1 (checked with an independent G)."""
-    args = _solve_inputs()
+    args = solve_inputs()
     g0 = _G(*args, np.zeros(6))
     root = conjugate_solve(*args, 1e3)
     assert not bool(root.unsolved) and not bool(root.clipped)
@@ -122,9 +110,9 @@ def test_root_and_exit_point_lie_on_the_homotopy_path():
 
 @pytest.mark.parametrize("clip", [False, True])
 @pytest.mark.parametrize("mode", ["fwd", "rev"])
-def test_solve_derivatives_match_finite_differences(mode, clip):
+def test_solve_derivatives_match_finite_differences(mode, clip, solve_inputs):
     """d u / d W′ of the root and of the exit point (the bordered system's implicit derivative)."""
-    Kinvh, Wq, Wfbar, Xbar, sx = _solve_inputs()
+    Kinvh, Wq, Wfbar, Xbar, sx = solve_inputs()
     L = 1e3 if not clip else 0.5 * float(np.linalg.norm(conjugate_solve(Kinvh, Wq, Wfbar, Xbar, sx, 1e3).u))
     v = jnp.asarray(np.random.default_rng(5).standard_normal(6))
 
@@ -141,9 +129,9 @@ def test_solve_derivatives_match_finite_differences(mode, clip):
         assert abs(float(g - fd)) <= 1e-6 * max(1.0, abs(float(fd)))
 
 
-def test_unsettled_solve_is_flagged_and_stays_in_the_ball():
+def test_unsettled_solve_is_flagged_and_stays_in_the_ball(solve_inputs):
     """One step cannot settle a nonlinear G: unsolved, and u is kept within the ball."""
-    args = _solve_inputs()
+    args = solve_inputs()
     L = 0.5 * float(np.linalg.norm(conjugate_solve(*args, 1e3).u))
     for lim in (1e3, L):
         sol = conjugate_solve(*args, lim, steps=1)

@@ -75,6 +75,26 @@ def test_reference_cup_fit_matches_the_local_linear_cup(inputs, coords, stiffnes
         assert not np.allclose(np.asarray(other.local_fit(W)[0]), np.asarray(K), rtol=1e-3)
 
 
+@pytest.mark.parametrize("ball", ["root", "exit"])
+def test_reference_conjugate_solve_matches_the_homotopy_path(ball, solve_inputs):
+    """The reference's conjugate solve (Newton with a finite-difference Jacobian; past the clip
+    ball its own continuation of the homotopy path and bordered Newton) against
+    ``cup.conjugate_solve``: the same root inside the ball, the same exit point outside it (not
+    the radial clip of the root, which lies elsewhere for a nonlinear G)."""
+    from cupjax.core.cup import conjugate_solve
+
+    args = solve_inputs()
+    root = np.asarray(conjugate_solve(*args, 1e3).u)
+    L = 1e3 if ball == "root" else 0.5 * float(np.linalg.norm(root))
+    sol = conjugate_solve(*args, L)
+    assert not bool(sol.unsolved) and bool(sol.clipped) == (ball == "exit")
+    u_ref, clipped = R._conjugate_solve(*(np.asarray(a) for a in args), L)
+    assert clipped == (ball == "exit")
+    np.testing.assert_allclose(u_ref, np.asarray(sol.u), atol=1e-10 * np.linalg.norm(root), rtol=0)
+    if ball == "exit":  # the exit point is not the radial clip of the root
+        assert np.max(np.abs(root * L / np.linalg.norm(root) - u_ref)) > 1e-3 * L
+
+
 def test_closed_form_maps_match_autodiff():
     rng = np.random.default_rng(3)
     task = B._task_from({"task_mass": 0.5, "task_half_sizes": [0.03, 0.04, 0.02],

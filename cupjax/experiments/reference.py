@@ -8,7 +8,9 @@ for both QPs) but without handicaps:
 * kNN: one vectorised weighted squared distance over the dataset and
   ``np.argpartition`` (no sort, no Python loop);
 * the Chen–McInroy SPD fit with ``np.linalg.eigh`` (same formulas, guard and clip as
-  :class:`cupjax.core.cup.LocalLinearCup`);
+  :class:`cupjax.core.cup.LocalLinearCup`); in conjugate coordinates its own solve of the
+  prediction (Newton with a finite-difference Jacobian, and past the clip ball its own
+  continuation of the Newton-homotopy path to the exit point, ``docs/cup_model.md``);
 * the estimation and control QPs with the **same** matrices, costs and constraints as
   ``cupjax.core.estimate.estimation_qp`` / ``cupjax.core.control.control_qp``; the Jacobians are
   written in closed form here (the JAX code uses forward-mode AD), derived in
@@ -374,31 +376,67 @@ def solve_qp_cvxopt(P, q, A, b, C, lo, hi, x_scale, eq_rank=None, tol=1e-9):
 # the cup model (kNN + Chen–McInroy), numpy port of LocalLinearCup
 
 
-def _conjugate_solve(Kinvh, W, Wfbar, Xbar, sx, tol=1e-13, max_steps=50):
-    """The scaled correction u of the conjugate-coordinate prediction X' = X̄ + sx u: the root of
-    ``G(u) = u − K̂⁻¹(Γ(X̄ + sx u)W − mean ΓW)·sx`` by Newton from the linearisation at X̄, the
-    Jacobian by central differences, a step halved while it does not reduce |G|, iterated until
-    |G| < ``tol`` (scaled units) — independent of ``cupjax.core.cup.conjugate_solve``'s
-    fixed step count and forward-mode Jacobian."""
+def _conjugate_solve(Kinvh, W, Wfbar, Xbar, sx, limit, tol=1e-13, max_steps=50, stages=40):
+    """``(u, clipped)``: the scaled correction u of the conjugate-coordinate prediction
+    X' = X̄ + sx u, for ``G(u) = u − K̂⁻¹(Γ(X̄ + sx u)W − mean ΓW)·sx`` and the clip ball
+    |u| ≤ ``limit`` (``docs/cup_model.md`` §The conjugate solve), computed independently of
+    ``cupjax.core.cup.conjugate_solve`` (its fixed step count, closed-form Jacobian and Woodbury
+    solve): the Jacobian here is by central differences.
+
+    * Newton from the linearisation at X̄, a step halved while it does not reduce |G|, iterated
+      until |G| < ``tol`` (scaled units). A root inside the ball is the prediction.
+    * Otherwise the Newton-homotopy path ``G(u) = λ G(0)`` is followed from u = 0 (λ = 1) in
+      ``stages`` equal steps of λ, two Newton corrections each, until it leaves the ball; the
+      prediction is the exit point, solved by Newton on the bordered system
+      ``G(u) − λ G(0) = 0``, ``|u|² = limit²`` (u and λ unknown) to ``tol``, and ``clipped`` is
+      True. A path that stays inside ends on its root (λ = 0, Newton to ``tol``)."""
     def G(u):
         return u - Kinvh @ ((_conjugate_force_map(Xbar + sx * u) @ W - Wfbar) * sx)
 
-    u = -G(np.zeros(6))
-    r = G(u)
-    for _ in range(max_steps):
-        if np.max(np.abs(r)) < tol:
-            break
-        h = 1e-6
-        J = np.stack([(G(u + h * e) - G(u - h * e)) / (2 * h) for e in np.eye(6)], 1)
-        du = np.linalg.solve(J, r)
-        for _ in range(30):
-            un = u - du
-            rn = G(un)
-            if rn @ rn < r @ r:
+    def jac(u, h=1e-6):
+        return np.stack([(G(u + h * e) - G(u - h * e)) / (2 * h) for e in np.eye(6)], 1)
+
+    def newton(u, lam, g0):
+        r = G(u) - lam * g0
+        for _ in range(max_steps):
+            if np.max(np.abs(r)) < tol:
                 break
-            du = 0.5 * du
-        u, r = un, rn
-    return u
+            du = np.linalg.solve(jac(u), r)
+            for _ in range(30):
+                un = u - du
+                rn = G(un) - lam * g0
+                if rn @ rn < r @ r:
+                    break
+                du = 0.5 * du
+            u, r = un, rn
+        return u
+
+    g0 = G(np.zeros(6))
+    u = newton(-g0, 0.0, g0)
+    if np.linalg.norm(u) <= limit:
+        return u, False
+    u, lam_in = np.zeros(6), 1.0
+    for lam in np.linspace(1.0, 0.0, stages + 1)[1:]:
+        v = u.copy()
+        for _ in range(2):
+            v = v - np.linalg.solve(jac(v), G(v) - lam * g0)
+        if np.linalg.norm(v) > limit:
+            break
+        u, lam_in = v, lam
+    else:
+        return newton(u, 0.0, g0), False
+    # the exit point: the bordered system from the last point inside, projected onto the sphere
+    start = u if np.linalg.norm(u) > 0.0 else v  # (v: the first stage already left the ball)
+    z = np.r_[start * (limit / np.linalg.norm(start)), lam_in]
+    for _ in range(max_steps):
+        uu, lam = z[:6], z[6]
+        F = np.r_[G(uu) - lam * g0, 0.5 * (uu @ uu - limit * limit)]
+        if np.max(np.abs(F)) < tol:
+            break
+        Jb = np.zeros((7, 7))
+        Jb[:6, :6], Jb[:6, 6], Jb[6, :6] = jac(uu), -g0, uu
+        z = z - np.linalg.solve(Jb, F)
+    return z[:6], True
 
 
 class _Cup:
@@ -461,14 +499,14 @@ class _Cup:
         "deformation"`` K is the fit of the k samples nearest to X' in X (scaled by 1/x_scale)."""
         Kh, Kinvh, Xt, Xbar, Wbar = self.spd(idx)
         sx = self.sx
-        if self.conjugate:
-            dxh = _conjugate_solve(Kinvh, W, Wbar, Xbar, sx)
-        else:
-            dxh = Kinvh @ ((W - Wbar) * sx)
         limit = self.clip * math.sqrt(float(np.mean(np.sum(Xt * Xt, 1))))
-        nrm = float(np.linalg.norm(dxh))
-        scale = limit / nrm if nrm > limit else 1.0
-        Xq = Xbar + dxh * scale * sx
+        if self.conjugate:  # the homotopy path's root, or its exit point from the ball
+            dxh = _conjugate_solve(Kinvh, W, Wbar, Xbar, sx, limit)[0]
+        else:  # the radial clip (the path of an affine G is the segment to its root)
+            dxh = Kinvh @ ((W - Wbar) * sx)
+            nrm = float(np.linalg.norm(dxh))
+            dxh = dxh * (limit / nrm if nrm > limit else 1.0)
+        Xq = Xbar + dxh * sx
         if self.deformation:
             d = (self.X - Xq) / sx
             Kh = self.spd(np.argpartition(np.einsum("ij,ij->i", d, d), self.k - 1)[: self.k])[0]
