@@ -9,7 +9,9 @@ Prints the numbers quoted in ``docs/cup_model.md``:
    candidate conventions (pairings of X and W, wrench sign, torque-axis orders);
 4. rotation–torque correlations in the adopted convention;
 5. the pivot of the raw rotation-calibration bags (``p_i + R_i r = c`` least squares:
-   the point r of the recorded tool frame that stays fixed in the world).
+   the point r of the recorded tool frame that stays fixed in the world);
+6. how much bending the JSON holds beside the raw rotation bags: samples per band of
+   |bending| (the rotation vector's x, y part, deg; the bags' relative to each bag's first pose).
 
     python scripts/cup_convention.py [--json] [--folds 5] [--k 20]
 """
@@ -126,6 +128,23 @@ def bag_pivots(calibration: Path) -> list[dict]:
     return rows
 
 
+BENDING_BANDS_DEG = (0, 5, 10, 15, 20, 25, 30, 35, 45)
+
+
+def bending_coverage(ds: CupDataset, calibration: Path) -> dict:
+    from cupjax.io.datasets import read_calibration_bags
+
+    def hist(X):
+        b = np.degrees(np.linalg.norm(np.asarray(X)[:, 3:5], axis=1))
+        return np.histogram(b, bins=BENDING_BANDS_DEG)[0].tolist(), float(b.max())
+
+    bags = sorted(calibration.glob("suctioncup_cal_rotation*.bag"))
+    json_h, json_max = hist(ds.X)
+    bag_h, bag_max = hist(read_calibration_bags(bags).X) if bags else ([0] * (len(BENDING_BANDS_DEG) - 1), 0.0)
+    return {"bands_deg": list(BENDING_BANDS_DEG), "json": json_h, "json_max_deg": json_max,
+            "rotation_bags": bag_h, "rotation_bags_max_deg": bag_max, "bags": len(bags)}
+
+
 def main(argv=None) -> int:
     configure()  # float64 and the compile cache (importing cupjax changes no JAX setting)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -147,6 +166,7 @@ def main(argv=None) -> int:
     res["corr_rotation_torque"] = (Xs[:, 3:].T @ Ws[:, 3:] / len(X)).round(3).tolist()
     res["corr_translation_force"] = (Xs[:, :3].T @ Ws[:, :3] / len(X)).round(3).tolist()
     res["bag_pivots"] = bag_pivots(a.data.parent)
+    res["bending_coverage"] = bending_coverage(ds, a.data.parent)
     if a.json:
         print(json.dumps(res, indent=1))
         return 0
@@ -171,6 +191,12 @@ def main(argv=None) -> int:
     for r in res["bag_pivots"]:
         print(f"   {r['bag'][:58]:58s} n = {r['n']:3d}, max rot {r['max_rotation_deg']:5.1f} deg, "
               f"r = {r['pivot_in_tool_mm']} mm, rms {r['rms_mm']:.2f} mm")
+    bc = res["bending_coverage"]
+    b = bc["bands_deg"]
+    print(f"6. samples per band of |bending| (deg), the JSON vs the {bc['bags']} raw rotation bags:")
+    print("   " + " ".join(f"{b[i]:>2d}-{b[i + 1]:<2d}" for i in range(len(b) - 1)))
+    print("   " + " ".join(f"{v:5d}" for v in bc["json"]) + f"   JSON (max {bc['json_max_deg']:.1f})")
+    print("   " + " ".join(f"{v:5d}" for v in bc["rotation_bags"]) + f"   bags (max {bc['rotation_bags_max_deg']:.1f})")
     return 0
 
 

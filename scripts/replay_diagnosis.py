@@ -4,6 +4,7 @@ final tilt each independent channel of information gives (deg), for docs/replay.
 
     python scripts/replay_diagnosis.py [--runs heavy_1 heavy_2 ...] [--axes] [--json FILE]
     python scripts/replay_diagnosis.py --axes >> docs/replay_results.md   # its § Diagnosis
+    python scripts/replay_diagnosis.py --friction       # the pivot's friction (docs/replay.md)
 
 Channels (all at the last recorded step, the paper's measured truth for the metal block being
 62.19° ± 2.11°):
@@ -29,6 +30,13 @@ Channels (all at the last recorded step, the paper's measured truth for the meta
   final tilt and the largest |ours − the paper's log| (log one step late).
 * ``bend at rest``: |bending| (deg) the cup model reads from the first wrench, where the
   geometry (block at rest, hand turned ≈ 1°) says ≈ 1°.
+
+``--friction`` (this table only): per run, the friction ratio |F_t|/F_n the table must supply at the pivot edge
+to hold the block, from the recorded wrench alone (turned into world axes by the recorded hand
+orientation; the table force is ``m g ẑ + R_h f``, no cup model), over the steps where the
+paper's tilt is 3–15° (median) and over the run (max, last step); and the translation channel
+of the last step with the pivot free to slide along world x (θ and the slide s fitted together
+on a grid, −5…90° × −5…25 mm), beside the sticking-pivot one.
 
 ``--axes``: a second table over the 17 metal-block and contact runs: the recorded wrench's axes
 turned by a candidate rotation before the cup model reads it, and what the model then says at
@@ -58,6 +66,8 @@ def main(argv=None) -> int:
                     help="distance of the recorded moment's reference point from the flange along the tool axis (mm)")
     ap.add_argument("--json", type=Path, default=None, help="also write the rows as JSON here")
     ap.add_argument("--axes", action="store_true", help="also tabulate candidate wrench-axis conventions (see above)")
+    ap.add_argument("--friction", action="store_true",
+                    help="only tabulate the pivot's friction ratio and the translation channel with a sliding pivot (see above)")
     a = ap.parse_args(argv)
     if not HW.is_dir():
         print(f"replay_diagnosis: {HW} not found (the paper's hardware data is not present)", file=sys.stderr)
@@ -73,14 +83,16 @@ def main(argv=None) -> int:
     from cupjax.core import spatial as sp
     from cupjax.core import system as S
     from cupjax.core.cup import LocalLinearCup
-    from cupjax.core.task import load_task_file
-    from cupjax.experiments.replay import cup_wrench, load_bag_run, paper_tilt, replay_run, replay_scan, start_offset
+    from cupjax.experiments.replay import paper_tilt, replay_run, replay_scan, start_offset
     from cupjax.io.datasets import read_paper_json
 
     configure()  # float64 and the compile cache (importing cupjax changes no JAX setting)
 
     ds = read_paper_json(HW / "calibration" / "cup_calibration.json")
     cup = LocalLinearCup.fit(ds, k=20)
+    if a.friction:
+        friction_table(HW, cup, task_for, a.runs)
+        return 0
     X, Wd = np.asarray(ds.X), np.asarray(ds.W)
     k_t = float(np.linalg.lstsq(np.c_[X, np.ones(len(X))], Wd[:, 5], rcond=None)[0][5])  # N·m/rad
 
@@ -110,12 +122,7 @@ def main(argv=None) -> int:
                            (None, None, None, 0)))
     rows = []
     for name in a.runs:
-        tf = load_task_file(HW / "tasks" / task_for(name))
-        task = tf.task
-        run = load_bag_run(HW / "runs" / f"{name}.bag", tf)
-        W = cup_wrench(task, run)
-        hp, hq = np.asarray(run.hand_p), np.asarray(run.hand_q)
-        R = np.asarray(sp.quat_to_matrix(jnp.asarray(hq)))
+        tf, task, run, W, hp, hq, R = load_run(HW, name, task_for)
         d = start_offset(task, cup, hp[0], hq[0], W[0])
         hpa = hp + R @ d
         base = replay_run(tf, cup, run)
@@ -197,6 +204,72 @@ def main(argv=None) -> int:
     if a.json:
         a.json.write_text(json.dumps({"torsion_stiffness_Nm_per_rad": k_t, "rows": rows}, indent=1))
     return 0
+
+
+def load_run(hw, name, task_for):
+    """``(task file, task, run, W, hand p, hand q, hand R)`` of the bag ``name`` (SI; W: the
+    recorded wrench on the cup at C, C axes)."""
+    import jax.numpy as jnp
+
+    from cupjax.core import spatial as sp
+    from cupjax.core.task import load_task_file
+    from cupjax.experiments.replay import cup_wrench, load_bag_run
+
+    tf = load_task_file(hw / "tasks" / task_for(name))
+    run = load_bag_run(hw / "runs" / f"{name}.bag", tf)
+    hp, hq = np.asarray(run.hand_p), np.asarray(run.hand_q)
+    return tf, tf.task, run, cup_wrench(tf.task, run), hp, hq, np.asarray(sp.quat_to_matrix(jnp.asarray(hq)))
+
+
+def friction_rows(hw, cup, task_for, runs) -> list[dict]:
+    """Per run: the pivot's friction ratio from the recorded wrench (median over the paper's
+    tilt 3–15°, max, last step) and the last step's translation channel with a sticking and
+    with a sliding pivot (deg; the slide in mm)."""
+    import jax
+    import jax.numpy as jnp
+
+    from cupjax.core import spatial as sp
+    from cupjax.core import system as S
+    from cupjax.experiments.replay import paper_tilt, start_offset
+
+    ths = jnp.radians(jnp.arange(-5.0, 90.0, 0.25))
+    ss = jnp.arange(-0.005, 0.025, 0.0005)
+    TH, SS = (a.ravel() for a in jnp.meshgrid(ths, ss, indexing="ij"))
+
+    def slid(task, th, s):  # the block tilted by th about its pivot edge, the edge moved by s along x
+        piv = jnp.array([task.half_sizes[0], 0.0, 0.0])
+        R = sp.so3_exp(jnp.stack([0.0, th, 0.0]))
+        return sp.Pose(R, piv + R @ (jnp.array([0.0, 0.0, task.half_sizes[2]]) - piv) + jnp.stack([s, 0.0, 0.0]))
+
+    geo = jax.jit(lambda task, p, q: jax.vmap(lambda th, s: S.deformation(task, slid(task, th, s),
+                                                                       sp.pose_from_quat(p, q)))(TH, SS))
+    rows = []
+    for name in runs:
+        _, task, run, W, hp, hq, R = load_run(hw, name, task_for)
+        F = float(task.mass) * S.GRAVITY * np.r_[0.0, 0.0, 1.0] + np.einsum("nij,nj->ni", R, W[:, :3])
+        ratio = np.hypot(F[:, 0], F[:, 1]) / F[:, 2]
+        pt = np.degrees(paper_tilt(task, run))
+        early = (pt >= 3.0) & (pt <= 15.0)
+        hpa = hp + R @ start_offset(task, cup, hp[0], hq[0], W[0])
+        Xk = np.asarray(cup.local_fit(jnp.asarray(W[-1]))[1])
+        e = np.linalg.norm(np.asarray(geo(task, jnp.asarray(hpa[-1]), jnp.asarray(hq[-1])))[:, :3] - Xk[:3], axis=1)
+        i = int(np.argmin(e))
+        stick = np.abs(np.asarray(SS)) < 1e-9
+        j = int(np.flatnonzero(stick)[np.argmin(e[stick])])
+        rows.append({"run": name, "ratio_early_median": float(np.median(ratio[early])), "ratio_max": float(ratio.max()),
+                     "ratio_last": float(ratio[-1]), "translation_sticking_deg": float(np.degrees(TH[j])),
+                     "translation_sliding_deg": float(np.degrees(TH[i])), "slide_mm": float(SS[i]) * 1e3})
+    return rows
+
+
+def friction_table(hw, cup, task_for, runs) -> None:
+    """The table of :func:`friction_rows` (markdown)."""
+    print("\n| run | pivot friction ratio \\|F_t\\|/F_n: median at 3–15° / max / last | translation, sticking pivot: "
+          "final (°) | translation, pivot sliding along x: final (°) / slide (mm) |")
+    print("|---|---|---|---|")
+    for r in friction_rows(hw, cup, task_for, runs):
+        print(f"| {r['run']} | {r['ratio_early_median']:.2f} / {r['ratio_max']:.2f} / {r['ratio_last']:.2f} | "
+              f"{r['translation_sticking_deg']:.1f} | {r['translation_sliding_deg']:.1f} / {r['slide_mm']:.1f} |")
 
 
 def axes_table(hw, cup, task_for, tilted) -> None:

@@ -411,3 +411,20 @@ def test_replay_cup_model_takes_the_stiffness_source():
 
     assert load_cup(shipped_dataset(), 20).stiffness_from == "wrench"
     assert load_cup(shipped_dataset(), 20, "deformation").stiffness_from == "deformation"
+
+
+def test_hardware_pivot_friction_and_the_sliding_translation_channel(hardware_dir, load_script):
+    """docs/replay.md § "Against the measured angles", 7.: the table force that holds the metal
+    block, from the recorded wrench alone, asks for a friction ratio near 0.45 early in the tilt
+    and far less at the end; a pivot free to slide along +x lowers the translation channel but
+    leaves it above the measured 62.19°."""
+    from cupjax.core.cup import LocalLinearCup
+    from cupjax.io.datasets import read_paper_json
+
+    diag, replay_all = load_script("replay_diagnosis"), load_script("replay_all")
+    cup = LocalLinearCup.fit(read_paper_json(hardware_dir / "calibration" / "cup_calibration.json"), k=20)
+    (r,) = diag.friction_rows(hardware_dir, cup, replay_all.task_for, ["heavy_2"])
+    assert 0.35 < r["ratio_early_median"] <= r["ratio_max"] < 0.6
+    assert r["ratio_last"] < 0.5 * r["ratio_early_median"]
+    assert r["slide_mm"] > 0.0
+    assert 62.19 < r["translation_sliding_deg"] < r["translation_sticking_deg"]
