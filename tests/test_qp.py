@@ -494,3 +494,66 @@ def test_fused_boxosqp_rejects_a_schedule_it_cannot_fuse():
         QB._fused_boxosqp_class()(termination_check_frequency=3)
     with pytest.raises(ValueError, match="iteration"):
         Q.BoxOSQPBackend(iteration="unrolled")
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_one_variable_qps_are_solved_exactly_against_cvxopt(seed):
+    """Three equalities on four variables leave one: the front end clips the unconstrained
+    minimiser to the rows' interval (``qp_backends.solve_scalar``), for every backend alike."""
+    qp, data, scale = random_qp(seed, n=4, me=3, mi=8, redundant=False)
+    x_ref = cvx_solve(*data)
+    for backend in BACKENDS:
+        sol = jax.jit(Q.solve, static_argnums=1)(qp, backend)
+        assert int(sol.status) == Q.SOLVED and int(sol.iterations) == 0
+        np.testing.assert_allclose(np.asarray(sol.x) / scale, x_ref / scale, atol=1e-7)
+        assert float(sol.dual_residual) < 1e-9 and float(sol.primal_residual) < 1e-9
+
+
+def test_solve_scalar_cases():
+    """Each end of the interval, the interior, a zero row, infeasibility and unboundedness,
+    with the multipliers' OSQP signs and stationarity ``H z + g + Gᵀ y = 0``."""
+    from cupjax.core.qp_backends import solve_scalar
+
+    # rows: 2z ≤ 2; −3 ≤ −z ≤ 4; a zero row with 0 ∈ [−1, 1]; z ≥ −2: the interval [−2, 1]
+    G = jnp.array([[2.0], [-1.0], [0.0], [1.0]])
+    l, u = jnp.array([-jnp.inf, -3.0, -1.0, -2.0]), jnp.array([2.0, 4.0, 1.0, jnp.inf])
+    for g, rows, z_want, row, sign in [(-5.0, 4, 1.0, 0, 1.0),  # row 0 at its upper bound
+                                       (9.0, 4, -2.0, 3, -1.0),  # row 3 at its lower bound
+                                       (9.0, 3, -4.0, 1, 1.0),  # without row 3: −z at its upper bound 4
+                                       (-0.5, 4, 0.5, None, 0.0)]:
+        z, y, st = solve_scalar(jnp.array([[1.0]]), jnp.array([g]), G[:rows], l[:rows], u[:rows])
+        assert int(st) == Q.SOLVED and abs(float(z[0]) - z_want) < 1e-14
+        assert abs(float(z[0]) + g + float(G[:rows, 0] @ y)) < 1e-12
+        if row is None:
+            assert not np.any(np.asarray(y))
+        else:
+            assert np.sign(float(y[row])) == sign and np.count_nonzero(np.asarray(y)) == 1
+    G, l, u = G[:3], l[:3], u[:3]
+    _, _, st = solve_scalar(jnp.array([[1.0]]), jnp.array([0.0]), G, jnp.array([1.5, -3.0, -1.0]), u)  # 2z ∈ [1.5, 2]: z ∈ [0.75, 1]
+    assert int(st) == Q.SOLVED
+    _, _, st = solve_scalar(jnp.array([[1.0]]), jnp.array([0.0]), G, jnp.array([3.0, -3.0, -1.0]), u)  # z ≥ 1.5 > 1
+    assert int(st) == Q.PRIMAL_INFEASIBLE
+    _, _, st = solve_scalar(jnp.array([[1.0]]), jnp.array([0.0]), G, l, jnp.array([2.0, 4.0, -0.5]))  # 0 ∉ [−1, −0.5]
+    assert int(st) == Q.PRIMAL_INFEASIBLE
+    _, _, st = solve_scalar(jnp.array([[0.0]]), jnp.array([1.0]), G[:1], l[:1], u[:1])  # linear, open below
+    assert int(st) == Q.DUAL_INFEASIBLE
+
+
+@pytest.mark.parametrize("active", [True, False])
+def test_one_variable_qp_gradient_matches_finite_differences(active):
+    """d x / d q through the clip, on an active bound and in the interior."""
+    P = np.diag([1.0, 2.0])
+    A, b = np.array([[1.0, -1.0]]), np.array([0.0])  # x1 = x2: one variable left
+    C, l, u = np.array([[1.0, 0.0]]), np.array([-1.0]), np.array([0.2 if active else 5.0])
+    v = np.array([0.3, -0.7])
+
+    def f(q):
+        return jnp.dot(Q.solve(Q.QP.make(P, q, A, b, C, l, u), BACKENDS[0]).x, v)
+
+    q0 = jnp.array([-1.0, -1.5])
+    sol = Q.solve(Q.QP.make(P, q0, A, b, C, l, u), BACKENDS[0])
+    assert (abs(float(sol.x[0]) - 0.2) < 1e-12) == active
+    d = jnp.array([0.4, -0.9])
+    h = 1e-6
+    fd = (f(q0 + h * d) - f(q0 - h * d)) / (2 * h)
+    assert abs(float(jnp.dot(jax.grad(f)(q0), d) - fd)) < 1e-8

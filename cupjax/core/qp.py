@@ -68,6 +68,7 @@ from cupjax.core.qp_backends import (
     Reduced,
     Status,
     parse_backend,
+    solve_scalar,
 )
 
 __all__ = [
@@ -274,13 +275,19 @@ def solve(qp: QP, backend: Any = None, init: WarmStart | None = None, check_tol:
     check_tol: tolerance of the independent validation (normalised units: a unit
       row of a constraint, variables in units of ``x_scale``).
     Pure JAX: jit / vmap (over the data) / grad (BoxOSQP: implicit differentiation;
-    interior point: unrolled) all work; ``backend`` must be static under jit.
+    interior point: unrolled) all work; ``backend`` must be static under jit.  A reduced
+    problem without inequality rows is one linear solve, and one with a single variable left
+    is solved exactly by :func:`~cupjax.core.qp_backends.solve_scalar` (no backend runs;
+    ``iterations`` 0).
     """
     backend = BoxOSQPBackend() if backend is None else backend
     red = reduce_qp(qp)
     if qp.n_ineq == 0:  # equality-constrained only: one linear solve
         z = jnp.linalg.solve(red.H, -red.g)
         y, bstatus, iters = jnp.zeros((0,), z.dtype), jnp.asarray(SOLVED), jnp.asarray(1)
+    elif red.H.shape[-1] == 1:  # one variable left after the equalities: the clip to an interval
+        z, y, bstatus = solve_scalar(red.H, red.g, red.G, red.lr, red.ur)
+        iters = jnp.asarray(0)
     else:
         z, y, bstatus, iters = backend.run(red, init)
     xt = red.x0 + red.B @ z

@@ -53,7 +53,7 @@ with warnings.catch_warnings():  # jaxopt 0.8.5 warns on import that it is no lo
     from jaxopt.base import KKTSolution, OptStep
     from jaxopt.tree_util import tree_inf_norm
 
-__all__ = ["Reduced", "BoxOSQPBackend", "InteriorPointBackend", "parse_backend", "polish", "equilibrate", "Status", "UNSOLVED", "SOLVED",
+__all__ = ["Reduced", "BoxOSQPBackend", "InteriorPointBackend", "parse_backend", "polish", "equilibrate", "solve_scalar", "Status", "UNSOLVED", "SOLVED",
            "DUAL_INFEASIBLE", "PRIMAL_INFEASIBLE", "INVALID"]
 
 
@@ -183,6 +183,39 @@ class BoxOSQPBackend:
 
             z, y, status = jax.lax.cond(status == UNSOLVED, interior, lambda a: a, (z, y, status))
         return z, y, status, sol.state.iter_num
+
+
+def solve_scalar(H, g, G, l, u, tol: float = 1e-9):
+    """The reduced problem in ONE variable, exactly: ``min ½Hz² + gz  s.t.  l ≤ G z ≤ u``
+    (``H`` (1, 1), ``g`` (1,), ``G`` (m, 1)).  The rows bound z to one interval
+    ``[lo, hi]`` (a row ``l_i ≤ G_i z ≤ u_i`` gives ``[l_i, u_i] / G_i``, swapped where
+    ``G_i < 0``); z is the unconstrained minimiser ``−g/H`` clipped to it.  The multiplier of
+    the row that sets the active end takes the whole stationarity residual (OSQP sign:
+    ``y > 0`` on an upper bound, ``y < 0`` on a lower), the others are 0.  Status:
+    PRIMAL_INFEASIBLE where ``lo > hi`` by more than ``tol·(1 + |lo| + |hi|)`` or a zero row's
+    bounds exclude 0; DUAL_INFEASIBLE where ``H ≤ 0`` and the interval is open on the side
+    ``g`` descends to.  Derivatives are those of the clip (exact away from a kink).  Returns
+    ``(z (1,), y (m,), status)``."""
+    h, c, a = H[0, 0], g[0], G[:, 0]
+    zero = jnp.abs(a) <= 1e-12 * jnp.maximum(jnp.max(jnp.abs(a)), 1e-300)
+    a_s = jnp.where(zero, 1.0, a)
+    lo_i = jnp.where(zero, -jnp.inf, jnp.where(a > 0, l / a_s, u / a_s))
+    hi_i = jnp.where(zero, jnp.inf, jnp.where(a > 0, u / a_s, l / a_s))
+    i_lo, i_hi = jnp.argmax(lo_i), jnp.argmin(hi_i)
+    lo, hi = lo_i[i_lo], hi_i[i_hi]
+    convex = h > 0.0
+    z_free = jnp.where(convex, -c / jnp.where(convex, h, 1.0), jnp.where(c > 0, -jnp.inf, jnp.inf))
+    z = jnp.minimum(jnp.maximum(z_free, lo), hi)
+    r = h * z + c  # stationarity residual, carried by the row at the active end
+    at_hi = (z >= hi) & (z_free > hi)
+    at_lo = (z <= lo) & (z_free < lo) & ~at_hi
+    row = jnp.where(at_hi, i_hi, i_lo)
+    y = jnp.where((at_hi | at_lo) & (jnp.arange(a.shape[0]) == row), -r / a_s[row], 0.0)
+    zero_bad = jnp.any(zero & ((l > tol) | (u < -tol)))
+    infeasible = (lo - hi > tol * (1.0 + jnp.abs(lo) + jnp.abs(hi))) | zero_bad
+    unbounded = ~jnp.isfinite(z)
+    status = jnp.where(infeasible, PRIMAL_INFEASIBLE, jnp.where(unbounded, DUAL_INFEASIBLE, SOLVED))
+    return jnp.where(jnp.isfinite(z), z, 0.0)[None], jnp.where(jnp.isfinite(y), y, 0.0), status
 
 
 POLISH_ITERS = 8  #: the most active-set corrections :func:`polish` makes
