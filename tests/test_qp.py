@@ -541,19 +541,43 @@ def test_solve_scalar_cases():
 
 @pytest.mark.parametrize("active", [True, False])
 def test_one_variable_qp_gradient_matches_finite_differences(active):
-    """d x / d q through the clip, on an active bound and in the interior."""
+    """d x / d (q, C) through the clip, on an active bound and in the interior, with a row whose
+    bound is absent (an infinite bound must not turn the derivative into NaN)."""
     P = np.diag([1.0, 2.0])
     A, b = np.array([[1.0, -1.0]]), np.array([0.0])  # x1 = x2: one variable left
-    C, l, u = np.array([[1.0, 0.0]]), np.array([-1.0]), np.array([0.2 if active else 5.0])
+    l, u = np.array([-1.0, -np.inf]), np.array([0.2 if active else 5.0, 7.0])
     v = np.array([0.3, -0.7])
 
-    def f(q):
+    def f(q, C):
         return jnp.dot(Q.solve(Q.QP.make(P, q, A, b, C, l, u), BACKENDS[0]).x, v)
 
-    q0 = jnp.array([-1.0, -1.5])
-    sol = Q.solve(Q.QP.make(P, q0, A, b, C, l, u), BACKENDS[0])
+    q0, C0 = jnp.array([-1.0, -1.5]), jnp.array([[1.0, 0.0], [0.5, 0.5]])
+    sol = Q.solve(Q.QP.make(P, q0, A, b, C0, l, u), BACKENDS[0])
+    assert int(sol.status) == Q.SOLVED
     assert (abs(float(sol.x[0]) - 0.2) < 1e-12) == active
-    d = jnp.array([0.4, -0.9])
+    dq, dC = jnp.array([0.4, -0.9]), jnp.array([[0.3, -0.2], [0.1, 0.25]])
     h = 1e-6
-    fd = (f(q0 + h * d) - f(q0 - h * d)) / (2 * h)
-    assert abs(float(jnp.dot(jax.grad(f)(q0), d) - fd)) < 1e-8
+    fd = (f(q0 + h * dq, C0 + h * dC) - f(q0 - h * dq, C0 - h * dC)) / (2 * h)
+    gq, gC = jax.grad(f, argnums=(0, 1))(q0, C0)
+    assert np.all(np.isfinite(np.asarray(gC)))
+    assert abs(float(jnp.dot(gq, dq) + jnp.sum(gC * dC)) - float(fd)) < 1e-8
+    assert (abs(float(jnp.sum(gC * dC))) > 1e-6) == active  # C matters only through the active row
+
+
+@pytest.mark.parametrize("backend", BACKENDS, ids=["boxosqp", "interior"])
+def test_gradient_through_a_row_with_an_absent_bound_matches_finite_differences(backend):
+    """d x / d C with an infinite bound on an inactive row: the row normalisation divides the
+    bounds by the row norm, and an infinite bound must carry no derivative (not 0 · ∞ = NaN)."""
+    P = np.diag([1.0, 2.0])
+    l, u = np.array([-1.0, -np.inf]), np.array([0.2, 7.0])
+    v = np.array([0.3, -0.7])
+
+    def f(C):
+        return jnp.dot(Q.solve(Q.QP.make(P, jnp.array([-1.0, -1.5]), None, None, C, l, u), backend).x, v)
+
+    C0, dC = jnp.array([[1.0, 0.0], [0.5, 0.5]]), jnp.array([[0.3, -0.2], [0.1, 0.25]])
+    g = jax.grad(f)(C0)
+    assert np.all(np.isfinite(np.asarray(g)))
+    h = 1e-6
+    fd = (f(C0 + h * dC) - f(C0 - h * dC)) / (2 * h)
+    assert abs(float(jnp.sum(g * dC) - fd)) < 1e-6

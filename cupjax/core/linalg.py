@@ -34,9 +34,17 @@ def inv3(M: ArrayLike) -> jnp.ndarray:
 
 
 def row_normalise(A: ArrayLike, *rhs) -> tuple[jnp.ndarray, ...]:
+    """``(A / n, *(r / n for r in rhs), n)`` with ``n`` the row norms of ``A`` (1 for a zero
+    row).  An infinite entry of a right-hand side (an absent bound) stays infinite and
+    carries no derivative: no ``0 · ∞`` reaches the gradient of ``A``."""
     nrm = jnp.linalg.norm(A, axis=-1)
     nrm = jnp.where(nrm > 1e-300, nrm, 1.0)
-    return (A / nrm[:, None],) + tuple(r / nrm for r in rhs) + (nrm,)
+
+    def div(r):
+        fin = jnp.isfinite(r)
+        return jnp.where(fin, jnp.where(fin, r, 0.0) / nrm, r)
+
+    return (A / nrm[:, None],) + tuple(div(r) for r in rhs) + (nrm,)
 
 
 def lower_solve_unrolled(L: ArrayLike, Bm: ArrayLike) -> jnp.ndarray:

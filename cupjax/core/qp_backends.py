@@ -194,17 +194,24 @@ def solve_scalar(H, g, G, l, u, tol: float = 1e-9):
     ``y > 0`` on an upper bound, ``y < 0`` on a lower), the others are 0.  Status:
     PRIMAL_INFEASIBLE where ``lo > hi`` by more than ``tol·(1 + |lo| + |hi|)`` or a zero row's
     bounds exclude 0; DUAL_INFEASIBLE where ``H ≤ 0`` and the interval is open on the side
-    ``g`` descends to.  Derivatives are those of the clip (exact away from a kink).  Returns
+    ``g`` descends to.  Derivatives (in H, g, G and the bounds) are those of the clip, exact
+    away from a kink; an absent (infinite) bound contributes none.  Returns
     ``(z (1,), y (m,), status)``."""
     h, c, a = H[0, 0], g[0], G[:, 0]
     zero = jnp.abs(a) <= 1e-12 * jnp.maximum(jnp.max(jnp.abs(a)), 1e-300)
     a_s = jnp.where(zero, 1.0, a)
-    lo_i = jnp.where(zero, -jnp.inf, jnp.where(a > 0, l / a_s, u / a_s))
-    hi_i = jnp.where(zero, jnp.inf, jnp.where(a > 0, u / a_s, l / a_s))
+
+    def ratio(b, absent):  # b / a where b is finite, else ±inf (no inf·0 in the derivative)
+        fin = jnp.isfinite(b) & ~zero
+        return jnp.where(fin, jnp.where(fin, b, 0.0) / a_s, absent)
+
+    lo_i = jnp.where(a > 0, ratio(l, -jnp.inf), ratio(u, -jnp.inf))
+    hi_i = jnp.where(a > 0, ratio(u, jnp.inf), ratio(l, jnp.inf))
     i_lo, i_hi = jnp.argmax(lo_i), jnp.argmin(hi_i)
     lo, hi = lo_i[i_lo], hi_i[i_hi]
     convex = h > 0.0
-    z_free = jnp.where(convex, -c / jnp.where(convex, h, 1.0), jnp.where(c > 0, -jnp.inf, jnp.inf))
+    z_free = jnp.where(convex, -c / jnp.where(convex, h, 1.0),
+                       jnp.where(c > 0, -jnp.inf, jnp.where(c < 0, jnp.inf, 0.0)))
     z = jnp.minimum(jnp.maximum(z_free, lo), hi)
     r = h * z + c  # stationarity residual, carried by the row at the active end
     at_hi = (z >= hi) & (z_free > hi)
