@@ -332,6 +332,28 @@ def test_presets_and_derived_geometry():
         Scenario.wood(contact=7)
 
 
+@pytest.mark.parametrize("t", [0.5e-3, 2e-3, 8e-3, 10e-3])
+def test_the_pad_is_a_foam_layer_whose_stiffness_falls_with_its_thickness(t):
+    """The pad's compliance is a foam layer's, t / (E π r²) axially and 4 t / (E π r⁴) in
+    bending (closed form): linear in the thickness, so a thin pad is stiff and no pad has no
+    compliance; the default modulus puts the paper's 8 mm pad at 3000 N/m.  The analytic law
+    is the cup in series with it, k_z k_p / (k_z + k_p)."""
+    from cupjax.sim.scene import PAD_MODULUS, pad_compliance
+
+    r = 0.01245
+    ax, b = pad_compliance(t, PAD_MODULUS, r)
+    assert ax == pytest.approx(t / (PAD_MODULUS * np.pi * r**2), rel=1e-14)
+    assert b == pytest.approx(t / (PAD_MODULUS * np.pi * r**4 / 4), rel=1e-14)
+    assert ax == pytest.approx((t / 8e-3) / 3000.0, rel=1e-12)  # 8 mm: 3000 N/m
+    assert pad_compliance(0.0, PAD_MODULUS, r) == (0.0, 0.0)
+    sc = Scenario.wood(pad_thickness=t, cup=P)
+    kz = float(P.k_axial) * float(P.stiffness_scale)
+    kp = 1.0 / ax
+    assert float(sc.true_cup().k_axial) * float(P.stiffness_scale) == pytest.approx(kz * kp / (kz + kp), rel=1e-12)
+    soft = Scenario.wood(pad_thickness=t, pad_modulus=PAD_MODULUS / 2, cup=P)
+    assert float(soft.true_cup().k_axial) < float(sc.true_cup().k_axial)
+
+
 def test_sensor_lowpass_cuts_noise_and_follows_a_static_load():
     """The F/T's on-board low-pass: a cup at rest reads the same mean wrench with less noise."""
     def readings(fc):

@@ -127,7 +127,7 @@ def test_pad_in_series_is_an_equilibrium(fitted):
     """With a pad, the cup and the pad carry the same axial force and bending torque."""
     from cupjax.sim.scene import Scenario
 
-    sc = Scenario.wood(cup=fitted[0], pad_thickness=0.008, pad_stiffness=3000.0)
+    sc = Scenario.wood(cup=fitted[0], pad_thickness=0.008)
     P = sc.true_cup()
     assert P.pad_iters > 0
     X = jnp.array([0.0005, -0.0003, -0.016, 0.05, -0.08, 0.001])

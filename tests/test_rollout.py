@@ -267,9 +267,9 @@ def _leaves(tree):
     return {jax.tree_util.keystr(k): np.asarray(v) for k, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
 
 
-@pytest.mark.parametrize("errors", [{}, dict(stiffness_scale=1.2), dict(pad=8e-3),
+@pytest.mark.parametrize("errors", [{}, dict(stiffness_scale=1.2), dict(pad=8e-3), dict(pad=1.5e-3),
                                     dict(pad=8e-3, stiffness_scale=0.8, table_offset=1e-3, friction=0.7)],
-                         ids=["none", "stiffness-1.2", "pad-8mm", "all"])
+                         ids=["none", "stiffness-1.2", "pad-8mm", "pad-1.5mm", "all"])
 def test_plant_arrays_of_the_fitted_cup_equal_the_c_scenarios(errors):
     """``plant_arrays`` (jnp, traced) of the fitted plant equals ``mjx_plant.scenario_arrays`` of the
     C engine's Scenario with the same errors (``Scenario.true_cup``: stiffness, pad in series),

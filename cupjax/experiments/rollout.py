@@ -83,7 +83,7 @@ from cupjax.sim.collect import CollectConfig, sample_deformations
 from cupjax.sim.cup_fitted import PAD_ITERS, FittedCupParams
 from cupjax.sim.cup_law import DEFAULT_PLANT_CUP
 from cupjax.sim.cup_truth import CupTruthParams, tip_wrench
-from cupjax.sim.scene import Scenario
+from cupjax.sim.scene import Scenario, pad_compliance
 
 __all__ = ["EpisodeScenario", "EpisodeTrajectory", "Episode", "make_episode", "episode_jit", "episode_scenario",
            "stack_scenarios", "rollout", "rollout_batch", "place_batch", "summary_batch_fn", "summarize", "synthetic_cup_dataset",
@@ -220,8 +220,9 @@ def plant_arrays(episode: Episode, es: EpisodeScenario) -> mjx_plant.ScenarioArr
     * analytic (``CupTruthParams``): stiffness scaled, and its k_z, k_b, k_c replaced by the
       series values with the pad spring (pad > 0);
     * fitted (``FittedCupParams``): stiffness scaled; the pad as the law's exact series
-      combination, ``pad_compliance = (1/k_p, 1/k_pb, 1/k_pb)`` where pad > 0 and 0 elsewhere
-      (k_p = ``pad_stiffness`` N/m, k_pb = k_p r²/4 N·m/rad, r the seal radius) with the static
+      combination, ``pad_compliance = (1/k_p, 1/k_pb, 1/k_pb)``, 0 where pad = 0
+      (``scene.pad_compliance``: k_p = E π r² / t N/m for the pad's thickness t and the
+      scenario's ``pad_modulus`` E, k_pb = k_p r²/4 N·m/rad, r the seal radius) with the static
       ``pad_iters = cup_fitted.PAD_ITERS`` when the episode may carry a pad
       (``Episode.pad``); without, a pad > 0 makes the scenario's cup (and outcome) NaN and a
       concrete one is refused (:func:`check_pad`)."""
@@ -229,22 +230,22 @@ def plant_arrays(episode: Episode, es: EpisodeScenario) -> mjx_plant.ScenarioArr
     kp = sa.kernel
     cup0 = kp.cup
     s = cup0.stiffness_scale * es.stiffness_scale
-    kpad = jnp.asarray(base.pad_stiffness, jnp.float64)
-    r = jnp.asarray(base.seal.radius, jnp.float64)
-    kpb = kpad * r**2 / 4.0
+    r = float(base.seal.radius)
+    # the pad's series compliance, linear in its (traced) thickness: none where pad = 0
+    c_ax, c_b = pad_compliance(es.pad, float(base.pad_modulus), r)
     has_pad = es.pad > 0
     if isinstance(cup0, FittedCupParams):
         check_pad(episode, es.pad)
         if episode.pad:
-            pc = jnp.where(has_pad, jnp.stack([1.0 / kpad, 1.0 / kpb, 1.0 / kpb]), 0.0)
+            pc = jnp.stack([c_ax, c_b, c_b])
             cup = cup0.replace(stiffness_scale=s, pad_compliance=pc, pad_iters=PAD_ITERS)
         else:  # no pad traced: a traced pad > 0 cannot be honoured, so its outcome is NaN
             cup = cup0.replace(stiffness_scale=jnp.where(has_pad, jnp.nan, s))
     else:
         kz, kb = cup0.k_axial * s, cup0.k_bend * s
-        # the pad spring in series (Scenario.true_cup), switched on for pad > 0 only
-        fz = jnp.where(has_pad, kpad / (kz + kpad), 1.0)
-        fb = jnp.where(has_pad, kpb / (kb + kpb), 1.0)
+        # the pad spring in series (Scenario.true_cup): k_p / (k_z + k_p) = 1 / (1 + k_z c_p)
+        fz = 1.0 / (1.0 + kz * c_ax)
+        fb = 1.0 / (1.0 + kb * c_b)
         cup = dataclasses.replace(cup0, stiffness_scale=s, k_axial=cup0.k_axial * fz, k_bend=cup0.k_bend * fb,
                                   k_couple=cup0.k_couple * jnp.sqrt(fb))
     p_oc = kp.p_oc.at[2].add(es.pad)

@@ -42,6 +42,8 @@ __all__ = [
     "PAPER_CUP_SEAL",
     "ANALYTIC_CUP_SEAL",
     "plant_seal",
+    "PAD_MODULUS",
+    "pad_compliance",
 ]
 
 #: rotation of the contact frame C' in the object frame on the top face (z into the object)
@@ -68,6 +70,23 @@ PAPER_CUP_SEAL = RingSeal(mu=0.31, vacuum_force=30.0, radius=0.01245, kappa=2.1,
 ANALYTIC_CUP_SEAL = _true_ring_seal()
 
 
+#: Young's modulus (Pa) of the simulated foam pad: a soft flexible polyurethane foam (such
+#: foams span about 10–100 kPa).  The value puts the paper's 8 mm pad under the cup's 12.45 mm
+#: lip at 3000 N/m axially: E = 3000 N/m · 8 mm / (π · 12.45² mm²) = 49.3 kPa.
+PAD_MODULUS = 3000.0 * 0.008 / (math.pi * 0.01245**2)
+
+
+def pad_compliance(thickness, modulus, radius):
+    """Series compliance of a foam pad of ``thickness`` (m) and Young's modulus ``modulus``
+    (Pa) under the cup's lip of ``radius`` (m): a layer compressed by a rigid disc of area
+    A = π r², axial ``t / (E A)`` (m/N) and in bending about a lip diameter
+    ``t / (E I)`` = 4 t / (E A r²) (rad/(N·m), I = π r⁴ / 4).  Linear in the thickness (no
+    pad, no compliance); works on floats and traced arrays.  Returns (axial, bending)."""
+    area = math.pi * radius**2
+    axial = thickness / (modulus * area)
+    return axial, 4.0 * axial / radius**2
+
+
 def plant_seal(cup: CupParams) -> RingSeal:
     """The plant's true seal that goes with a cup law (the one place that pairs them):
     :data:`PAPER_CUP_SEAL` (the ring holding every real calibration sample) for the law fitted to
@@ -90,7 +109,9 @@ class Scenario:
       start_compression (m): the start hand pose compresses the nominal cup by this.
     Errors (unknown to the controller):
       table_offset (m): true table height minus nominal (the paper: ±2 mm);
-      pad_thickness (m), pad_stiffness (N/m): compliant pad on the top face (paper: 8 mm foam);
+      pad_thickness (m), pad_modulus (Pa): compliant foam pad on the top face (paper: 8 mm
+        foam), a layer of Young's modulus E under the cup's lip: its stiffness E π r² / t falls
+        with its thickness t (:func:`pad_compliance`; default :data:`PAD_MODULUS`);
       mass_scale, size_scale (–): true mass / size = nominal × scale;
       friction (–): block–table Coulomb coefficient;
       cup_stiffness_scale (–): multiplies the cup's elastic energy;
@@ -123,7 +144,7 @@ class Scenario:
     start_compression: float = 0.016
     table_offset: float = 0.0
     pad_thickness: float = 0.0
-    pad_stiffness: float = 3000.0
+    pad_modulus: float = PAD_MODULUS
     mass_scale: float = 1.0
     size_scale: float = 1.0
     friction: float = 1.0
@@ -187,7 +208,7 @@ class Scenario:
                 raise ValueError(f"Scenario.{name} must have 3 entries, got {len(tuple(v))}")
             for i, x in enumerate(v):
                 (positive if name == "half_size" else finite)(f"{name}[{i}]", x)
-        for name in ("mass", "gripper_length", "pad_stiffness", "mass_scale", "size_scale", "cup_stiffness_scale",
+        for name in ("mass", "gripper_length", "pad_modulus", "mass_scale", "size_scale", "cup_stiffness_scale",
                      "physics_dt", "control_dt", "sensor_dt", "robot_dt", "hand_tau", "hand_max_speed",
                      "hand_max_rate", "start_compression"):
             positive(name, getattr(self, name))
@@ -259,29 +280,26 @@ class Scenario:
     def true_cup(self) -> CupParams:
         """The cup law the plant applies: the scenario's cup, stiffness scaled, in series with the pad.
 
-        The pad is modelled as a linear spring of stiffness ``pad_stiffness`` (N/m) in series
-        axially, and ``pad_stiffness·r²/4`` (N·m/rad) in series in bending (r = seal radius).
-        Analytic law: its k_z, k_b (and k_c) are replaced by the series values; fitted law:
-        the exact series combination (an inner minimisation over the pad's deformation,
-        ``cup_fitted.sealed_energy``).
+        The pad (:func:`pad_compliance`, thickness t, modulus E) is a linear spring of
+        stiffness k_p = E π r² / t (N/m) in series axially, and k_pb = k_p r²/4 (N·m/rad) in
+        series in bending (r = seal radius).  Analytic law: its k_z, k_b (and k_c) are
+        replaced by the series values; fitted law: the exact series combination (an inner
+        minimisation over the pad's deformation, ``cup_fitted.sealed_energy``).
         """
+        c_ax, c_b = pad_compliance(float(self.pad_thickness), float(self.pad_modulus), float(self.seal.radius))
         if isinstance(self.cup, FittedCupParams):
             import jax.numpy as jnp
 
             cup = self.cup.replace(stiffness_scale=jnp.asarray(float(self.cup.stiffness_scale) * float(self.cup_stiffness_scale)))
             if self.pad_thickness > 0:
-                kp = float(self.pad_stiffness)
-                kpb = kp * float(self.seal.radius) ** 2 / 4.0
-                cup = cup.replace(pad_compliance=jnp.asarray([1.0 / kp, 1.0 / kpb, 1.0 / kpb]), pad_iters=PAD_ITERS)
+                cup = cup.replace(pad_compliance=jnp.asarray([c_ax, c_b, c_b]), pad_iters=PAD_ITERS)
             return cup
         cup = dataclasses.replace(self.cup, stiffness_scale=float(self.cup.stiffness_scale) * float(self.cup_stiffness_scale))
         if self.pad_thickness > 0:
-            kp = float(self.pad_stiffness)
             kz = float(cup.k_axial) * float(cup.stiffness_scale)
             kb = float(cup.k_bend) * float(cup.stiffness_scale)
-            kpb = kp * float(self.seal.radius) ** 2 / 4.0
-            fz = kp / (kz + kp)
-            fb = kpb / (kb + kpb)
+            fz = 1.0 / (1.0 + kz * c_ax)  # = k_p / (k_z + k_p)
+            fb = 1.0 / (1.0 + kb * c_b)
             cup = dataclasses.replace(cup, k_axial=float(cup.k_axial) * fz, k_bend=float(cup.k_bend) * fb,
                                       k_couple=float(cup.k_couple) * math.sqrt(fb * 1.0))
         return cup
