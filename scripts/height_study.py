@@ -37,11 +37,18 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="sensor-noise seeds")
     ap.add_argument("--modes", nargs="+", default=["off", "observe"], help="init_height modes to compare")
     ap.add_argument("--json", default=None, help="write every run's numbers here (JSON)")
+    ap.add_argument("--conditions", nargs="+", default=None, metavar="NAME",
+                    help="only these conditions, by name (default: all): " + ", ".join(f"'{n}'" for n, _ in CONDITIONS))
     ap.add_argument("--plant-cup", choices=("analytic", "fitted"), default=None,
                     help="the plant's cup law (TiltConfig.plant_cup; default the library's, cup_law.DEFAULT_PLANT_CUP)")
     ap.add_argument("--stiffness-from", choices=("wrench", "deformation"), default=None,
                     help="where the controller's stiffness K comes from (TiltConfig.stiffness_from; default the main job's)")
     a = ap.parse_args(argv)
+    names = [n for n, _ in CONDITIONS]
+    unknown = [c for c in (a.conditions or []) if c not in names]
+    if unknown:
+        ap.error(f"--conditions: unknown {', '.join(map(repr, unknown))}; choose from {', '.join(map(repr, names))}")
+    conditions = [c for c in CONDITIONS if a.conditions is None or c[0] in a.conditions]
     chosen = {k: v for k, v in (("plant_cup", a.plant_cup), ("stiffness_from", a.stiffness_from)) if v is not None}
     from tqdm import tqdm
 
@@ -49,9 +56,9 @@ def main(argv=None) -> int:
     from cupjax.experiments.tilt import run_tilt
 
     rows = []
-    bar = tqdm(total=len(CONDITIONS) * len(a.seeds) * len(a.modes), unit="run")
+    bar = tqdm(total=len(conditions) * len(a.seeds) * len(a.modes), unit="run")
     cup = None
-    for name, kw in CONDITIONS:
+    for name, kw in conditions:
         for mode in a.modes:
             for seed in a.seeds:
                 bar.set_postfix_str(f"{name} {mode} seed {seed}")
@@ -66,7 +73,7 @@ def main(argv=None) -> int:
     print(f"\ncommit {commit}, seeds {a.seeds}; final angle per seed (max |est. error|), ! = seal lost\n")
     print("| condition | " + " | ".join(f"`{m}`" for m in a.modes) + " |")
     print("|---|" + "---|" * len(a.modes))
-    for name, _ in CONDITIONS:
+    for name, _ in conditions:
         cells = []
         for mode in a.modes:
             rs = [r for r in rows if r["condition"] == name and r["mode"] == mode]

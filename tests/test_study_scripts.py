@@ -37,3 +37,17 @@ def test_the_plant_and_stiffness_options_reach_every_run(name, argv, load_script
     with pytest.raises(SystemExit):
         m.main(argv + ["--plant-cup", "glued"])
     capsys.readouterr()
+
+
+def test_the_height_study_runs_only_the_chosen_conditions(load_script, monkeypatch, capsys):
+    from cupjax.experiments import tilt
+
+    m = load_script("height_study")
+    seen: list = []
+    monkeypatch.setattr(tilt, "run_tilt", _stub(seen))
+    assert m.main(["--seeds", "0", "--modes", "observe", "--conditions", "4 mm pad", "10 mm pad"]) == 0
+    assert [c.pad_mm for c in seen] == [4.0, 10.0]
+    assert "| 4 mm pad |" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        m.main(["--conditions", "5 mm pad"])
+    assert "--conditions: unknown '5 mm pad'" in capsys.readouterr().err
