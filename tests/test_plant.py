@@ -352,6 +352,9 @@ def test_the_pad_is_a_foam_layer_whose_stiffness_falls_with_its_thickness(t):
     assert float(sc.true_cup().k_axial) * float(P.stiffness_scale) == pytest.approx(kz * kp / (kz + kp), rel=1e-12)
     soft = Scenario.wood(pad_thickness=t, pad_modulus=PAD_MODULUS / 2, cup=P)
     assert float(soft.true_cup().k_axial) < float(sc.true_cup().k_axial)
+    from cupjax.cli.options import CONCEPTS
+
+    assert f"{PAD_MODULUS / 1e3:.1f} kPa" in CONCEPTS["pad-mm"]  # the CLI's help states the same foam
 
 
 def test_sensor_lowpass_cuts_noise_and_follows_a_static_load():

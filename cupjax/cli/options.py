@@ -91,7 +91,7 @@ CONCEPTS: dict[str, str] = {
     "k": "neighbours of the local cup model (count)",
     "stiffness-from": STIFFNESS_FROM_HELP,
     "table-offset-mm": "true table height minus nominal, unknown to the controller (mm; + = higher)",
-    "pad-mm": "compliant foam pad on the block's top face, unknown to the controller (mm thick)",
+    "pad-mm": "compliant foam pad on the block's top face, unknown to the controller (mm thick; a foam layer of Young's modulus 49.3 kPa under the cup's lip, so 3000 N/m at 8 mm, stiffer when thinner)",
     "mass-scale": "true block mass / nominal, unknown to the controller (ratio)",
     "stiffness-scale": "true cup stiffness / nominal, unknown to the controller (ratio)",
     "friction": "true block–table friction coefficient (dimensionless; nominal 1.0)",
