@@ -301,6 +301,24 @@ def test_plant_arrays_of_the_fitted_cup_equal_the_c_scenarios(errors):
             assert np.all(np.asarray(got.kernel.cup.pad_compliance) == 0.0)
 
 
+@pytest.mark.parametrize("pad", [0.0, 1.5e-3, 8e-3], ids=["no-pad", "pad-1.5mm", "pad-8mm"])
+def test_plant_arrays_of_the_analytic_cup_equal_the_c_scenarios(pad):
+    """The analytic plant's traced pad (``plant_arrays``: the series factors 1 / (1 + k c_p) of
+    the foam layer's compliance) equals the C engine's ``Scenario.true_cup`` field by field."""
+    from cupjax.sim import mjx_plant as M
+
+    es = R.episode_scenario(pad=pad, stiffness_scale=0.9)
+    ref = M.scenario_arrays(SC.replace(pad_thickness=pad, cup_stiffness_scale=0.9))
+    ep = R.make_episode(SC, n_steps=1, settle=0.04)
+    got = jax.jit(lambda e: R.plant_arrays(ep, e))(es)
+    a, b = _leaves(got), _leaves(ref)
+    assert a.keys() == b.keys()
+    for k in b:
+        np.testing.assert_allclose(a[k], b[k], rtol=1e-13, atol=0, err_msg=k)
+    if pad > 0:  # the foam is in series: softer than the cup alone
+        assert float(got.kernel.cup.k_axial) < float(SC.cup.k_axial)
+
+
 def test_the_fitted_cups_pad_switches_off_exactly_and_differentiably():
     """``pad_iters`` > 0 with zero compliance (a pad-free scenario of a batch that has pads)
     gives the pad-free wrench (to rounding), and finite derivatives w.r.t. the pad (m) and the
