@@ -20,6 +20,7 @@ CASES = [
     (["tilt", "--friction", "0"], "--friction", "friction coefficient"),
     (["tilt", "--seal-data", "{tmp}/none"], "--seal-data", "CupDataset"),
     (["tilt", "--pin-core", "4096"], "--pin-core", "CPU core"),
+    (["tilt", "--probe-mm", "5"], "--probe-mm", "mm"),
     (["baseline", "--rate-deg", "0"], "--rate-deg", "deg/step"),
     (["run", "--goal-deg", "95"], "--goal-deg", "deg"),
     (["run", "--rated-force-n", "0,40,120"], "--rated-force-n", "N"),

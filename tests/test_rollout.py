@@ -319,6 +319,7 @@ def test_plant_arrays_of_the_analytic_cup_equal_the_c_scenarios(pad):
         assert float(got.kernel.cup.k_axial) < float(SC.cup.k_axial)
 
 
+@pytest.mark.slow  # two episode compiles (≈ 80 s); the pads' arrays stay in the default tier (test_plant_arrays_*)
 def test_the_fitted_cups_pad_switches_off_exactly_and_differentiably():
     """``pad_iters`` > 0 with zero compliance (a pad-free scenario of a batch that has pads)
     gives the pad-free wrench (to rounding), and finite derivatives w.r.t. the pad (m) and the

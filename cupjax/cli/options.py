@@ -107,6 +107,10 @@ CONCEPTS: dict[str, str] = {
                        "normal (mm), block offset ξ across the pivot edge (mm), contact compliance κ along the "
                        "normal (mm/N); fewer values drop the last unknowns (two = δ, ε only)",
     "settle-steps": "control steps of 0.1 s after the plan, holding the goal (count)",
+    "probe-mm": "scale probe before the tilt (mm; 0 = none): the cup is pressed and released along its axis "
+                "by 0, ±1, ±2 × this depth, one control period each, with the block at rest, and the controller's "
+                "cup model is rescaled by the elastic scale it identifies (the JSON's cup_scale_estimate; "
+                "docs/plant.md §3c)",
     "noise": "sensor noise on the simulated wrist wrench (--no-noise: exact readings)",
     "plant-cup": PLANT_CUP_HELP,
     "seed": "random seed (integer)",
@@ -210,6 +214,7 @@ RANGES: dict[str, tuple[float, float, str, bool, bool]] = {
     "k": (1, 100_000, "(neighbours)", False, False),
     "contact": (0, 6, "(preset index)", False, False),
     "settle-steps": (0, 10_000, "(control steps)", False, False),
+    "probe-mm": (0.0, 4.0, "mm", False, False),
 }
 
 

@@ -24,6 +24,7 @@ def main(
     backend: O.Backend = "boxosqp",
     finger: Annotated[Literal["cup", "point"], tyro.conf.arg(help="finger model in the control QP: cup = the suction cup (compliant, sealed), point = a rigid point finger (push only, friction μ = 0.5)")] = "cup",
     cup_coords: O.CupCoords = "conjugate",
+    probe_mm: Annotated[float, O.arg("probe-mm")] = 0.0,
     out: O.Out = None,
     plot: O.Plot = None,
     video: Annotated[Path | None, tyro.conf.arg(help="write an MP4 of the plant during the tilt (offscreen MuJoCo rendering, 640 × 480 pixels, one frame per control period: real time) and a poster PNG of its first, middle and last frames beside it (FILE_poster.png); headless machines render with EGL")] = None,
@@ -36,7 +37,9 @@ def main(
     try:
         scenario.validate()
         O.check_pin_core(pin_core)
-        cfg = scenario.config(estimator=estimator, backend=backend, finger=finger, cup_coords=cup_coords)
+        O.check("probe-mm", probe_mm)
+        cfg = scenario.config(estimator=estimator, backend=backend, finger=finger, cup_coords=cup_coords,
+                              probe_mm=probe_mm)
     except ValueError as e:
         print(f"cupjax tilt: {e}", file=sys.stderr)
         return 2
@@ -78,6 +81,8 @@ def main(
     print(f"  peak table normal force     {s['peak_env_normal_force_N']:7.2f} N")
     print(f"  peak cup force              {s['peak_cup_force_N']:7.2f} N")
     print(f"  QP failures                 {s['qp_failures']}   final mode {s['final_mode']}")
+    if s["cup_scale_estimate"] is not None:
+        print(f"  cup scale (probe)           {s['cup_scale_estimate']:7.3f}")
     if s.get("height_estimate_mm") is not None and cfg.init_height == "observe":
         h = s["height_estimate_mm"]
         more = (f", across the edge {h[2]:+.2f} mm" if len(h) > 2 else "") + (f", compliance {h[3]:+.3f} mm/N" if len(h) > 3 else "")

@@ -108,6 +108,10 @@ class TiltConfig:
         (a table-height calibration) or "pad" (the cup sits that much above the top face).
     height_prior_mm: the observer's prior std devs of (δ, ε, ξ, κ) (mm, mm, mm, mm/N); fewer
         entries drop the last unknowns (two: (δ, ε) only).
+    probe_mm: the scale probe's depth (mm; 0 = no probe, the default): before the tilt the
+        cup is pressed and released along its axis (``cupjax.experiments.probe``) and the
+        controller's cup model is rescaled by the identified elastic scale
+        (``cupjax.core.cup_scale``, docs/plant.md §3c).
     plant_contact: the plant's block–table contact model: "sticky" (elliptic friction cones,
         impratio 10, stiff solimp: the pivot edge creeps 0.2 mm over a 60° tilt) or "soft"
         (MuJoCo's pyramidal default of the original plant: 4.7 mm of creep).
@@ -141,6 +145,7 @@ class TiltConfig:
     seal_data: str | None = None
     init_height: str = "observe"
     height_prior_mm: tuple = (2.0, 4.0, 0.5, 0.5)
+    probe_mm: float = 0.0
 
 
 def make_scenario(cfg: TiltConfig):

@@ -31,6 +31,7 @@ from cupjax.experiments.config import (
     make_controller,
     make_scenario,
 )
+from cupjax.experiments.probe import probe_cup_scale
 from cupjax.hw.loop import LoopConfig, SimClock, run_loop
 from cupjax.hw.safety import SafetyLimits
 from cupjax.sim import MujocoPlant
@@ -63,6 +64,7 @@ class TiltResult:
     warnings: dict = field(default_factory=dict)
     height: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (T, nβ) observer's (δ, ε[, ξ[, κ]]) (m, m/N)
     host_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (T,) the policy call minus the step (ms)
+    cup_scale: float | None = None  # the scale probe's ŝ (–; None: no probe)
 
     def summary(self) -> dict:
         deg = np.degrees
@@ -94,6 +96,8 @@ class TiltResult:
             "mujoco_warnings": int(sum(self.warnings.values())),
             # the height observer's last (table height δ, contact offset ε along the face normal)
             "height_estimate_mm": [float(x) * 1e3 for x in self.height[-1]] if len(self.height) else None,
+            # the scale probe's identified elastic scale of the cup (–; None without --probe-mm)
+            "cup_scale_estimate": self.cup_scale,
             "scenario": dataclasses.asdict(self.config),
         }
 
@@ -112,7 +116,14 @@ def run_tilt(cfg: TiltConfig, progress: bool = False, cup=None, on_cycle=None, c
     sc = make_scenario(cfg)
     params = make_controller(cfg, sc, cup=cup, ctl_weights=ctl_weights)
     plant = MujocoPlant(sc)
-    robot0, w0, v0 = plant.robot.read(), plant.ft.read(), plant.vacuum.read()
+    scale = None
+    if cfg.probe_mm > 0:  # the scale probe, through the drivers, before the control loop
+        probe = probe_cup_scale(plant.robot, plant.ft, params.task, params.cup, cfg.probe_mm * 1e-3,
+                                lambda: plant.advance(sc.control_dt))
+        params, scale = dataclasses.replace(params, cup=probe.cup), probe.scale
+        robot0, w0, v0 = probe.robot, probe.wrench, plant.vacuum.read()
+    else:
+        robot0, w0, v0 = plant.robot.read(), plant.ft.read(), plant.vacuum.read()
     policy = ControllerPolicy(params, robot0, w0, v0)
 
     n_cycles = int(params.plan.n_steps) + int(cfg.settle_steps)
@@ -184,6 +195,7 @@ def run_tilt(cfg: TiltConfig, progress: bool = False, cup=None, on_cycle=None, c
         wall_s=time.perf_counter() - t_wall,
         warnings=plant.warnings(),
         height=get("height") if n else np.zeros((0, 2)),
+        cup_scale=scale,
     )
 
 
