@@ -81,7 +81,7 @@ def main(
     print(f"  peak table normal force     {s['peak_env_normal_force_N']:7.2f} N")
     print(f"  peak cup force              {s['peak_cup_force_N']:7.2f} N")
     print(f"  QP failures                 {s['qp_failures']}   final mode {s['final_mode']}")
-    if s["cup_scale_estimate"] is not None:
+    if s.get("cup_scale_estimate") is not None:
         print(f"  cup scale (probe)           {s['cup_scale_estimate']:7.3f}")
     if s.get("height_estimate_mm") is not None and cfg.init_height == "observe":
         h = s["height_estimate_mm"]
