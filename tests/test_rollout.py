@@ -391,3 +391,23 @@ def test_fitted_episode_plant_equals_the_c_engine(pad):
     assert np.degrees(tilt_c[-1]) > 3.0  # the block does tilt
     np.testing.assert_allclose(np.asarray(tilt), tilt_c, rtol=0, atol=1e-9)
     np.testing.assert_allclose(np.asarray(W), Wc, rtol=0, atol=1e-8 * np.max(np.abs(Wc)))
+
+
+@pytest.mark.slow
+def test_the_episodes_probe_finds_the_cup_scale_as_the_c_plant_does():
+    """The MJX episode's scale probe (``make_episode(probe_mm=…)``, between the settle and the
+    first control step, as ``experiments.probe`` on the C plant): on the main job's plant with a
+    cup ×1.2, noise off, ŝ is within 2 % of the truth (the C plant's probe: 1.198,
+    docs/plant.md §3c) and the controller keeps it for the episode; without a probe it is 1."""
+    from cupjax.core import cup_scale as CS
+    from cupjax.experiments.config import TiltConfig, make_controller
+
+    base = R.main_job_scenario()
+    params = make_controller(TiltConfig(), base)
+    ep = R.make_episode(base, n_steps=2, pad=False, probe_mm=1.5)
+    assert ep.probe == tuple(float(x) for x in np.asarray(CS.probe_offsets(1.5e-3)))
+    assert R.make_episode(base, n_steps=2, pad=False).probe == ()
+    tr = jax.jit(lambda e: R.rollout(params, ep, e, noise=False))(R.episode_scenario(stiffness_scale=1.2))
+    s = np.asarray(tr.cup_scale)
+    assert abs(s[-1] / 1.2 - 1.0) < 0.02 and np.all(s == s[0])
+    assert np.all(np.asarray(tr.mode) == 0)  # RUN: the probe left the controller a good start

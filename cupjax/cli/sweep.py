@@ -54,6 +54,7 @@ def main(
     plant_contact: O.PlantContact = "sticky",
     plant_cup: Annotated[Literal["analytic", "fitted"] | None, O.arg("plant-cup", "the controller learns from that law's shipped collection, data/analytic_cup_dataset (analytic) or data/cup_dataset (fitted), as cupjax tilt, unless --dataset")] = None,
     ft_lowpass_hz: O.FtLowpassHz = 10.0,
+    probe_mm: Annotated[float, O.arg("probe-mm")] = 0.0,
     mjx_iterations: Annotated[int | None, tyro.conf.arg(help="MJX Newton iterations cap (count; default: the scene's 50, as the C plant)")] = None,
     mjx_ls_iterations: Annotated[int | None, tyro.conf.arg(help="MJX line-search iterations cap (count; default: the scene's 20; 8 diverges on this contact)")] = None,
     mjx_tolerance: Annotated[float | None, tyro.conf.arg(help="MJX solver tolerance (dimensionless; default: the scene's 1e-10)")] = None,
@@ -77,7 +78,7 @@ def main(
     O.check_count("--random", random, lo=0, unit="(count; 0 = grid)")
     O.check_count("--batch", batch)
     for concept, v in (("goal-deg", goal_deg), ("rate-deg", rate_deg), ("settle-steps", settle_steps),
-                       ("ft-lowpass-hz", ft_lowpass_hz)):
+                       ("ft-lowpass-hz", ft_lowpass_hz), ("probe-mm", probe_mm)):
         O.check(concept, v)
     O.check_range("--physics-dt-ms", physics_dt_ms, 0.0, 2.0, "ms", lo_open=True)
     O.check_height_prior(height_prior_mm)
@@ -106,13 +107,13 @@ def main(
     # identified from the collection with its σ̂ margin (make_controller), never the plant's
     cfg = TiltConfig(block=block, goal_deg=goal_deg, rate_deg=rate_deg, estimator=estimator, backend=backend,
                      dataset=None if dataset is None else str(dataset), cup_coords=cup.coords, stiffness_from=stiffness_from, plant_cup=plant_cup,
-                     init_height=init_height, height_prior_mm=hp)
+                     init_height=init_height, height_prior_mm=hp, probe_mm=probe_mm)
     params = make_controller(cfg, base, cup=cup)
 
     solver = MjxSolver(mjx_iterations, mjx_ls_iterations, mjx_tolerance)
     # the fitted law's pad minimisation is traced only when some scenario has a pad
     episode = make_episode(base, params=params, settle_steps=settle_steps, solver=solver,
-                           pad=bool(np.any(table["pad"] > 0)))
+                           pad=bool(np.any(table["pad"] > 0)), probe_mm=probe_mm)
     res = SW.run_sweep(params, episode, table, batch=batch, progress=not json_out, noise=noise)
     path = SW.save_sweep(res, results.path(".npz")) if results is not None else None
     png = SW.plot_sweep(res, results.path(".png")) if results is not None else None
@@ -124,6 +125,9 @@ def main(
                    seal_loss_fraction=float(np.mean(res["seal_lost"])),
                    median_abs_error_deg=float(np.median(err)), max_abs_error_deg=float(np.max(err)),
                    median_abs_est_error_deg=float(np.median(np.degrees(np.abs(res["est_error"])))),
+                   probe_mm=probe_mm,
+                   median_abs_scale_error=(float(np.median(np.abs(res["cup_scale_estimate"] / res["stiffness_scale"] - 1.0)))
+                                           if probe_mm else None),
                    goal_deg=goal_deg, init_height=init_height, height_prior_mm=list(hp), cup_coords=cup.coords, stiffness_from=stiffness_from, plant_contact=plant_contact, plant_cup=plant_cup_name(base.cup), ft_lowpass_hz=ft_lowpass_hz,
                    mjx_solver=dict(iterations=int(episode.model.m.opt.iterations),
                                    ls_iterations=int(episode.model.m.opt.ls_iterations),

@@ -67,7 +67,9 @@ from mujoco import mjx
 
 from cupjax.config import require_x64
 from cupjax.core import controller as C
+from cupjax.core import cup_scale as CS
 from cupjax.core import spatial
+from cupjax.core import system as S
 from cupjax.core.cup import CupDataset, LocalLinearCup
 from cupjax.experiments.config import (
     CUP_COORDS_SIMULATED,
@@ -129,9 +131,10 @@ def stack_scenarios(items) -> EpisodeScenario:
 class Episode(NamedTuple):
     """Static pieces of an episode: the nominal Scenario (Python), its MJX model, the
     number of control steps, the XLA options its programs are compiled with
-    (:func:`episode_jit`) and whether its scenarios may carry a pad (``pad``: with the fitted
+    (:func:`episode_jit`), whether its scenarios may carry a pad (``pad``: with the fitted
     cup law a pad is traced as the inner minimisation of ``cup_fitted``; False leaves it out,
-    and a scenario with a pad is then refused, :func:`check_pad`)."""
+    and a scenario with a pad is then refused, :func:`check_pad`) and the scale probe run
+    between the settle and the first control step (``probe``: :func:`rollout`)."""
 
     base: Scenario
     model: mjx_plant.MjxModel
@@ -139,6 +142,7 @@ class Episode(NamedTuple):
     arrays: mjx_plant.ScenarioArrays  # the nominal scenario's traced values (built outside jit)
     compiler_options: tuple = ()  # (name, value) pairs of XLA options; () = XLA's defaults
     pad: bool = True  # the scenarios may carry a pad (static)
+    probe: tuple = ()  # the scale probe's hand offsets along the cup axis (m), one per period; () = none
 
 
 def main_job_scenario(block: str = "wood", plant_contact: str | None = None, ft_lowpass_hz: float | None = None,
@@ -157,7 +161,8 @@ def main_job_scenario(block: str = "wood", plant_contact: str | None = None, ft_
 
 def make_episode(base: Scenario | None = None, n_steps: int | None = None, params=None,
                  settle_steps: int = 10, settle: float = 0.3, solver: mjx_plant.MjxSolver | None = None,
-                 compiler_options: Mapping[str, Any] | None = None, pad: bool = True) -> Episode:
+                 compiler_options: Mapping[str, Any] | None = None, pad: bool = True,
+                 probe_mm: float = 0.0) -> Episode:
     """Build the nominal MJX model once (outside jit).  ``base`` default: the main job's
     plant (:func:`main_job_scenario`: sticky contact, 10 Hz F/T filter).  ``n_steps``
     default: the plan's steps + ``settle_steps`` (as ``experiments.tilt.run_tilt``); ``settle``
@@ -168,6 +173,7 @@ def make_episode(base: Scenario | None = None, n_steps: int | None = None, param
     (:func:`episode_jit`; e.g. :data:`cupjax.config.QUICK_COMPILE_CPU`; None: XLA's defaults).
     ``pad``: the episode's scenarios may carry a pad (``EpisodeScenario.pad`` > 0); False
     leaves the fitted cup law's pad minimisation out of the program (module doc).
+    ``probe_mm``: the scale probe's depth (mm; 0 = none; ``TiltConfig.probe_mm``).
     RuntimeError unless float64 is on (the MJX plant's arrays are float64: ``cupjax.configure()``)."""
     require_x64("the MJX episodes (cupjax.experiments.rollout)")
     base = main_job_scenario() if base is None else base
@@ -182,8 +188,9 @@ def make_episode(base: Scenario | None = None, n_steps: int | None = None, param
         raise ValueError(f"n_steps must be ≥ 1, got {n_steps}")
     _lowpass_weights(base, base.substeps)  # checks the sensor rate against the control period
     opts = tuple(sorted(dict(compiler_options or {}).items()))
+    probe = () if not probe_mm else tuple(float(x) for x in np.asarray(CS.probe_offsets(float(probe_mm) * 1e-3)))
     return Episode(base, mjx_plant.make_mjx_model(base, settle=settle, solver=solver), int(n_steps),
-                   mjx_plant.scenario_arrays(base), opts, bool(pad))
+                   mjx_plant.scenario_arrays(base), opts, bool(pad), probe)
 
 
 def episode_jit(episode: Episode, fun, **jit_kwargs):
@@ -427,7 +434,7 @@ class EpisodeTrajectory(NamedTuple):
     the object (C' axes) at the period's last substep; peak_cup_force (N, max |f_c| in
     the period); table_normal (N, total block–table normal force at the period's end);
     wrench (6,) what the controller read (flange axes); hand_p (3,) m; X (6,) true
-    deformation.
+    deformation; cup_scale (–) the controller's cup scale (the probe's ŝ; 1 without one).
     """
 
     tilt: jnp.ndarray
@@ -442,6 +449,11 @@ class EpisodeTrajectory(NamedTuple):
     wrench: jnp.ndarray
     hand_p: jnp.ndarray
     X: jnp.ndarray
+    cup_scale: jnp.ndarray  # the controller's cup scale (–): the probe's ŝ, 1 without a probe
+
+
+#: noise indices of the probe's readings (apart from the control steps' 0 … n_steps)
+_PROBE_NOISE = 1_000_000
 
 
 def rollout(params, episode: Episode, es: EpisodeScenario, noise: bool = True) -> EpisodeTrajectory:
@@ -486,42 +498,85 @@ def rollout(params, episode: Episode, es: EpisodeScenario, noise: bool = True) -
     state0 = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype),
                           jax.eval_shape(C.init, jax.tree.map(sds, params), obs_t))
 
-    def settle(carry, reading, state, k):
-        return state, hold, (jnp.zeros((), f64), jnp.zeros((), jnp.int32), jnp.asarray(False), jnp.zeros(6, f64))
+    # the scale probe (episode.probe, as experiments.probe on the C plant): n_probe periods
+    # between the settle and the first control step, the hand at its start pose offset along
+    # the cup axis; the reading after each is one probe sample, and at the first control step
+    # the controller's cup becomes ScaledCup(cup, ŝ) (cupjax.core.cup_scale)
+    n_probe = len(episode.probe)
+    offsets = jnp.asarray(episode.probe if n_probe else (0.0,), f64)
+    g_o0 = params.task.initial_object_pose()
+    one = jnp.ones((), f64)
 
-    def control(carry, reading, state, k):
-        # the first control step: the controller starts on the settle's last (raw) sample
-        state = jax.lax.cond(k == 0, lambda: C.init(params, observe(carry, reading, 0, std_raw)), lambda: state)
+    def probe_sample(carry, reading, i):
+        obs = observe(carry, reading, _PROBE_NOISE + i, std_f)
+        X = S.deformation(params.task, g_o0, spatial.pose_from_quat(obs.p, obs.q))
+        return X, S.flange_to_cup_wrench(params.task, obs.wrench)
+
+    def record(buf, carry, reading, i):
+        Xb, Wb, s_hat = buf
+        X, W = probe_sample(carry, reading, i)
+        return Xb.at[i].set(X), Wb.at[i].set(W), s_hat
+
+    nothing = (jnp.zeros((), f64), jnp.zeros((), jnp.int32), jnp.asarray(False), jnp.zeros(6, f64))
+
+    def settle(carry, reading, state, buf, j):
+        return state, hold, nothing, buf
+
+    def probe(carry, reading, state, buf, j):
+        i = j - n_settle  # this period's offset; the reading is the previous one's sample
+        buf = jax.lax.cond(i > 0, lambda: record(buf, carry, reading, jnp.maximum(i - 1, 0)), lambda: buf)
+        return state, (sa.hand_p0 + sa.hand_R0[:, 2] * offsets[i], sa.hand_R0), nothing, buf
+
+    def identified(buf, carry, reading):
+        Xb, Wb, _ = record(buf, carry, reading, n_probe - 1)
+        return Xb, Wb, CS.identify_scale(params.cup, Xb, Wb)[0]
+
+    def control(carry, reading, state, buf, j):
+        k = j - n_settle - n_probe  # the control step
+        if n_probe:
+            buf = jax.lax.cond(k == 0, lambda: identified(buf, carry, reading), lambda: buf)
+            p = dataclasses.replace(params, cup=CS.ScaledCup(params.cup, buf[2], jnp.asarray(CS.NOMINAL_PULL, f64)))
+        else:
+            p = params
+        # the first control step: the controller starts on the last sample before it (raw
+        # after the settle, filtered after a probe)
+        state = jax.lax.cond(k == 0, lambda: C.init(p, observe(carry, reading, 0, std_f if n_probe else std_raw)),
+                             lambda: state)
         obs = observe(carry, reading, k + 1, std_f)
-        state, cmd, info = C.step(params, state, obs)
+        state, cmd, info = C.step(p, state, obs)
         R_cmd = spatial.quat_to_matrix(cmd.q)
         p_t = jnp.where(cmd.valid, cmd.p, carry[1])
         R_t = jnp.where(cmd.valid, R_cmd, carry[2])
         return state, (p_t, R_t), (jnp.asarray(info.tilt, f64), jnp.asarray(cmd.mode, jnp.int32),
-                                   jnp.asarray(info.good, bool), jnp.asarray(obs.wrench, f64))
+                                   jnp.asarray(info.good, bool), jnp.asarray(obs.wrench, f64)), buf
+
+    branches = [settle, probe, control] if n_probe else [settle, control]
 
     def period(c, j):
-        carry, reading, state = c
-        k = j - n_settle  # the control step (< 0: settling)
-        state, target, (est, mode, good, wrench) = jax.lax.cond(k >= 0, control, settle, carry, reading, state, k)
+        carry, reading, state, buf = c
+        # which phase (j is the scan's index: unbatched, so under vmap this stays a branch)
+        b = (j >= n_settle).astype(jnp.int32) + ((j >= n_settle + n_probe).astype(jnp.int32) if n_probe else 0)
+        state, target, (est, mode, good, wrench), buf = jax.lax.switch(b, branches, carry, reading, state, buf, j)
         carry, out = _period(model, m, kp, carry, target, reading, lp, _settle_skip(j, skip0))
         d, p_h, R_h, sealed = carry
         R_o = spatial.quat_to_matrix(d.qpos[3:7])
         tr = EpisodeTrajectory(
             tilt=kernel.tilt_angle(R_o), est_tilt=est, mode=mode, good=good, sealed=sealed,
             min_margin=out["min_margin"], cup_wrench=out["cup_wrench"], peak_cup_force=out["peak_cup_force"],
-            table_normal=_table_normal(m, d), wrench=wrench, hand_p=p_h, X=out["X"])
+            table_normal=_table_normal(m, d), wrench=wrench, hand_p=p_h, X=out["X"], cup_scale=buf[2])
         # the filter starts on the settle's last sample (raw), then filters every period
-        reading = jnp.where(k < 0, out["flange"], out["reading"])
-        return (carry, reading, state), tr
+        reading = jnp.where(j < n_settle, out["flange"], out["reading"])
+        return (carry, reading, state, buf), tr
 
-    _, traj = jax.lax.scan(period, _tied((carry, w0, state0), es), jnp.arange(n_settle + episode.n_steps))
-    return jax.tree.map(lambda x: x[n_settle:], traj)
+    buf0 = (jnp.zeros((max(n_probe, 1), 6), f64), jnp.zeros((max(n_probe, 1), 6), f64), one)
+    _, traj = jax.lax.scan(period, _tied((carry, w0, state0, buf0), es), jnp.arange(n_settle + n_probe + episode.n_steps))
+    return jax.tree.map(lambda x: x[n_settle + n_probe:], traj)
 
 
 def summarize(traj: EpisodeTrajectory, goal: float, tol: float = np.radians(1.0)) -> dict:
     """Per-episode numbers (arrays; works batched): final tilt (rad), error (rad), seal
-    lost, success (|final − goal| ≤ tol and sealed throughout), peaks (N), and the final
+    lost, success (|final − goal| ≤ tol and sealed throughout), peaks (N), the controller's
+    cup scale ``cup_scale_estimate`` (–; the probe's ŝ, 1 without one), and the final
     estimation error ``est_error`` (rad): the estimate made at the last control step minus
     the true tilt it observed (the plant after the step before; 0 for a 1-step episode)."""
     final = traj.tilt[..., -1]
@@ -533,7 +588,8 @@ def summarize(traj: EpisodeTrajectory, goal: float, tol: float = np.radians(1.0)
                 peak_cup_force=jnp.max(traj.peak_cup_force, axis=-1),
                 peak_table_normal=jnp.max(traj.table_normal, axis=-1),
                 min_margin=jnp.min(traj.min_margin, axis=-1),
-                stopped=jnp.any(traj.mode == 2, axis=-1))
+                stopped=jnp.any(traj.mode == 2, axis=-1),
+                cup_scale_estimate=traj.cup_scale[..., -1])
 
 
 # ----------------------------------------------------------------------------- batches and devices

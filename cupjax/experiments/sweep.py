@@ -116,7 +116,8 @@ def run_sweep(params, episode, table: dict[str, np.ndarray], batch: int = 256, p
 
     Returns the table plus per-episode ``final_tilt``, ``error`` (rad), ``seal_lost``,
     ``success``, ``peak_cup_force``, ``peak_table_normal`` (N), ``min_margin`` (N),
-    ``stopped``, ``est_error`` (rad, the last estimate minus the truth it observed) and the
+    ``stopped``, ``est_error`` (rad, the last estimate minus the truth it observed),
+    ``cup_scale_estimate`` (–, the probe's ŝ; 1 without a probe) and the
     summary numbers ``success_fraction``, ``scenarios``, ``seconds`` (wall, all of it),
     ``compile_seconds`` (tracing + compiling, or loading it from the persistent cache),
     ``run_seconds`` (every batch, after compiling) and ``scenarios_per_s`` (scenarios /
