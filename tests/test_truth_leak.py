@@ -225,3 +225,30 @@ def test_the_check_sees_a_leak():
     assert any("mu" in f and "seal.mu" in f for f in found), found
     assert any("kappa" in f for f in found), found
     assert walk(task.seal) and any(p.endswith("vacuum_force") for p, _ in walk(task))
+
+
+@pytest.mark.slow
+def test_the_probes_controller_holds_only_the_stated_suction_beyond_the_nominal_one(cup):
+    """With the scale probe the controller runs on ``ScaledCup(cup, ŝ, NOMINAL_PULL)``
+    (``cupjax.core.cup_scale``): beyond the nominal controller it holds ŝ (identified from the
+    probe's readings; a stand-in value here) and the cup's suction pull, the hardware's stated
+    12 N (``paper-hardware/README.md``). Of the plant's values it adds only that pull, which
+    the first plant's nominal cup law shares (12 N) and the second plant's odd cup (12.71 N)
+    does not: the pull does not follow the plant."""
+    import jax.numpy as jnp
+
+    from cupjax.core import cup_scale as CS
+
+    cfg, plants = _plants(dict(block="wood"))
+    cfg = dataclasses.replace(cfg, seal="paper")
+    added = []
+    for sc in plants:
+        p = make_controller(cfg, sc, cup=cup)
+        ps = dataclasses.replace(p, cup=CS.ScaledCup(p.cup, jnp.asarray(1.0731), jnp.asarray(CS.NOMINAL_PULL)))
+        base = {f.replace("cup.", "cup.cup.", 1) if f.startswith("cup.") else f for f in leaks(p, sc)}
+        added.append([f for f in leaks(ps, sc) if f not in base])
+    # the fitted law's pad Newton step count (PAD_ITERS = 12) is the same number by coincidence
+    assert any(f.endswith("vacuum_force") for f in added[0]), added[0]
+    assert all(f.startswith("cup.pull holds 12.0 = plant ") and f.endswith(("vacuum_force", "pad_iters"))
+               for f in added[0]), added[0]
+    assert all(f.endswith("pad_iters") for f in added[1]), added[1]
