@@ -69,6 +69,14 @@ KNOWN = {
 COINCIDENCES: dict = {
     ("scenario.cup.k_couple", "cup.conj_steps", 7.0): "the conjugate solve's Newton step count (7) vs the "
                                                        "analytic cup's bending–shear coupling (7, N-scaled)",
+    # the fitted cup law's fixed hyper-parameters (cupjax.sim.cup_fitted): its energy floor ε and
+    # one of its axial ridge centres (m), against the controller's back-off distance (m) and the
+    # observer's prior std of the table height (m)
+    **{(f"{src}.floor", "backoff", 0.02): "the fitted law's energy floor ε = 0.02 vs the 20 mm back-off"
+       for src in ("scenario.cup", "kernel.cup", "derived[true_cup]")},
+    **{(f"{src}.axial_centres", "height_prior", 0.002): "a 2 mm axial ridge centre of the fitted law vs the "
+                                                        "observer's 2 mm prior std of the table height"
+       for src in ("scenario.cup", "kernel.cup", "derived[true_cup]")},
 }
 
 #: numbers too common to identify anything (identity entries, halves): never compared
