@@ -52,9 +52,9 @@ def probe_cup_scale(robot, ft, task: Task, cup: Any, depth: float, wait: Callabl
     if r0 is None:
         raise RuntimeError("probe: the robot gave no pose reading")
     p0, q0 = np.asarray(r0.pose_p, float), np.asarray(r0.pose_q, float)
-    axis = np.asarray(sp.quat_to_matrix(q0))[:, 2]
+    axis = np.asarray(sp.quat_to_matrix(jnp.asarray(q0)))[:, 2]
     g_o = task.initial_object_pose()
-    X, W = [], []
+    Xs, Ws = [], []
     for off in offsets:
         if robot.command(p0 + axis * off, q0) is False:
             raise RuntimeError("probe: the robot refused a command")
@@ -63,9 +63,9 @@ def probe_cup_scale(robot, ft, task: Task, cup: Any, depth: float, wait: Callabl
         if r is None or w is None:
             raise RuntimeError("probe: a driver gave no reading")
         g_h = sp.pose_from_quat(jnp.asarray(r.pose_p, float), jnp.asarray(r.pose_q, float))
-        X.append(np.asarray(S.deformation(task, g_o, g_h)))
-        W.append(np.asarray(S.flange_to_cup_wrench(task, jnp.asarray(w.wrench, float))))
-    X, W = np.array(X), np.array(W)
+        Xs.append(np.asarray(S.deformation(task, g_o, g_h)))
+        Ws.append(np.asarray(S.flange_to_cup_wrench(task, jnp.asarray(w.wrench, float))))
+    X, W = np.array(Xs), np.array(Ws)
     s, rms = jax.jit(CS.identify_scale)(cup, X, W, pull)
     s = float(s)
     return ProbeResult(s, float(rms), X, W, CS.ScaledCup(cup, jnp.asarray(s), jnp.asarray(float(pull))), r, w)
