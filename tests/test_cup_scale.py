@@ -65,6 +65,10 @@ def test_the_probe_identifies_the_scale_of_a_linear_cup_whatever_the_table_heigh
     got, rms = jax.jit(jax.vmap(CS.identify_scale, in_axes=(None, None, 0)))(cup, X + shift, W)
     np.testing.assert_allclose(got, scales, atol=2e-3)
     assert np.all(np.asarray(rms) < 1e-6)
+    # for a linear cup the pull cancels from the centred deformations: every assumed pull gives s
+    # (only the law's curvature makes V matter: scripts/scale_probe_study.py)
+    for pull in (0.0, 30.0):
+        np.testing.assert_allclose(CS.identify_scale(cup, X + shift, W[2], pull)[0], scales[2], atol=2e-3)
     # a probe that moves nothing identifies nothing: the grid's flat cost gives its first point
     flat = jnp.broadcast_to(W[1][0], W[1].shape)
     assert float(CS.identify_scale(cup, np.zeros_like(X), flat)[0]) == pytest.approx(CS.SCALE_GRID[0] + 0.01, abs=0.011)

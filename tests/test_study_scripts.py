@@ -53,26 +53,8 @@ def test_the_height_study_runs_only_the_chosen_conditions(load_script, monkeypat
     assert "--conditions: unknown '5 mm pad'" in capsys.readouterr().err
 
 
-def test_the_scale_probe_recovers_the_scale_of_a_linear_cup_whatever_its_suction_pull(load_script, capsys):
-    """scripts/scale_probe_study.py's secant match against a closed form: a linear cup
-    X₀(W) = C (W − V e_z), probed on a cup whose elastic part is s times as stiff
-    (W = V e_z + s C⁻¹ X), gives back s exactly; for a linear cup V cancels from the centred
-    deformations, so every V gives the same ŝ (only the law's curvature makes V matter)."""
+def test_the_scale_probe_study_refuses_a_depth_that_is_not_positive(load_script, capsys):
     m = load_script("scale_probe_study")
-    rng = np.random.default_rng(0)
-    A = rng.normal(size=(6, 6))
-    C = 1e-3 * (A @ A.T + 6 * np.eye(6))
-    V, s = 12.0, 1.23
-    ez = np.zeros(6)
-    ez[2] = V
-    X = 1e-3 * rng.normal(size=(9, 6)) + np.array([0, 0, -0.016, 0, 0, 0])
-    W = ez + s * X @ np.linalg.inv(C).T
-    grid = np.linspace(0.6, 1.6, 101)
-    for v in (0.0, V, 30.0):  # the pull assumed by the probe; the model's own is V
-        s_hat, cost = m.secant_scale(lambda q: (q - ez) @ C.T, X, W, v, grid)
-        assert s_hat == pytest.approx(s, abs=1e-9) and cost.min() < 1e-20
-    s_hat, _ = m.secant_scale(lambda q: (q - ez) @ C.T, X, W, V, grid[grid < 1.2])
-    assert s_hat == pytest.approx(1.19)  # the grid's edge when s is off it (the test can fail)
     with pytest.raises(SystemExit):
         m.main(["--depth-mm", "0"])
     assert "--depth-mm must be > 0 mm, got 0.0" in capsys.readouterr().err
